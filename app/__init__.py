@@ -1,0 +1,1 @@
+"""kneetrack application layer: Qt GUI, VTK views, workers and the CLI."""

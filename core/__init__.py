@@ -1,0 +1,1 @@
+"""kneetrack core: pure computation and file formats (no Qt, no VTK)."""

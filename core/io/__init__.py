@@ -1,0 +1,1 @@
+"""File formats: trial folders, calibrations, volumes, meshes, radiographs, poses."""
