@@ -1,0 +1,106 @@
+"""``kneetrack track TRIAL --method METHOD --init INIT_DIR --out OUT_DIR``."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.errors import InputError, OutputExistsError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("track", help="track bones through a trial (2D/3D registration)",
+                       description="Track the bones of a trial by 2D/3D registration and write "
+                                   "<bone>.tra, timeline.csv (and kinematics.csv / ligaments.csv when "
+                                   "femur and tibia are both tracked) into OUT_DIR.")
+    p.add_argument("trial", help="trial.toml (or its folder)")
+    p.add_argument("--method", default="single", choices=["single", "mbmbt", "aimt"],
+                   help="single: each bone on its own (single plane, or summed over synchronous views); "
+                        "mbmbt: multibody with the knee model (single plane); aimt: interleaved biplane")
+    p.add_argument("--init", required=True, metavar="INIT_DIR", help="folder with <bone>.tra initial guesses (keyframe lines)")
+    p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
+    p.add_argument("--bones", default=None, help="comma-separated bone names (default: all of the trial's)")
+    p.add_argument("--optimizer", default=None, choices=["cmaes", "ga"], help="global optimiser (default: the config's, cmaes)")
+    p.add_argument("--instants", default=None, metavar="A:B", help="track only instants A..B-1 (Python slice)")
+    p.add_argument("--config", default=None, help="TOML file of tracking parameters (see resources/)")
+    p.add_argument("--force", action="store_true", help="replace existing outputs in OUT_DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=run)
+
+
+def parse_instants(text: str | None, n: int) -> list[int]:
+    """'A:B' (Python slice semantics, either side optional) -> instant indices."""
+    if not text:
+        return list(range(n))
+    try:
+        parts = text.split(":")
+        if len(parts) == 1:
+            a = int(parts[0])
+            return [a] if 0 <= a < n else []
+        a = int(parts[0]) if parts[0] else None
+        b = int(parts[1]) if parts[1] else None
+        s = int(parts[2]) if len(parts) > 2 and parts[2] else None
+    except ValueError:
+        raise InputError(f"--instants: expected A:B, got {text!r}") from None
+    idx = list(range(n))[slice(a, b, s)]
+    if not idx:
+        raise InputError(f"--instants {text}: selects no instant of the {n}-instant timeline")
+    return idx
+
+
+class Progress:
+    """Minimal progress bar on stderr when it is a terminal."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True):
+        self.total, self.label, self.done = total, label, 0
+        self.enabled = enabled and sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+
+    def update(self, text: str = "") -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        frac = self.done / max(self.total, 1)
+        bar = "#" * int(30 * frac)
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done)
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {self.done}/{self.total} {text} eta {eta:5.1f}s ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def check_outputs(out_dir: Path, names: list[str], force: bool) -> None:
+    """Refuse to replace any existing output file unless ``force``."""
+    if force:
+        return
+    clash = [n for n in names if (out_dir / n).exists()]
+    if clash:
+        raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from core.io.trial import load_trial
+    from core.pipeline import run_tracking
+
+    trial = load_trial(args.trial)
+    bones = [b.strip() for b in args.bones.split(",")] if args.bones else None
+    out_dir = Path(args.out)
+    instants = parse_instants(args.instants, trial.timeline().n_instants)
+    summary = run_tracking(trial, Path(args.init), out_dir, method=args.method, bones=bones,
+                           optimizer=args.optimizer, instants=instants, config_path=args.config,
+                           force=args.force, progress=None if args.quiet else Progress)
+    for line in summary.lines():
+        print(line)
+    return 0
+
+
+def finite_mean(x) -> float:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)) if len(x) else float("nan")

@@ -1,0 +1,75 @@
+"""Parameter files (TOML) with packaged defaults in ``resources/kneetrack.toml``.
+
+A user file overrides any subset of the defaults; unknown keys are an error
+naming the file and the key.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from core.errors import InputError
+
+__all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from"]
+
+
+def default_config_path() -> Path:
+    """Path of the packaged defaults."""
+    from resources import resource_path
+    return resource_path("kneetrack.toml")
+
+
+def _read(path: Path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"{path}: config file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: invalid TOML: {exc}") from None
+
+
+def _merge(base: dict, over: dict, path: Path, where: str = "") -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if k not in base:
+            raise InputError(f"{path}: unknown key '{where}{k}'")
+        if isinstance(base[k], dict) and isinstance(v, dict):
+            out[k] = _merge(base[k], v, path, f"{where}{k}.")
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path=None) -> dict:
+    """Defaults merged with the user's file (if any)."""
+    cfg = _read(default_config_path())
+    if path:
+        p = Path(path)
+        cfg = _merge(cfg, _read(p), p)
+    return cfg
+
+
+def tracking_config_from(section: dict, source: str = "config"):
+    """Build a :class:`core.tracking.TrackingConfig` from a ``[tracking]`` table."""
+    from core.tracking import LevelConfig, TrackingConfig
+    s = dict(section)
+    levels = s.pop("levels", None)
+    try:
+        lv = tuple(LevelConfig(**d) for d in levels) if levels else TrackingConfig().levels
+        cfg = TrackingConfig(levels=lv, **s)
+    except TypeError as exc:
+        raise InputError(f"{source}: bad [tracking] table: {exc}") from None
+    if cfg.optimizer not in ("cmaes", "ga"):
+        raise InputError(f"{source}: tracking.optimizer must be cmaes or ga, not {cfg.optimizer!r}")
+    for v in lv:
+        if not 0 < v.scale <= 1.0:
+            raise InputError(f"{source}: tracking.levels scale must be in (0, 1], got {v.scale}")
+        if v.drr_method not in ("splat", "raymarch"):
+            raise InputError(f"{source}: tracking.levels drr_method must be splat or raymarch")
+    return cfg
+
+
+def load_tracking_config(path=None):
+    """TrackingConfig from defaults + an optional user file."""
+    return tracking_config_from(load_config(path)["tracking"], str(path or default_config_path()))

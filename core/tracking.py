@@ -1,0 +1,347 @@
+"""Single-body 2D/3D tracking: DRR + gradient correlation + optimiser, per instant.
+
+Each bone is registered on its own (the papers' SbMBT, step 1 of MbMBT): its
+DRR is compared with the radiograph(s) of the instant inside the bone's
+projected bounding box; with several synchronous views the similarity is the
+mean over the views. The pose is searched as a 6-vector increment
+``[t_mm(3), rotvec_deg(3)]`` applied about the bone's attenuation centroid in
+the axes of the instant's first camera (:func:`core.transforms.perturb_about`),
+so that rotations and translations do not couple and x, y are in-plane and z
+is along the optical axis. Search is coarse-to-fine over image-pyramid levels
+(global optimiser, CMA-ES by default or the papers' GA), then a local
+refinement (Powell) at the finest level.
+
+Long runs are generators (:meth:`Tracker.track`) yielding one
+:class:`InstantResult` per instant; closing the generator stops cleanly.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from core import transforms as tf
+from core.drr import DrrBone, projected_bbox, render_drr
+from core.errors import InputError
+from core.optimize import minimize
+from core.similarity import FixedImage, gradient_correlation, ncc, prepare_fixed
+
+__all__ = ["TrackingConfig", "InstantResult", "Tracker", "predict_initial_pose",
+           "tracking_order"]
+
+
+@dataclass(frozen=True)
+class LevelConfig:
+    """One coarse-to-fine stage.
+
+    Attributes
+    ----------
+    scale : image scale factor of this pyramid level (1.0 = full resolution).
+    optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead'.
+    max_evals : evaluation budget of this stage (None = optimiser default).
+    box_frac : search half-width as a fraction of the configured search box.
+    drr_method : 'splat' | 'raymarch'.
+    """
+
+    scale: float
+    optimizer: str = "cmaes"
+    max_evals: int | None = 200
+    box_frac: float = 1.0
+    drr_method: str = "splat"
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Parameters of single-body tracking.
+
+    Attributes
+    ----------
+    optimizer : global optimiser of the coarse stages, 'cmaes' (default) or 'ga'
+        (population 50, 60 generations, as the papers).
+    search_translation_mm : half-width of the translation search box.
+    search_rotation_deg : half-width of the rotation search box.
+    out_of_plane_factor : search half-width along the optical axis relative to
+        ``search_translation_mm`` (out-of-plane is poorly determined).
+    levels : coarse-to-fine stages (see :class:`LevelConfig`).
+    similarity : 'gc' (gradient correlation) or 'ncc'.
+    polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
+    prediction : initial guess between keyframes: 'velocity' (constant-velocity
+        extrapolation) or 'previous'.
+    roi_margin_px : margin (full-resolution px) added around the projected box.
+    seed : random seed of the stochastic optimisers.
+    """
+
+    optimizer: str = "cmaes"
+    search_translation_mm: float = 6.0
+    search_rotation_deg: float = 6.0
+    out_of_plane_factor: float = 2.0
+    levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 240, 1.0, "splat"),
+        LevelConfig(0.5, "cmaes", 120, 0.35, "splat"),
+        LevelConfig(1.0, "powell", 120, 0.15, "raymarch"),
+    )
+    similarity: str = "gc"
+    polarity: str = "auto"
+    prediction: str = "velocity"
+    roi_margin_px: int = 12
+    seed: int = 0
+
+    def with_optimizer(self, name: str) -> "TrackingConfig":
+        """Same config with the global optimiser of the coarse stages replaced."""
+        if name not in ("cmaes", "ga"):
+            raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")
+        levels = tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
+                       if lv.optimizer in ("cmaes", "ga") else lv for lv in self.levels)
+        return replace(self, optimizer=name, levels=levels)
+
+    def box(self, frac: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Search box (lower, upper) of the 6-vector increment, camera axes."""
+        t, r = self.search_translation_mm * frac, self.search_rotation_deg * frac
+        half = np.array([t, t, t * self.out_of_plane_factor, r, r, r])
+        return -half, half
+
+
+@dataclass
+class InstantResult:
+    """Result of one timeline instant.
+
+    Attributes
+    ----------
+    index : timeline instant.
+    poses : bone -> (4, 4) T_world_from_model.
+    scores : bone -> similarity (GC, mean over views; 1 = perfect).
+    seconds : bone -> wall time spent (s).
+    """
+
+    index: int
+    poses: dict[str, np.ndarray]
+    scores: dict[str, float]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str = "velocity") -> np.ndarray | None:
+    """Initial guess at ``index`` from already tracked neighbours.
+
+    Parameters
+    ----------
+    poses : (N, 4, 4) poses so far (NaN = none).
+    index : instant to predict.
+    step : +1 when tracking forward, -1 backward (neighbours at index - step, index - 2*step).
+    mode : 'velocity' extrapolates the relative motion of the last two instants
+        (constant velocity); 'previous' copies the last pose.
+    """
+    prev = index - step
+    if not (0 <= prev < len(poses)) or not np.all(np.isfinite(poses[prev])):
+        return None
+    T1 = poses[prev]
+    prev2 = prev - step
+    if mode == "velocity" and 0 <= prev2 < len(poses) and np.all(np.isfinite(poses[prev2])):
+        T0 = poses[prev2]
+        D = T1 @ tf.invert(T0)  # world-frame increment from prev2 to prev
+        return D @ T1
+    return T1.copy()
+
+
+def tracking_order(n_instants: int, keyframes: Sequence[int], instants: Sequence[int]) -> list[tuple[int, int]]:
+    """Order in which to visit instants: forward from the first keyframe, then backward.
+
+    Returns a list of (index, step) pairs, step = +1 forward / -1 backward.
+    Instants that are keyframes are visited too (their keyframe is the guess).
+    """
+    inst = sorted(set(int(i) for i in instants))
+    if not inst:
+        return []
+    kf = sorted(k for k in keyframes if inst[0] <= k <= inst[-1])
+    if not kf:
+        before = [k for k in keyframes if k < inst[0]]
+        after = [k for k in keyframes if k > inst[-1]]
+        if before:
+            return [(i, +1) for i in inst]
+        if after:
+            return [(i, -1) for i in reversed(inst)]
+        raise InputError("no keyframe (initial pose) in or next to the requested instants")
+    start = kf[0]
+    fwd = [(i, +1) for i in inst if i >= start]
+    bwd = [(i, -1) for i in reversed(inst) if i < start]
+    return fwd + bwd
+
+
+class Tracker:
+    """Single-body tracking of a trial's bones.
+
+    Parameters
+    ----------
+    trial : a :class:`core.io.trial.Trial`.
+    bones : names of the bones to track (default: all of the trial's).
+    config : :class:`TrackingConfig`.
+    """
+
+    def __init__(self, trial, bones: Sequence[str] | None = None, config: TrackingConfig | None = None):
+        self.trial = trial
+        self.config = config or TrackingConfig()
+        names = [b.name for b in trial.bones]
+        self.bones = list(bones) if bones else names
+        for b in self.bones:
+            if b not in names:
+                raise InputError(f"{trial.path}: no bone named {b!r} (trial has {', '.join(names)})")
+        self.timeline = trial.timeline()
+        self.drr_bones: dict[str, DrrBone] = {b: DrrBone.from_volume(trial.load_volume(b)) for b in self.bones}
+        self._fixed_cache: dict[tuple[str, int, float], FixedImage] = {}
+        self._score_fn = {"gc": gradient_correlation, "ncc": ncc}[self.config.similarity]
+
+    # --- images ---------------------------------------------------------------
+    def views_at(self, index: int) -> list[str]:
+        """Cameras that imaged timeline instant ``index``."""
+        return self.timeline.cameras_at(index)
+
+    def fixed_image(self, cam_name: str, index: int, scale: float) -> FixedImage:
+        """Prepared radiograph of camera ``cam_name`` at instant ``index`` and pyramid ``scale``."""
+        key = (cam_name, index, scale)
+        fx = self._fixed_cache.get(key)
+        if fx is None:
+            frame = int(self.timeline.camera_frames[cam_name][index])
+            if frame < 0:
+                raise InputError(f"camera {cam_name} did not image instant {index}")
+            img = self.trial.frames(cam_name)[frame]
+            fx = prepare_fixed(img, polarity=self.config.polarity, level_factor=scale)
+            if len(self._fixed_cache) > 48:
+                self._fixed_cache.clear()
+            self._fixed_cache[key] = fx
+        return fx
+
+    def _camera(self, cam_name: str, scale: float):
+        cam = self.trial.camera(cam_name)
+        return cam if scale == 1.0 else cam.scaled(scale)
+
+    # --- cost -----------------------------------------------------------------
+    def similarity(self, bone: str, T_world_from_model: np.ndarray, index: int, *, scale: float = 1.0,
+                   method: str = "raymarch") -> float:
+        """Similarity (mean over the instant's views) of one bone at a pose."""
+        score, _ = self._make_cost(bone, T_world_from_model, index, scale, method, roi_pad_px=0)
+        return -score(np.zeros(6))
+
+    def _make_cost(self, bone: str, T0: np.ndarray, index: int, scale: float, method: str, *, roi_pad_px: int):
+        """Cost f(delta6) = -mean GC for one bone; ROI fixed from the pose T0."""
+        db = self.drr_bones[bone]
+        views = self.views_at(index)
+        if not views:
+            raise InputError(f"instant {index}: no camera imaged it")
+        centre_world = tf.apply(T0, db.centre_model_mm)
+        R_axes = self.trial.camera(views[0]).R.T  # world <- camera axes
+        per_view = []
+        for v in views:
+            cam = self._camera(v, scale)
+            fixed = self.fixed_image(v, index, scale)
+            box = projected_bbox(db, T0, cam, margin_px=int(round((self.config.roi_margin_px + roi_pad_px) * scale)) + 2)
+            if box is None:
+                continue
+            per_view.append((cam, fixed, box))
+        if not per_view:
+            raise InputError(f"instant {index}: bone {bone} projects outside every image")
+        score_fn = self._score_fn
+
+        def cost(delta: np.ndarray) -> float:
+            T = tf.perturb_about(T0, delta, centre_world, R_axes)
+            s = 0.0
+            for cam, fixed, box in per_view:
+                drr = render_drr([db], [T], cam, method=method, roi=box)
+                s += score_fn(fixed, drr, roi=box)
+            return -s / len(per_view)
+
+        def pose(delta: np.ndarray) -> np.ndarray:
+            return tf.perturb_about(T0, delta, centre_world, R_axes)
+
+        cost.pose = pose  # type: ignore[attr-defined]
+        return cost, pose
+
+    # --- registration ---------------------------------------------------------
+    def register_bone(self, bone: str, index: int, T_init: np.ndarray) -> tuple[np.ndarray, float]:
+        """Register one bone at one instant from ``T_init``; returns (T_world_from_model, score)."""
+        cfg = self.config
+        T = np.asarray(T_init, dtype=float)
+        if not tf.is_rigid(T, tol=1e-4):
+            raise InputError(f"initial pose of {bone} at instant {index} is not a rigid transform")
+        for k, lv in enumerate(cfg.levels):
+            lower, upper = cfg.box(lv.box_frac)
+            pad = int(np.ceil(self._pad_px(lv.box_frac)))
+            cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad)
+            res = minimize(cost, np.zeros(6), lower, upper, method=lv.optimizer,
+                           seed=cfg.seed + 7919 * index + k, max_evals=lv.max_evals)
+            if res.fun <= cost(np.zeros(6)):
+                T = pose(res.x)
+        final = self.similarity(bone, T, index, scale=cfg.levels[-1].scale, method=cfg.levels[-1].drr_method)
+        return T, float(final)
+
+    def _pad_px(self, box_frac: float) -> float:
+        """Rough ROI growth (full-res px) for the in-plane search range."""
+        cam = self.trial.cameras[0].camera
+        f = 0.5 * sum(cam.focal_length_px)
+        d = np.linalg.norm(cam.source_world_mm) or 1000.0
+        return self.config.search_translation_mm * box_frac * f / d * 1.5
+
+    def register_instant(self, index: int, T_init: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float]]:
+        """Register each bone at ``index`` from the given poses (the user's or a prediction)."""
+        return {b: self.register_bone(b, index, T_init[b]) for b in self.bones if b in T_init}
+
+    def track(self, init_poses: dict[str, np.ndarray], instants: Sequence[int] | None = None, *,
+              direction: str = "auto") -> Iterator[InstantResult]:
+        """Track the bones over ``instants`` (default: the whole timeline).
+
+        Parameters
+        ----------
+        init_poses : bone -> (N, 4, 4) initial guesses / keyframes (NaN lines = none).
+        instants : timeline indices to track.
+        direction : 'auto' (forward from the first keyframe, then backward before
+            it), 'forward' or 'backward' (from the first / last instant given,
+            predicting from the previous instant).
+
+        Yields
+        ------
+        InstantResult per instant, in the order tracked.
+        """
+        n = self.timeline.n_instants
+        instants = list(range(n)) if instants is None else [int(i) for i in instants]
+        for i in instants:
+            if not 0 <= i < n:
+                raise InputError(f"instant {i} outside the timeline (0..{n - 1})")
+        work = {}
+        key_sets = []
+        for b in self.bones:
+            if b not in init_poses:
+                raise InputError(f"no initial guess for bone {b}")
+            P = np.array(init_poses[b], dtype=float).reshape(-1, 4, 4)
+            if len(P) < n:
+                P = np.concatenate([P, np.full((n - len(P), 4, 4), np.nan)])
+            work[b] = P
+            key_sets.append(set(np.flatnonzero(np.all(np.isfinite(P.reshape(n, 16)), axis=1)).tolist()))
+        keyframes = sorted(set.intersection(*key_sets)) if key_sets else []
+        if direction == "auto":
+            order = tracking_order(n, keyframes, instants)
+        elif direction == "forward":
+            order = [(i, +1) for i in sorted(instants)]
+        elif direction == "backward":
+            order = [(i, -1) for i in sorted(instants, reverse=True)]
+        else:
+            raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
+        keyset = set(keyframes)
+        est = {b: np.full((n, 4, 4), np.nan) for b in self.bones}
+        for index, step in order:
+            poses, scores, secs = {}, {}, {}
+            for b in self.bones:
+                if index in keyset:
+                    guess = work[b][index]
+                else:
+                    guess = predict_initial_pose(est[b], index, step, mode=self.config.prediction)
+                    if guess is None:  # first instant of a run: use a keyframe neighbour or the given pose
+                        guess = work[b][index] if np.all(np.isfinite(work[b][index])) else \
+                            predict_initial_pose(work[b], index, step, mode="previous")
+                    if guess is None:
+                        raise InputError(f"no initial pose for {b} at instant {index}: add a keyframe")
+                t0 = time.perf_counter()
+                T, s = self.register_bone(b, index, guess)
+                secs[b] = time.perf_counter() - t0
+                est[b][index] = T
+                poses[b], scores[b] = T, s
+            yield InstantResult(index, poses, scores, secs)
