@@ -1,0 +1,228 @@
+"""CT volumes from NIfTI, NRRD, MHA/MHD, a DICOM series folder or a multi-page TIFF.
+
+All readers return :class:`core.volume.Volume` with ``voxels_hu[i, j, k]`` and
+``T_model_from_voxel`` (voxel index -> model mm):
+
+- NIfTI (.nii, .nii.gz): nibabel; the affine exactly as ``nibabel.load(p).affine``
+  (sform, else qform) -- the model frame the trial format defines. Data scaled by
+  the header's slope/intercept (HU).
+- NRRD (.nrrd, .nhdr), MetaImage (.mha, .mhd), DICOM series (a folder):
+  SimpleITK physical coordinates as SimpleITK reports them (LPS for DICOM),
+  ``T = [D @ diag(spacing) | origin]``; i, j, k = SimpleITK's x, y, z index
+  (the ``GetArrayFromImage`` z, y, x array transposed).
+- Multi-page TIFF (.tif, .tiff): pages are k, image columns i, rows j;
+  ``T = diag(voxel_size_mm)``, origin at voxel (0, 0, 0). TIFF has no spacing
+  of its own, so ``voxel_size_mm`` is required. Values are kept as stored
+  (an 8/16-bit TIFF is usually not HU).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from core.errors import InputError
+from core.io.atomic import atomic_path
+from core.volume import Volume
+
+__all__ = ["read_volume", "write_volume_nifti", "volume_kind", "VOLUME_SUFFIXES"]
+
+VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".tif", ".tiff")
+
+
+def volume_kind(path) -> str:
+    """'nifti', 'itk', 'dicom' or 'tiff' from the path (a folder is a DICOM series)."""
+    p = Path(path)
+    name = p.name.lower()
+    if p.is_dir():
+        return "dicom"
+    if name.endswith(".nii") or name.endswith(".nii.gz"):
+        return "nifti"
+    if name.endswith((".nrrd", ".nhdr", ".mha", ".mhd")):
+        return "itk"
+    if name.endswith((".tif", ".tiff")):
+        return "tiff"
+    if name.endswith(".dcm"):
+        return "dicom"
+    raise InputError(f"{p}: unsupported volume format (expected .nii, .nii.gz, .nrrd, .nhdr, .mha, .mhd, "
+                     f".tif/.tiff or a DICOM folder)")
+
+
+def _check_voxel_size(voxel_size_mm, path) -> np.ndarray:
+    try:
+        v = np.asarray(voxel_size_mm, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: voxel_size_mm must be 3 numbers, got {voxel_size_mm!r}") from None
+    if not np.all(np.isfinite(v)) or np.any(v <= 0):
+        raise InputError(f"{path}: voxel_size_mm must be 3 positive numbers, got {list(v)}")
+    return v
+
+
+def _one_line(exc: Exception) -> str:
+    s = str(exc).strip().splitlines()
+    return s[0] if s else type(exc).__name__
+
+
+def _read_nifti(p: Path):
+    import nibabel as nib
+    try:
+        img = nib.load(str(p))
+        data = np.asarray(img.get_fdata(dtype=np.float32))
+        A = np.asarray(img.affine, dtype=float)
+    except Exception as exc:
+        raise InputError(f"{p}: unreadable NIfTI file ({_one_line(exc)})") from None
+    while data.ndim > 3 and data.shape[-1] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise InputError(f"{p}: expected a 3-D volume, got shape {data.shape}")
+    return data, A
+
+
+def _sitk_to_array_affine(img, p: Path):
+    import SimpleITK as sitk
+    if img.GetDimension() != 3:
+        raise InputError(f"{p}: expected a 3-D volume, got {img.GetDimension()}-D")
+    if img.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError(f"{p}: expected a scalar volume, got {img.GetNumberOfComponentsPerPixel()} components")
+    arr = sitk.GetArrayFromImage(img)  # (z, y, x)
+    data = np.ascontiguousarray(np.transpose(arr, (2, 1, 0)), dtype=np.float32)
+    D = np.asarray(img.GetDirection(), dtype=float).reshape(3, 3)
+    A = np.eye(4)
+    A[:3, :3] = D @ np.diag(np.asarray(img.GetSpacing(), dtype=float))
+    A[:3, 3] = np.asarray(img.GetOrigin(), dtype=float)
+    return data, A
+
+
+def _read_itk(p: Path):
+    import SimpleITK as sitk
+    try:
+        img = sitk.ReadImage(str(p))
+    except Exception as exc:
+        raise InputError(f"{p}: unreadable volume ({_one_line(exc)})") from None
+    return _sitk_to_array_affine(img, p)
+
+
+def _read_dicom(p: Path):
+    import SimpleITK as sitk
+    folder = p if p.is_dir() else p.parent
+    try:
+        ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder)) or ()
+    except Exception as exc:
+        raise InputError(f"{folder}: cannot scan for DICOM series ({_one_line(exc)})") from None
+    if not ids:
+        raise InputError(f"{folder}: no DICOM series in this folder")
+    # The series with the most slices.
+    files = max((sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), sid) for sid in ids), key=len)
+    if len(ids) > 1:
+        import warnings
+        warnings.warn(f"{folder}: {len(ids)} DICOM series; reading the largest ({len(files)} slices)", stacklevel=3)
+    try:
+        reader = sitk.ImageSeriesReader()
+        reader.SetFileNames(files)
+        img = reader.Execute()
+    except Exception as exc:
+        raise InputError(f"{folder}: unreadable DICOM series ({_one_line(exc)})") from None
+    return _sitk_to_array_affine(img, folder)
+
+
+def _read_tiff(p: Path, voxel_size_mm):
+    import tifffile
+    if voxel_size_mm is None:
+        raise InputError(f"{p}: a TIFF volume has no voxel size of its own; give voxel_size_mm = [sx, sy, sz]")
+    v = _check_voxel_size(voxel_size_mm, p)
+    try:
+        arr = tifffile.imread(str(p))
+    except Exception as exc:
+        raise InputError(f"{p}: unreadable TIFF ({_one_line(exc)})") from None
+    arr = np.asarray(arr)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3:
+        raise InputError(f"{p}: expected a multi-page grayscale TIFF (pages, rows, columns), got shape {arr.shape}")
+    data = np.ascontiguousarray(np.transpose(arr, (2, 1, 0)), dtype=np.float32)  # (col, row, page)
+    A = np.eye(4)
+    A[:3, :3] = np.diag(v)
+    return data, A
+
+
+def _read_any(p: Path, voxel_size_mm):
+    kind = volume_kind(p)
+    if kind != "dicom" and not p.is_file():
+        raise InputError(f"{p}: volume file not found")
+    if kind == "nifti":
+        return _read_nifti(p)
+    if kind == "itk":
+        return _read_itk(p)
+    if kind == "dicom":
+        return _read_dicom(p)
+    return _read_tiff(p, voxel_size_mm)
+
+
+def read_volume(path, *, voxel_size_mm=None, mask_path=None) -> Volume:
+    """Read a CT volume (format from the name; a folder is a DICOM series).
+
+    Parameters
+    ----------
+    path : volume file or DICOM folder.
+    voxel_size_mm : (3,) mm, required for TIFF; for other formats it must agree
+        with the file's spacing (within 1e-3 mm) if given.
+    mask_path : optional label volume on the same grid; non-zero = inside the bone.
+
+    Returns
+    -------
+    Volume
+        ``voxels_hu`` (I, J, K) float32, ``T_model_from_voxel`` (4, 4), ``mask``.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, not 3-D, TIFF without voxel size,
+        mask on a different grid.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: volume file not found")
+    data, A = _read_any(p, voxel_size_mm)
+    if not np.all(np.isfinite(A)) or abs(np.linalg.det(A[:3, :3])) < 1e-12:
+        raise InputError(f"{p}: degenerate voxel-to-model affine")
+    if voxel_size_mm is not None and volume_kind(p) != "tiff":
+        v = _check_voxel_size(voxel_size_mm, p)
+        sp = np.linalg.norm(A[:3, :3], axis=0)
+        if not np.allclose(v, sp, atol=1e-3):
+            raise InputError(f"{p}: voxel_size_mm {list(v)} disagrees with the file's spacing "
+                             f"{[round(float(s), 6) for s in sp]}")
+    if not np.all(np.isfinite(data)):
+        raise InputError(f"{p}: volume contains NaN or infinite values")
+    mask = None
+    if mask_path is not None:
+        mp = Path(mask_path)
+        if not mp.exists():
+            raise InputError(f"{mp}: mask file not found")
+        mdata, mA = _read_any(mp, voxel_size_mm)
+        if mdata.shape != data.shape:
+            raise InputError(f"{mp}: mask shape {mdata.shape} differs from volume {p.name} shape {data.shape}")
+        if not np.allclose(mA, A, atol=1e-4):
+            raise InputError(f"{mp}: mask grid (affine) differs from volume {p.name}")
+        mask = mdata != 0
+    return Volume(data, A, mask=mask, source=str(p))
+
+
+def write_volume_nifti(path, vol: Volume, *, overwrite: bool = False) -> None:
+    """Write ``vol`` as NIfTI-1 (.nii or .nii.gz), float32 HU, affine as sform and qform.
+
+    ``nibabel.load(path).affine`` reproduces ``vol.T_model_from_voxel``
+    (sform is stored exactly; a sheared affine is kept in the sform). Atomic;
+    refuses to replace an existing file unless ``overwrite``.
+    """
+    import nibabel as nib
+    p = Path(path)
+    name = p.name.lower()
+    if not (name.endswith(".nii") or name.endswith(".nii.gz")):
+        raise ValueError(f"{p}: NIfTI file name must end in .nii or .nii.gz")
+    img = nib.Nifti1Image(np.asarray(vol.voxels_hu, dtype=np.float32), np.asarray(vol.T_model_from_voxel, float))
+    img.header.set_xyzt_units("mm")
+    img.set_sform(vol.T_model_from_voxel, code=1)
+    img.set_qform(vol.T_model_from_voxel, code=1)
+    suffix = ".nii.gz" if name.endswith(".nii.gz") else ".nii"
+    with atomic_path(p, suffix=suffix, overwrite=overwrite) as tmp:
+        nib.save(img, str(tmp))

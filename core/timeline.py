@@ -1,0 +1,159 @@
+"""Trial timeline: the tracked instants of a multi-camera trial.
+
+Per the trial format: the instants are the sorted union of all cameras' frame
+times ``first_frame_time_s + n / frame_rate_hz`` on the trial's common clock,
+times closer than ``merge_tol_s`` (1e-6 s) merged into one instant. A
+synchronous biplane trial has one instant per frame; an interleaved one has
+two instants per frame period, each imaged by one camera only.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Timeline", "build_timeline"]
+
+
+@dataclass
+class Timeline:
+    """Instants of a trial and which frame of each camera images them.
+
+    Attributes
+    ----------
+    times_s : (N,) float64, instant times on the common clock, s, increasing.
+    camera_frames : camera name -> (N,) int64, frame index of that camera
+        imaged at each instant, -1 where that camera did not image it.
+        Dict order is the cameras' order in the trial.
+    """
+
+    times_s: np.ndarray
+    camera_frames: dict[str, np.ndarray]
+
+    def __post_init__(self):
+        self.times_s = np.asarray(self.times_s, dtype=np.float64).reshape(-1)
+        self.camera_frames = {str(k): np.asarray(v, dtype=np.int64).reshape(-1)
+                              for k, v in self.camera_frames.items()}
+        for k, v in self.camera_frames.items():
+            if len(v) != len(self.times_s):
+                raise ValueError(f"timeline: camera {k!r} has {len(v)} entries, expected {len(self.times_s)}")
+
+    @property
+    def n_instants(self) -> int:
+        """Number of instants N."""
+        return int(len(self.times_s))
+
+    def __len__(self) -> int:
+        return self.n_instants
+
+    @property
+    def camera_names(self) -> list[str]:
+        """Camera names in trial order."""
+        return list(self.camera_frames)
+
+    def cameras_at(self, i: int) -> list[str]:
+        """Names of the cameras that imaged instant ``i`` (trial order)."""
+        return [k for k, v in self.camera_frames.items() if v[i] >= 0]
+
+    def frame_of(self, camera: str, i: int) -> int:
+        """Frame index of ``camera`` at instant ``i``, -1 if it did not image it."""
+        return int(self.camera_frames[camera][i])
+
+    def instant_of(self, camera: str, frame: int) -> int:
+        """Instant index at which ``camera`` took frame ``frame``."""
+        hits = np.flatnonzero(self.camera_frames[camera] == int(frame))
+        if len(hits) == 0:
+            raise KeyError(f"camera {camera!r} has no frame {frame}")
+        return int(hits[0])
+
+    @property
+    def n_cameras_per_instant(self) -> np.ndarray:
+        """(N,) int, how many cameras imaged each instant."""
+        if not self.camera_frames:
+            return np.zeros(self.n_instants, dtype=np.int64)
+        return np.sum([v >= 0 for v in self.camera_frames.values()], axis=0).astype(np.int64)
+
+    @property
+    def is_synchronous(self) -> bool:
+        """True if every instant is imaged by every camera (single-plane trials too)."""
+        return bool(self.camera_frames) and bool(np.all(self.n_cameras_per_instant == len(self.camera_frames)))
+
+    @property
+    def is_interleaved(self) -> bool:
+        """True if there are >= 2 cameras and every instant is imaged by exactly one."""
+        return len(self.camera_frames) >= 2 and self.n_instants > 0 \
+            and bool(np.all(self.n_cameras_per_instant == 1))
+
+    @property
+    def kind(self) -> str:
+        """'single-plane', 'synchronous', 'interleaved' or 'mixed'."""
+        if len(self.camera_frames) == 1:
+            return "single-plane"
+        if self.is_synchronous:
+            return "synchronous"
+        if self.is_interleaved:
+            return "interleaved"
+        return "mixed"
+
+
+def build_timeline(cameras, merge_tol_s: float = 1e-6) -> Timeline:
+    """Build the timeline from the cameras' frame clocks.
+
+    Parameters
+    ----------
+    cameras : list of (name, n_frames, frame_rate_hz, first_frame_time_s).
+    merge_tol_s : frame times closer than this (s) are one instant.
+
+    Returns
+    -------
+    Timeline
+        Instant time = the earliest frame time merged into it.
+
+    Raises
+    ------
+    ValueError
+        Duplicate names, negative frame count, frame rate <= 0 or non-finite,
+        or two frames of one camera merged into one instant.
+    """
+    names, times, owners, frames = [], [], [], []
+    for c, (name, n_frames, rate_hz, t0_s) in enumerate(cameras):
+        name = str(name)
+        if name in names:
+            raise ValueError(f"timeline: duplicate camera name {name!r}")
+        rate_hz, t0_s, n_frames = float(rate_hz), float(t0_s), int(n_frames)
+        if not np.isfinite(rate_hz) or rate_hz <= 0:
+            raise ValueError(f"timeline: camera {name!r}: frame rate must be finite and > 0, got {rate_hz}")
+        if not np.isfinite(t0_s):
+            raise ValueError(f"timeline: camera {name!r}: first frame time must be finite, got {t0_s}")
+        if n_frames < 0:
+            raise ValueError(f"timeline: camera {name!r}: negative frame count {n_frames}")
+        names.append(name)
+        n = np.arange(n_frames)
+        times.append(t0_s + n / rate_hz)
+        owners.append(np.full(n_frames, c))
+        frames.append(n)
+    if not names:
+        return Timeline(np.zeros(0), {})
+    t = np.concatenate(times)
+    own = np.concatenate(owners)
+    fr = np.concatenate(frames)
+    order = np.lexsort((own, t))
+    t, own, fr = t[order], own[order], fr[order]
+    # Cluster: a new instant starts where a time is > tol after the cluster's first time.
+    inst = np.empty(len(t), dtype=np.int64)
+    start_times = []
+    k = -1
+    for m in range(len(t)):
+        if k < 0 or t[m] - start_times[k] > merge_tol_s:
+            k += 1
+            start_times.append(t[m])
+        inst[m] = k
+    N = k + 1
+    cam_frames = {nm: np.full(N, -1, dtype=np.int64) for nm in names}
+    for c, nm in enumerate(names):
+        sel = own == c
+        idx = inst[sel]
+        if len(np.unique(idx)) != len(idx):
+            raise ValueError(f"timeline: camera {nm!r}: two frames closer than {merge_tol_s} s")
+        cam_frames[nm][idx] = fr[sel]
+    return Timeline(np.array(start_times, dtype=np.float64), cam_frames)
