@@ -1,0 +1,169 @@
+"""Qt-free glue: open a trial into a :class:`app.state.SessionState` plus the
+render resources (DRR bones, meshes) the views need.
+
+Optional core modules are probed here once (``features``) so the GUI can show
+an action disabled, with a tooltip, when its core method is not available yet.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.state import SessionState
+from core.errors import InputError
+
+__all__ = ["Resources", "open_trial", "features", "feature_reason", "default_pose_for"]
+
+
+def _probe(module: str, *names: str) -> str | None:
+    """None if ``module`` imports and has ``names``; else a one-line reason."""
+    try:
+        mod = importlib.import_module(module)
+    except Exception as exc:  # noqa: BLE001 - anything that stops the import
+        return f"{module} is not available yet ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+    missing = [n for n in names if not hasattr(mod, n)]
+    if missing:
+        return f"{module} has no {', '.join(missing)} yet"
+    return None
+
+
+_FEATURES = {
+    "drr": ("core.drr", "DrrBone", "render_drr", "projected_bbox"),
+    "similarity": ("core.similarity", "prepare_fixed"),
+    "tracking": ("core.tracking", "Tracker", "TrackingConfig"),
+    "mbmbt": ("core.mbmbt", "MultibodyTracker"),
+    "kinematics": ("core.kinematics", "grood_suntay", "relative_pose_from_joint"),
+    "anatomy": ("core.anatomy", "femur_acs", "tibia_acs"),
+    "kneemodel": ("core.kneemodel", "build_knee_model", "ligament_lengths_mm"),
+    "exports": ("core.io.exports", "write_kinematics_csv", "write_ligaments_csv", "write_mot"),
+    "demo": ("app.commands.demo", "generate_demo"),
+    "autoscoper_cfg": ("core.io.autoscoper_cfg", "read_autoscoper_cfg", "cfg_to_trial_dict"),
+    "trial_writer": ("core.io.trial", "write_trial_toml"),
+}
+_CACHE: dict[str, str | None] = {}
+
+
+def feature_reason(name: str) -> str | None:
+    """None when the feature's core API exists, else why not (tooltip text)."""
+    if name not in _CACHE:
+        mod, *names = _FEATURES[name]
+        _CACHE[name] = _probe(mod, *names)
+    return _CACHE[name]
+
+
+def features() -> dict[str, bool]:
+    return {k: feature_reason(k) is None for k in _FEATURES}
+
+
+@dataclass
+class Resources:
+    """Per-trial render resources (built once at load)."""
+    drr_bones: dict = field(default_factory=dict)     # bone -> core.drr.DrrBone
+    meshes: dict = field(default_factory=dict)        # bone -> trimesh.Trimesh
+    acs: dict = field(default_factory=dict)           # bone -> T_model_from_acs (4, 4)
+    messages: list = field(default_factory=list)      # non-fatal problems (shown in the status bar)
+
+
+def default_pose_for(cameras: list, centre_model_mm: np.ndarray) -> np.ndarray:
+    """A pose placing the bone centre where the cameras' optical axes pass closest
+    to each other (one camera: 60 % of the way from the source along its axis,
+    a typical object position). Orientation = identity."""
+    if not cameras:
+        return np.eye(4)
+    if len(cameras) == 1:
+        # the point of the optical axis nearest the world origin (calibration
+        # objects sit at the origin, near the imaged knee)
+        cam = cameras[0]
+        s, a = cam.source_world_mm, cam.optical_axis_world
+        d = float(-s @ a)
+        p = s + (d if d > 1.0 else 600.0) * a
+    else:
+        A = np.zeros((3, 3))
+        b = np.zeros(3)
+        for cam in cameras:
+            a = cam.optical_axis_world
+            P = np.eye(3) - np.outer(a, a)
+            A += P
+            b += P @ cam.source_world_mm
+        p = np.linalg.lstsq(A, b, rcond=None)[0]
+    T = np.eye(4)
+    T[:3, 3] = p - np.asarray(centre_model_mm, float)
+    return T
+
+
+def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
+    """Load ``trial.toml`` -> (SessionState, Resources).
+
+    ``init_dir``: optional folder of ``<bone>.tra`` initial guesses (their
+    filled instants become keyframes). Raises InputError with a one-line message.
+    """
+    reason = _probe("core.io.trial", "load_trial")
+    if reason:
+        raise InputError(f"cannot open trials: {reason}")
+    from core.io.trial import load_trial
+    p = Path(path)
+    if p.is_dir():
+        p = p / "trial.toml"
+    trial = load_trial(p)
+    tl = trial.timeline()
+    res = Resources()
+    centres = {}
+    for b in trial.bone_names:
+        vol = None
+        try:
+            vol = trial.load_volume(b)
+        except InputError as exc:
+            res.messages.append(str(exc))
+        if vol is not None and feature_reason("drr") is None:
+            from core.drr import DrrBone
+            try:
+                db = DrrBone.from_volume(vol, name=b)
+                res.drr_bones[b] = db
+                centres[b] = np.asarray(db.centre_model_mm, float)
+            except ValueError as exc:
+                res.messages.append(f"{b}: {exc}")
+        try:
+            res.meshes[b] = trial.load_mesh(b)
+        except InputError as exc:
+            res.messages.append(str(exc))
+        if b not in centres:
+            if b in res.meshes:
+                centres[b] = np.asarray(res.meshes[b].centroid, float)
+            elif vol is not None:
+                centres[b] = vol.centre_model_mm()
+            else:
+                centres[b] = np.zeros(3)
+    if feature_reason("anatomy") is None:
+        import core.anatomy as anatomy
+        for b, fn in (("femur", "femur_acs"), ("tibia", "tibia_acs")):
+            if b in res.meshes:
+                try:
+                    res.acs[b] = np.asarray(getattr(anatomy, fn)(res.meshes[b], trial.side), float)
+                except Exception as exc:  # noqa: BLE001 - ACS fitting is best-effort for display
+                    res.messages.append(f"{b} ACS: {exc}")
+    cams = {c.name: c.camera for c in trial.cameras}
+    state = SessionState(trial.bone_names, trial.camera_names, tl.times_s, trial=trial,
+                         centres_model_mm=centres, cameras=cams, camera_frames=tl.camera_frames,
+                         side=trial.side, trial_path=str(Path(trial.path).resolve()))
+    for b in trial.bone_names:
+        state.set_default_pose(b, default_pose_for(list(cams.values()), centres[b]))
+    if init_dir is not None:
+        load_init_dir(state, init_dir)
+    state.dirty = False
+    return state, res
+
+
+def load_init_dir(state: SessionState, init_dir) -> list[str]:
+    """Load ``<bone>.tra`` initial guesses from a folder; returns the bones loaded."""
+    from core.io.tra import read_tra
+    d = Path(init_dir)
+    loaded = []
+    for b in state.bone_names:
+        f = d / f"{b}.tra"
+        if f.is_file():
+            state.set_initial_poses(b, read_tra(f, n_instants=state.n_instants))
+            loaded.append(b)
+    return loaded

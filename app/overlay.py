@@ -1,0 +1,173 @@
+"""Qt-free overlay compositing: radiograph + per-bone DRR (or a labelled mesh
+fallback) -> an (H, W, 3) uint8 RGB image at the view's resolution.
+
+The DRR is rendered by ``core.drr.render_drr`` for each bone separately (so
+each bone gets its colour), restricted to the bone's projected box. While the
+user nudges, the fast ``'splat'`` renderer is used; the view re-renders with
+``'raymarch'`` once the pose has been still for a moment.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+
+from app.loading import Resources, feature_reason
+from app.state import SessionState
+
+__all__ = ["OverlayRenderer", "composite"]
+
+
+def composite(base01: np.ndarray, layers: list[tuple[np.ndarray, tuple[int, int, int]]], *,
+              mode: str = "blend", opacity: float = 0.5, contrast: float = 1.0,
+              brightness: float = 0.0) -> np.ndarray:
+    """Blend weight layers over a grey image.
+
+    Parameters
+    ----------
+    base01 : (H, W) float32 radiograph in [0, 1].
+    layers : list of ((H, W) float32 weight in [0, 1], RGB colour 0-255).
+    mode : 'blend' | 'edges' | 'off'.
+    opacity : 0..1 overlay strength.
+    contrast, brightness : display mapping ``(x - 0.5) * contrast + 0.5 + brightness``.
+
+    Returns
+    -------
+    (H, W, 3) uint8 RGB, C-contiguous.
+    """
+    g = base01.astype(np.float32, copy=False)
+    if contrast != 1.0 or brightness != 0.0:
+        g = (g - 0.5) * np.float32(contrast) + np.float32(0.5 + brightness)
+    g8 = np.clip(g * 255.0, 0, 255).astype(np.uint8)
+    rgb = np.repeat(g8[:, :, None], 3, axis=2)
+    if mode == "off" or not layers:
+        return np.ascontiguousarray(rgb)
+    a = float(np.clip(opacity, 0.0, 1.0))
+    for w, colour in layers:
+        if mode == "edges":
+            w8 = np.clip(w * 255.0, 0, 255).astype(np.uint8)
+            e = cv2.Canny(w8, 20, 60)
+            m = e > 0
+            if not m.any():
+                continue
+            col = np.array(colour, np.float32)
+            rgb[m] = (rgb[m] * (1.0 - max(a, 0.6)) + col * max(a, 0.6)).astype(np.uint8)
+        else:
+            ys, xs = np.nonzero(w > 0.01)
+            if len(ys) == 0:
+                continue
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            ww = (w[y0:y1, x0:x1] * a)[:, :, None]
+            sub = rgb[y0:y1, x0:x1].astype(np.float32)
+            col = np.array(colour, np.float32)[None, None, :]
+            rgb[y0:y1, x0:x1] = (sub * (1.0 - ww) + col * ww).astype(np.uint8)
+    return np.ascontiguousarray(rgb)
+
+
+class OverlayRenderer:
+    """Renders the overlay image of one camera at one instant.
+
+    Attributes
+    ----------
+    fallback_label : '' when DRRs are rendered by core.drr; otherwise the text
+        the view shows to say what is drawn instead.
+    """
+
+    def __init__(self, state: SessionState, resources: Resources):
+        self.state = state
+        self.res = resources
+        self._frames_cache: OrderedDict = OrderedDict()
+        self._norm: dict[tuple[str, str], float] = {}
+        self.has_drr = feature_reason("drr") is None and bool(resources.drr_bones)
+        self.has_filter = feature_reason("similarity") is None
+        if self.has_drr:
+            self.fallback_label = ""
+        elif resources.meshes:
+            self.fallback_label = "FALLBACK: projected mesh vertices (DRR renderer not available)"
+        else:
+            self.fallback_label = "no overlay: neither DRR renderer nor meshes available"
+
+    # ---------------------------------------------------------------- images
+    def frame_index(self, cam: str, i: int) -> int:
+        return int(self.state.camera_frames[cam][i])
+
+    def base_image(self, cam: str, i: int) -> np.ndarray | None:
+        """(H, W) float32 [0, 1] radiograph of ``cam`` at instant ``i`` (None if not imaged),
+        filtered as the similarity sees it when ``view.image_filter == 'similarity'``."""
+        f = self.frame_index(cam, i)
+        if f < 0 or self.state.trial is None:
+            return None
+        filt = self.state.view.image_filter if self.has_filter else "raw"
+        key = (cam, f, filt)
+        img = self._frames_cache.get(key)
+        if img is None:
+            img = np.asarray(self.state.trial.frames(cam)[f], np.float32)
+            if filt == "similarity":
+                from core.similarity import prepare_fixed
+                fx = prepare_fixed(img)
+                im = np.asarray(fx.image, np.float32)
+                lo, hi = np.percentile(im, [0.5, 99.5])
+                img = np.clip((im - lo) / max(hi - lo, 1e-6), 0, 1).astype(np.float32)
+            self._frames_cache[key] = img
+            while len(self._frames_cache) > 16:
+                self._frames_cache.popitem(last=False)
+        else:
+            self._frames_cache.move_to_end(key)
+        return img
+
+    def camera_for(self, cam: str, shape_hw: tuple[int, int]):
+        """The calibrated camera, resized to the image actually shown."""
+        c = self.state.cameras[cam]
+        H, W = shape_hw
+        if (c.height_px, c.width_px) != (H, W):
+            c = c.with_size(W, H)
+        return c
+
+    def bone_weight(self, cam: str, bone: str, T: np.ndarray, shape_hw, *, method: str = "splat") -> np.ndarray:
+        """(H, W) float32 in [0, 1]: the bone's DRR normalised for display (or the fallback)."""
+        camera = self.camera_for(cam, shape_hw)
+        if self.has_drr and bone in self.res.drr_bones:
+            from core.drr import render_drr
+            d = render_drr([self.res.drr_bones[bone]], [T], camera, method=method)
+            key = (cam, bone)
+            n = self._norm.get(key)
+            if n is None:
+                nz = d[d > 0]
+                n = float(np.percentile(nz, 99.0)) if nz.size else 1.0
+                self._norm[key] = n = max(n, 1e-6)
+            return np.clip(d * np.float32(1.0 / n), 0.0, 1.0)
+        if bone in self.res.meshes:
+            return self._mesh_weight(camera, bone, T)
+        return np.zeros(shape_hw, np.float32)
+
+    def _mesh_weight(self, camera, bone: str, T: np.ndarray) -> np.ndarray:
+        m = self.res.meshes[bone]
+        v = np.asarray(m.vertices, float)
+        if len(v) > 30000:
+            v = v[:: len(v) // 30000 + 1]
+        pts = v @ T[:3, :3].T + T[:3, 3]
+        uv = np.round(camera.project(pts)).astype(int)
+        H, W = camera.height_px, camera.width_px
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        w = np.zeros((H, W), np.float32)
+        w[uv[ok, 1], uv[ok, 0]] = 0.8
+        return w
+
+    def render(self, cam: str, i: int | None = None, *, method: str = "splat",
+               poses: dict | None = None) -> np.ndarray | None:
+        """(H, W, 3) uint8 overlay of ``cam`` at instant ``i`` (None if not imaged)."""
+        st = self.state
+        i = st.current_index if i is None else i
+        base = self.base_image(cam, i)
+        if base is None:
+            return None
+        v = st.view
+        layers = []
+        if v.overlay_mode != "off":
+            poses = poses or st.display_poses(i)
+            for b in st.bone_names:
+                layers.append((self.bone_weight(cam, b, poses[b], base.shape, method=method),
+                               st.colours_rgb[b]))
+        return composite(base, layers, mode=v.overlay_mode, opacity=v.overlay_opacity,
+                         contrast=v.contrast, brightness=v.brightness)
