@@ -34,16 +34,16 @@ def _to_unit_gray(img: np.ndarray, path) -> np.ndarray:
     if a.ndim == 3 and a.shape[0] in (3, 4) and a.shape[2] not in (3, 4):
         a = np.moveaxis(a, 0, -1)  # planar TIFF (C, H, W)
     if a.dtype == np.uint8:
-        s = 1.0 / 255.0
+        s = 255.0
     elif a.dtype == np.uint16:
-        s = 1.0 / 65535.0
+        s = 65535.0
     elif a.dtype.kind == "f":
         s = 1.0
     elif a.dtype == bool:
         s = 1.0
     else:
         raise InputError(f"{path}: unsupported pixel type {a.dtype} (expected 8- or 16-bit)")
-    a = a.astype(np.float32) * np.float32(s)
+    a = a.astype(np.float32) / np.float32(s)
     if a.ndim == 3:
         if a.shape[2] not in (3, 4):
             raise InputError(f"{path}: unsupported image with {a.shape[2]} channels")
