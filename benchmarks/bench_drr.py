@@ -1,0 +1,105 @@
+"""DRR speed per bone at 128^2, 256^2, 512^2 for ray marching and splatting.
+
+Run: ``python benchmarks/bench_drr.py [--runs 30]``. Prints the median ms of
+``--runs`` renders after warm-up, and the mean relative difference between the
+two methods in the bone area. Targets (2-core machine): one bone at 256^2 <= 2 ms
+by splatting, <= 20 ms by ray marching.
+
+The bone is a synthetic distal femur (core.phantom's, if that module offers a
+femur volume; else built here): a hollow cortical cylinder shaft plus an
+ellipsoidal condylar end with a cortical shell and cancellous interior, 0.8 mm
+voxels, a few 100k bone voxels; seen from 1000 mm with the bone filling ~60 %
+of the image height.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from core import transforms as tf  # noqa: E402
+from core.camera import Camera  # noqa: E402
+from core.drr import DrrBone, projected_bbox, render_drr  # noqa: E402
+from core.volume import Volume  # noqa: E402
+
+
+def bone_like_volume(spacing_mm: float = 0.8) -> Volume:
+    """Synthetic distal femur, model frame centred on the grid, long axis +z (mm)."""
+    ext = np.array([90.0, 70.0, 190.0])
+    n = np.ceil(ext / spacing_mm).astype(int)
+    ax = [(np.arange(k) - (k - 1) / 2) * spacing_mm for k in n]
+    X, Y, Z = np.meshgrid(*ax, indexing="ij")
+    hu = np.full(n, -50.0, np.float32)        # soft tissue, dropped by the threshold
+    # condyles: ellipsoid centred at z = -55 mm
+    e = (X / 40.0) ** 2 + (Y / 30.0) ** 2 + ((Z + 55.0) / 28.0) ** 2
+    e_in = (X / 37.0) ** 2 + (Y / 27.0) ** 2 + ((Z + 55.0) / 25.0) ** 2
+    hu[e <= 1.0] = 1300.0
+    hu[e_in <= 1.0] = 350.0
+    # shaft: hollow cylinder from z = -55 to z = +90 mm
+    r = np.sqrt(X ** 2 + (Y / 0.9) ** 2)
+    shaft = (Z > -55.0) & (Z < 90.0)
+    hu[shaft & (r <= 14.0)] = 1400.0
+    hu[shaft & (r <= 9.5) & ~(e_in <= 1.0)] = 0.0
+    return Volume.from_spacing(hu, [spacing_mm] * 3, origin_mm=[-(k - 1) / 2 * spacing_mm for k in n])
+
+
+def bench_camera(W: int = 512, bone_len_mm: float = 175.0, distance_mm: float = 1000.0) -> Camera:
+    f = 0.6 * W * distance_mm / bone_len_mm
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (W - 1) / 2], [0, 0, 1.0]])
+    return Camera(K, np.eye(3), [0.0, 0.0, 0.0], W, W, "bench")
+
+
+def bench_pose(distance_mm: float = 1000.0) -> np.ndarray:
+    # long axis (model z) along image v, a lateral-ish view with some tilt
+    R = tf.pose_from_params([0, 0, 0, 90.0, 0, 0])[:3, :3]
+    R = tf.pose_from_params([0, 0, 0, 0, 0, 8.0])[:3, :3] @ tf.pose_from_params([0, 0, 0, 0, 15.0, 0])[:3, :3] @ R
+    return tf.make_pose(R, [5.0, 10.0, distance_mm])
+
+
+def median_ms(fn, runs: int) -> float:
+    for _ in range(3):
+        fn()
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1000.0 * float(np.median(ts))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=30)
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    vol = bone_like_volume()
+    bone = DrrBone.from_volume(vol)
+    print(f"volume {vol.shape} @ {vol.spacing_mm[0]:.2f} mm, {bone.n_voxels} bone voxels, "
+          f"DrrBone.from_volume + build {time.perf_counter() - t0:.2f} s; "
+          f"splat levels: {[len(l.weight_mm3) for l in bone.splat_levels]}")
+    cam0 = bench_camera(512)
+    T = bench_pose()
+    import numba
+    print(f"numba threads: {numba.get_num_threads()}; runs per figure: {args.runs} (median, after warm-up)")
+    print(f"{'size':>6} {'bbox px':>9} {'raymarch ms':>12} {'splat ms':>9} {'splat vs raymarch':>18}")
+    for W in (128, 256, 512):
+        cam = cam0.scaled(W / 512)
+        box = projected_bbox(bone, T, cam)
+        out = np.zeros(cam.shape, np.float32)
+        rm = median_ms(lambda: render_drr([bone], [T], cam, method="raymarch", out=out), args.runs)
+        sp = median_ms(lambda: render_drr([bone], [T], cam, method="splat", out=out), args.runs)
+        a = render_drr([bone], [T], cam, method="raymarch")
+        b = render_drr([bone], [T], cam, method="splat")
+        m = a > 0.1 * a.max()
+        rel = float(np.mean(np.abs(b[m] - a[m]) / a[m]))
+        print(f"{W:>4}^2 {(box[2]-box[0])*(box[3]-box[1]):>9d} {rm:>12.2f} {sp:>9.2f} {100*rel:>16.1f} %")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,525 @@
+"""Digitally reconstructed radiographs (DRRs) of bones through a calibrated camera.
+
+A DRR pixel is the line integral of linear attenuation mu (1/mm) along the ray
+from the X-ray source through the pixel centre: dimensionless, ``-ln(I / I0)``,
+bone bright on a dark (0) background. Several bones are summed into one image
+(the combined DRR of the multibody method).
+
+Two renderers with one signature (:func:`render_drr`):
+
+* ``'raymarch'`` (accurate): trilinear interpolation of mu, rays clipped to the
+  bone's box, midpoint rule with a step of about half the smallest voxel size.
+* ``'splat'`` (fast, for coarse levels): every bone voxel centre is projected and
+  its ``mu * voxel_volume`` deposited bilinearly, divided by the pixel footprint
+  area at its depth, so the image approximates the same line integral. A coarser
+  copy of the point list (2x, 4x blocks) is used when voxels project much smaller
+  than a pixel, and voxels are supersampled when they project larger than one.
+
+Frames: the bone's volume is in its model frame (``Volume.T_model_from_voxel``);
+a pose is ``T_world_from_model``; the camera maps world to pixels
+(:class:`core.camera.Camera`). Only pixels inside the bone's projected bounding
+box (:func:`projected_bbox`) are computed, others are 0. Outputs are
+deterministic: each pixel (ray marching) or each fixed chunk of voxels
+(splatting, summed in a fixed order) is computed by one thread.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from core.camera import Camera
+from core.volume import MU_WATER_PER_MM, Volume
+
+__all__ = [
+    "DrrBone", "projected_bbox", "combined_bbox", "render_drr",
+    "DEFAULT_THRESHOLD_HU", "DRR_METHODS",
+]
+
+#: Voxels below this HU (soft tissue, fat, air) contribute 0 to a bone DRR.
+DEFAULT_THRESHOLD_HU = 150.0
+DRR_METHODS = ("raymarch", "splat")
+#: Fixed number of voxel chunks (per-chunk image buffers) used by splatting.
+_N_SPLAT_CHUNKS = 4
+#: Splatting picks the coarsest point level whose voxels project to <= this many pixels.
+_SPLAT_MAX_FOOTPRINT_PX = 0.75
+
+
+@dataclass
+class _SplatLevel:
+    pts_model_mm: np.ndarray      # (N, 3) float32
+    weight_mm3: np.ndarray        # (N,) float32, mu * voxel volume (1/mm * mm^3)
+    A_model_from_voxel: np.ndarray  # (3, 3) voxel axes of this level, mm per (level) voxel
+    voxel_size_mm: float          # largest edge of a voxel of this level
+
+
+@dataclass
+class DrrBone:
+    """A bone prepared once for rendering.
+
+    Attributes
+    ----------
+    mu_per_mm : (I, J, K) float32, attenuation cropped to the bone's tight box
+        plus one layer of zeros on every side (so trilinear interpolation falls
+        to 0 at the box faces).
+    T_model_from_voxel : (4, 4) affine of ``mu_per_mm``'s grid (voxel -> model mm).
+    T_voxel_from_model : (4, 4) its inverse.
+    spacing_mm : (3,) voxel size along i, j, k.
+    centre_model_mm : (3,) centroid of the bone's attenuation, model mm (the
+        optimiser rotates about it).
+    bbox_model_mm : (8, 3) corners of the padded grid, model mm: the support of
+        the rendered bone.
+    step_mm : ray-marching step (half the smallest voxel size).
+    n_voxels : number of non-zero (bone) voxels.
+    name : optional label.
+    """
+
+    mu_per_mm: np.ndarray
+    T_model_from_voxel: np.ndarray
+    T_voxel_from_model: np.ndarray
+    spacing_mm: np.ndarray
+    centre_model_mm: np.ndarray
+    bbox_model_mm: np.ndarray
+    step_mm: float
+    n_voxels: int
+    splat_levels: list = field(default_factory=list, repr=False)
+    splat_pairs: list = field(default_factory=list, repr=False)
+    name: str = ""
+
+    @classmethod
+    def from_volume(cls, vol: Volume, *, threshold_hu: float | None = None,
+                    mu_water_per_mm: float = MU_WATER_PER_MM, n_splat_levels: int = 3,
+                    name: str = "") -> "DrrBone":
+        """Prepare a bone from its CT sub-volume.
+
+        Parameters
+        ----------
+        vol : the bone's volume in HU (its ``mask``, if any, is applied).
+        threshold_hu : voxels below it contribute 0 (default
+            :data:`DEFAULT_THRESHOLD_HU`; pass e.g. -1000 to keep everything).
+        mu_water_per_mm : attenuation of water (1/mm) for the HU -> mu conversion.
+        n_splat_levels : number of splat point lists (full, 2x, 4x, ... blocks).
+        name : label (e.g. 'femur').
+        """
+        thr = DEFAULT_THRESHOLD_HU if threshold_hu is None else float(threshold_hu)
+        mu = vol.mu_per_mm(mu_water_per_mm)
+        mu = np.where(vol.voxels_hu >= thr, mu, 0.0).astype(np.float32)
+        nz = np.nonzero(mu > 0)
+        if len(nz[0]) == 0:
+            raise ValueError(f"{vol.source or 'volume'}: no voxel >= {thr} HU (inside the mask): nothing to render")
+        lo = np.array([a.min() for a in nz])
+        hi = np.array([a.max() for a in nz])
+        crop = mu[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1, lo[2]:hi[2] + 1]
+        mu_pad = np.zeros(tuple(np.array(crop.shape) + 2), np.float32)
+        mu_pad[1:-1, 1:-1, 1:-1] = crop
+        A = np.array(vol.T_model_from_voxel, dtype=float)
+        T = A.copy()
+        T[:3, 3] = A[:3, :3] @ (lo - 1) + A[:3, 3]   # padded index 0 == original lo - 1
+        spacing = np.linalg.norm(T[:3, :3], axis=0)
+
+        n = np.array(mu_pad.shape) - 1
+        corners_ijk = np.array([[i, j, k] for i in (0, n[0]) for j in (0, n[1]) for k in (0, n[2])], float)
+        bbox = corners_ijk @ T[:3, :3].T + T[:3, 3]
+
+        levels, pairs = _build_splat_levels(mu_pad, T, n_splat_levels)
+        w0 = levels[0].weight_mm3.astype(np.float64)
+        centre = (levels[0].pts_model_mm.astype(np.float64) * w0[:, None]).sum(0) / w0.sum()
+        return cls(mu_per_mm=mu_pad, T_model_from_voxel=T, T_voxel_from_model=np.linalg.inv(T),
+                   spacing_mm=spacing, centre_model_mm=centre, bbox_model_mm=bbox,
+                   step_mm=0.5 * float(spacing.min()), n_voxels=int(len(nz[0])),
+                   splat_levels=levels, splat_pairs=pairs, name=name)
+
+
+def _block_points(mu_pad: np.ndarray, T_model_from_voxel: np.ndarray, f: tuple[int, int, int]) -> "_SplatLevel":
+    """Splat points of ``f[0] x f[1] x f[2]`` voxel blocks: weighted centroids, summed weights."""
+    A = T_model_from_voxel[:3, :3]
+    voxel_volume_mm3 = abs(np.linalg.det(A))
+    shp = [int(np.ceil(s / fa)) * fa for s, fa in zip(mu_pad.shape, f)]
+    m = np.zeros(shp, np.float64)
+    m[:mu_pad.shape[0], :mu_pad.shape[1], :mu_pad.shape[2]] = mu_pad
+    blk = (shp[0] // f[0], f[0], shp[1] // f[1], f[1], shp[2] // f[2], f[2])
+    mb = m.reshape(blk)
+    wsum = mb.sum(axis=(1, 3, 5))
+    keep = wsum > 0
+    w = wsum[keep]
+    idx = np.empty((len(w), 3))
+    for a in range(3):
+        shape = [1, 1, 1, 1, 1, 1]
+        shape[2 * a] = blk[2 * a]
+        shape[2 * a + 1] = f[a]
+        ia = (np.arange(blk[2 * a])[:, None] * f[a] + np.arange(f[a])[None, :]).reshape(shape)
+        idx[:, a] = (mb * ia).sum(axis=(1, 3, 5))[keep] / w
+    pts = idx @ A.T + T_model_from_voxel[:3, 3]
+    Af = A * np.asarray(f, float)[None, :]
+    return _SplatLevel(pts_model_mm=np.ascontiguousarray(pts, np.float32),
+                       weight_mm3=np.ascontiguousarray(w * voxel_volume_mm3, np.float32),
+                       A_model_from_voxel=Af,
+                       voxel_size_mm=float(np.linalg.norm(Af, axis=0).max()))
+
+
+def _build_splat_levels(mu_pad: np.ndarray, T_model_from_voxel: np.ndarray, n_levels: int):
+    """Cubic block levels (factors 1, 2, 4, ...) and pair-merged lists along i, j, k."""
+    levels = [_block_points(mu_pad, T_model_from_voxel, (1, 1, 1))]
+    for lev in range(1, max(1, n_levels)):
+        f = 2 ** lev
+        if min(mu_pad.shape) < 2 * f:
+            break
+        levels.append(_block_points(mu_pad, T_model_from_voxel, (f, f, f)))
+    pairs = [_block_points(mu_pad, T_model_from_voxel, tuple(2 if b == a else 1 for b in range(3)))
+             for a in range(3)]
+    return levels, pairs
+
+
+# --------------------------------------------------------------------------- boxes
+def projected_bbox(bone: DrrBone, T_world_from_model: np.ndarray, camera: Camera, *,
+                   margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """Pixel box ``(u0, v0, u1, v1)`` (u1, v1 exclusive) holding the bone's projection.
+
+    The 8 corners of ``bone.bbox_model_mm`` are projected; the box is grown by
+    ``margin_px`` and clipped to the image. None if the box is off-image or any
+    corner is at or behind the source plane.
+    """
+    T = np.asarray(T_world_from_model, dtype=float)
+    pw = bone.bbox_model_mm @ T[:3, :3].T + T[:3, 3]
+    pc = camera.to_cam(pw)
+    if np.any(pc[:, 2] <= 1e-6):
+        return None
+    uvw = pc @ camera.K.T
+    uv = uvw[:, :2] / uvw[:, 2:3]
+    if not np.all(np.isfinite(uv)):
+        return None
+    W, H = camera.width_px, camera.height_px
+    lo = np.floor(uv.min(axis=0)) - margin_px
+    hi = np.ceil(uv.max(axis=0)) + 1 + margin_px
+    u0 = int(max(0, min(W, lo[0])))
+    v0 = int(max(0, min(H, lo[1])))
+    u1 = int(max(0, min(W, hi[0])))
+    v1 = int(max(0, min(H, hi[1])))
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return u0, v0, u1, v1
+
+
+def combined_bbox(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Camera, *,
+                  margin_px: int = 2) -> tuple[int, int, int, int] | None:
+    """Union of the bones' :func:`projected_bbox` (None if all are None)."""
+    boxes = [b for b in (projected_bbox(bn, T, camera, margin_px=margin_px) for bn, T in zip(bones, poses))
+             if b is not None]
+    if not boxes:
+        return None
+    a = np.array(boxes)
+    return int(a[:, 0].min()), int(a[:, 1].min()), int(a[:, 2].max()), int(a[:, 3].max())
+
+
+def _intersect(a, b):
+    if a is None or b is None:
+        return None
+    u0, v0 = max(a[0], b[0]), max(a[1], b[1])
+    u1, v1 = min(a[2], b[2]), min(a[3], b[3])
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return u0, v0, u1, v1
+
+
+# --------------------------------------------------------------------------- kernels
+@njit(parallel=True, fastmath=True, cache=True)
+def _raymarch_kernel(mu, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, out):
+    """Add the line integrals of ``mu`` for pixels [v0:v1, u0:u1] to ``out``.
+
+    Ray of pixel (u, v): ``p_vox(t) = s_vox + t * A @ [u, v, 1]``; its length in
+    mm per unit t is ``|Kinv @ [u, v, 1]|``.
+    """
+    ni, nj, nk = mu.shape
+    bx = ni - 1.0
+    by = nj - 1.0
+    bz = nk - 1.0
+    for v in prange(v0, v1):
+        for u in range(u0, u1):
+            fu = float(u)
+            fv = float(v)
+            dx = A[0, 0] * fu + A[0, 1] * fv + A[0, 2]
+            dy = A[1, 0] * fu + A[1, 1] * fv + A[1, 2]
+            dz = A[2, 0] * fu + A[2, 1] * fv + A[2, 2]
+            cx = Kinv[0, 0] * fu + Kinv[0, 1] * fv + Kinv[0, 2]
+            cy = Kinv[1, 0] * fu + Kinv[1, 1] * fv + Kinv[1, 2]
+            cz = Kinv[2, 0] * fu + Kinv[2, 1] * fv + Kinv[2, 2]
+            L = np.sqrt(cx * cx + cy * cy + cz * cz)
+            tmin = 0.0
+            tmax = 1e30
+            ok = True
+            # slab clipping in voxel coordinates, box [0, n-1] per axis
+            for a in range(3):
+                if a == 0:
+                    s, d, b = s_vox[0], dx, bx
+                elif a == 1:
+                    s, d, b = s_vox[1], dy, by
+                else:
+                    s, d, b = s_vox[2], dz, bz
+                if abs(d) < 1e-12:
+                    if s < 0.0 or s > b:
+                        ok = False
+                else:
+                    ta = (0.0 - s) / d
+                    tb = (b - s) / d
+                    if ta > tb:
+                        ta, tb = tb, ta
+                    if ta > tmin:
+                        tmin = ta
+                    if tb < tmax:
+                        tmax = tb
+            if not ok or tmax <= tmin:
+                continue
+            seg_mm = (tmax - tmin) * L
+            n = int(seg_mm / step_mm) + 1
+            dt = (tmax - tmin) / n
+            acc = 0.0
+            for k in range(n):
+                t = tmin + (k + 0.5) * dt
+                x = s_vox[0] + t * dx
+                y = s_vox[1] + t * dy
+                z = s_vox[2] + t * dz
+                i0 = int(x)
+                j0 = int(y)
+                k0 = int(z)
+                if i0 < 0:
+                    i0 = 0
+                if j0 < 0:
+                    j0 = 0
+                if k0 < 0:
+                    k0 = 0
+                if i0 > ni - 2:
+                    i0 = ni - 2
+                if j0 > nj - 2:
+                    j0 = nj - 2
+                if k0 > nk - 2:
+                    k0 = nk - 2
+                wx = x - i0
+                wy = y - j0
+                wz = z - k0
+                c00 = mu[i0, j0, k0] * (1.0 - wz) + mu[i0, j0, k0 + 1] * wz
+                c01 = mu[i0, j0 + 1, k0] * (1.0 - wz) + mu[i0, j0 + 1, k0 + 1] * wz
+                c10 = mu[i0 + 1, j0, k0] * (1.0 - wz) + mu[i0 + 1, j0, k0 + 1] * wz
+                c11 = mu[i0 + 1, j0 + 1, k0] * (1.0 - wz) + mu[i0 + 1, j0 + 1, k0 + 1] * wz
+                c0 = c00 * (1.0 - wy) + c01 * wy
+                c1 = c10 * (1.0 - wy) + c11 * wy
+                acc += c0 * (1.0 - wx) + c1 * wx
+            out[v, u] += acc * dt * L
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def _splat_kernel(pts, w, P, K, offsets, u0, v0, u1, v1, bufs):
+    """Deposit points into per-chunk buffers ``bufs[c]`` covering [v0:v1, u0:u1].
+
+    ``P`` (3, 4) maps model mm -> camera mm; ``offsets`` (S, 3) sub-voxel
+    offsets in model mm (S = 1 and zeros: no supersampling). Each point's
+    weight ``w`` (mu * volume, mm^2) becomes ``w * fx * fy * |p_cam| / z^3`` per
+    unit pixel area, shared bilinearly by the 4 nearest pixel centres.
+    """
+    nch = bufs.shape[0]
+    n = pts.shape[0]
+    ns = offsets.shape[0]
+    M = K @ P
+    fxfy = K[0, 0] * K[1, 1] / ns
+    # offsets in the (u*z, v*z, z) and camera frames
+    offm = np.empty((ns, 3))
+    offc = np.empty((ns, 3))
+    for s in range(ns):
+        for r in range(3):
+            offm[s, r] = M[r, 0] * offsets[s, 0] + M[r, 1] * offsets[s, 1] + M[r, 2] * offsets[s, 2]
+            offc[s, r] = P[r, 0] * offsets[s, 0] + P[r, 1] * offsets[s, 1] + P[r, 2] * offsets[s, 2]
+    umax = u1 - u0 - 1
+    vmax = v1 - v0 - 1
+    fu0 = float(u0)
+    fv0 = float(v0)
+    for c in prange(nch):
+        start = (n * c) // nch
+        stop = (n * (c + 1)) // nch
+        buf = bufs[c]
+        for i in range(start, stop):
+            px = float(pts[i, 0])
+            py = float(pts[i, 1])
+            pz = float(pts[i, 2])
+            uh0 = M[0, 0] * px + M[0, 1] * py + M[0, 2] * pz + M[0, 3]
+            vh0 = M[1, 0] * px + M[1, 1] * py + M[1, 2] * pz + M[1, 3]
+            x0 = P[0, 0] * px + P[0, 1] * py + P[0, 2] * pz + P[0, 3]
+            y0 = P[1, 0] * px + P[1, 1] * py + P[1, 2] * pz + P[1, 3]
+            z0 = P[2, 0] * px + P[2, 1] * py + P[2, 2] * pz + P[2, 3]
+            wi = w[i] * fxfy
+            for s in range(ns):
+                z = z0 + offc[s, 2]
+                if z <= 1e-6:
+                    continue
+                iz = 1.0 / z
+                u = (uh0 + offm[s, 0]) * iz - fu0
+                v = (vh0 + offm[s, 1]) * iz - fv0
+                x = x0 + offc[s, 0]
+                y = y0 + offc[s, 1]
+                wt = wi * np.sqrt(x * x + y * y + z * z) * iz * iz * iz
+                if u >= 0.0 and v >= 0.0 and u < umax and v < vmax:
+                    iu = int(u)
+                    iv = int(v)
+                    au = u - iu
+                    av = v - iv
+                    b = wt * av
+                    a = wt - b
+                    buf[iv, iu] += a * (1.0 - au)
+                    buf[iv, iu + 1] += a * au
+                    buf[iv + 1, iu] += b * (1.0 - au)
+                    buf[iv + 1, iu + 1] += b * au
+                elif u > -1.0 and v > -1.0 and u < umax + 1.0 and v < vmax + 1.0:
+                    iu = int(np.floor(u))
+                    iv = int(np.floor(v))
+                    au = u - iu
+                    av = v - iv
+                    if iv >= 0:
+                        if iu >= 0:
+                            buf[iv, iu] += wt * (1.0 - au) * (1.0 - av)
+                        if iu + 1 <= umax:
+                            buf[iv, iu + 1] += wt * au * (1.0 - av)
+                    if iv + 1 <= vmax:
+                        if iu >= 0:
+                            buf[iv + 1, iu] += wt * (1.0 - au) * av
+                        if iu + 1 <= umax:
+                            buf[iv + 1, iu + 1] += wt * au * av
+
+
+@njit(parallel=True, cache=True)
+def _sum_chunks(bufs, out, u0, v0):
+    """``out[v0+r, u0+c] += sum_k bufs[k, r, c]`` in fixed chunk order."""
+    nch, h, w = bufs.shape
+    for r in prange(h):
+        for c in range(w):
+            acc = 0.0
+            for k in range(nch):
+                acc += bufs[k, r, c]
+            out[v0 + r, u0 + c] += acc
+
+
+# --------------------------------------------------------------------------- rendering
+def _T_cam_from_model(T_world_from_model, camera: Camera) -> np.ndarray:
+    return camera.T_cam_from_world @ np.asarray(T_world_from_model, dtype=float)
+
+
+def _render_raymarch(bone: DrrBone, T_world_from_model, camera: Camera, box, out, step_mm):
+    T_cm = _T_cam_from_model(T_world_from_model, camera)
+    T_vox_from_cam = bone.T_voxel_from_model @ np.linalg.inv(T_cm)
+    s_vox = T_vox_from_cam[:3, 3].copy()                  # source = camera origin
+    Kinv = np.linalg.inv(camera.K)
+    A = T_vox_from_cam[:3, :3] @ Kinv
+    u0, v0, u1, v1 = box
+    _raymarch_kernel(bone.mu_per_mm, s_vox, np.ascontiguousarray(A), np.ascontiguousarray(Kinv),
+                     u0, v0, u1, v1, float(step_mm), out)
+
+
+def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample):
+    """Pick the splat point list and the sub-voxel offsets for this view.
+
+    * Voxels projecting to <= ``_SPLAT_MAX_FOOTPRINT_PX``: the coarsest cubic
+      block level that still does (plain splatting).
+    * At full resolution, voxel pairs merged along the grid axis closest to the
+      viewing direction are used when the two voxel centres of a pair project
+      less than 0.5 px apart (merging along the ray barely changes line
+      integrals): half the points.
+    * Voxels projecting larger than the limit are supersampled by ``ns x ns``
+      sub-points over the two grid axes most perpendicular to the view.
+    """
+    c_cam = T_cm[:3, :3] @ bone.centre_model_mm + T_cm[:3, 3]
+    z_mm = max(float(c_cam[2]), 1e-6)
+    px_per_mm = max(camera.K[0, 0], camera.K[1, 1]) / z_mm
+    view_model = T_cm[:3, :3].T @ (c_cam / np.linalg.norm(c_cam))
+    A0 = bone.splat_levels[0].A_model_from_voxel
+    sp = np.linalg.norm(A0, axis=0)
+    cos = np.abs((A0 / sp).T @ view_model)
+    a = int(np.argmax(cos))
+    sin = float(np.sqrt(max(0.0, 1.0 - cos[a] ** 2)))
+
+    lev = bone.splat_levels[0]
+    for cand in bone.splat_levels[1:]:
+        if cand.voxel_size_mm * px_per_mm <= _SPLAT_MAX_FOOTPRINT_PX:
+            lev = cand
+    if lev is bone.splat_levels[0] and bone.splat_pairs and sp[a] * sin * px_per_mm <= 0.5:
+        lev = bone.splat_pairs[a]
+    inplane = [b for b in range(3) if b != a]
+    fp_px = float(max(sp[inplane])) * px_per_mm
+    if lev is bone.splat_levels[0] or lev is (bone.splat_pairs[a] if bone.splat_pairs else None):
+        if supersample is None:
+            ns = int(np.ceil(fp_px / _SPLAT_MAX_FOOTPRINT_PX - 1e-9))
+            ns = int(min(max(ns, 1), 4))
+        else:
+            ns = int(max(1, supersample))
+    else:
+        ns = 1 if supersample is None else int(max(1, supersample))
+    return lev, ns, inplane
+
+
+def _sub_offsets(A_model_from_voxel: np.ndarray, ns: int, axes) -> np.ndarray:
+    """(ns^2, 3) offsets (model mm) of sub-voxel centres over two voxel ``axes``."""
+    if ns <= 1:
+        return np.zeros((1, 3))
+    g = (np.arange(ns) + 0.5) / ns - 0.5
+    a, b = axes
+    ga, gb = np.meshgrid(g, g, indexing="ij")
+    return ga.reshape(-1, 1) * A_model_from_voxel[:, a] + gb.reshape(-1, 1) * A_model_from_voxel[:, b]
+
+
+def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, supersample):
+    T_cm = _T_cam_from_model(T_world_from_model, camera)
+    lev, ns, axes = _choose_splat(bone, T_cm, camera, supersample)
+    u0, v0, u1, v1 = box
+    bufs = np.zeros((_N_SPLAT_CHUNKS, v1 - v0, u1 - u0), np.float32)
+    _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
+                  _sub_offsets(lev.A_model_from_voxel, ns, axes), u0, v0, u1, v1, bufs)
+    _sum_chunks(bufs, out, u0, v0)
+
+
+def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Camera, *,
+               method: str = "raymarch", roi: tuple[int, int, int, int] | None = None,
+               out: np.ndarray | None = None, step_mm: float | None = None,
+               supersample: int | None = None) -> np.ndarray:
+    """Render the combined DRR of several bones.
+
+    Parameters
+    ----------
+    bones : prepared bones.
+    poses : one (4, 4) ``T_world_from_model`` per bone.
+    camera : the view at the wanted pyramid level (e.g. ``camera.scaled(0.5)``).
+    method : 'raymarch' (trilinear, accurate) or 'splat' (fast).
+    roi : optional pixel box ``(u0, v0, u1, v1)`` (exclusive ends); pixels outside
+        it stay 0.
+    out : optional (H, W) float32 C-contiguous buffer to fill (it is zeroed first).
+    step_mm : ray-marching step (default: each bone's ``step_mm``).
+    supersample : splatting sub-points per in-plane voxel axis (default:
+        automatic, 1-4, from the projected voxel size).
+
+    Returns
+    -------
+    (H, W) float32 line integrals of mu (dimensionless, ``-ln(I/I0)``), summed
+    over the bones; 0 outside the bones' projected boxes and outside ``roi``.
+    """
+    if method not in DRR_METHODS:
+        raise ValueError(f"unknown DRR method {method!r}; expected one of {DRR_METHODS}")
+    if len(bones) != len(poses):
+        raise ValueError(f"{len(bones)} bones but {len(poses)} poses")
+    H, W = camera.height_px, camera.width_px
+    if out is None:
+        out = np.zeros((H, W), np.float32)
+    else:
+        if out.shape != (H, W) or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous float32 array of shape {(H, W)}")
+        out[...] = 0.0
+    full = (0, 0, W, H)
+    lim = full if roi is None else _intersect(full, tuple(int(x) for x in roi))
+    if lim is None:
+        return out
+    for bone, T in zip(bones, poses):
+        box = _intersect(projected_bbox(bone, T, camera, margin_px=2), lim)
+        if box is None:
+            continue
+        if method == "raymarch":
+            _render_raymarch(bone, T, camera, box, out, bone.step_mm if step_mm is None else step_mm)
+        else:
+            _render_splat(bone, T, camera, box, out, supersample)
+    return out
