@@ -111,7 +111,7 @@ def test_dicom_series_folder(tmp_path):
 def test_multipage_tiff_needs_voxel_size(tmp_path):
     data = np.random.default_rng(3).integers(0, 65535, size=(5, 6, 7)).astype(np.uint16)  # (i, j, k)
     pages = np.transpose(data, (2, 1, 0))  # (k pages, rows j, columns i)
-    tifffile.imwrite(str(tmp_path / "bone.tif"), pages)
+    tifffile.imwrite(str(tmp_path / "bone.tif"), pages, photometric="minisblack")
     with pytest.raises(InputError) as ei:
         read_volume(tmp_path / "bone.tif")
     assert "bone.tif" in str(ei.value) and "voxel_size_mm" in str(ei.value)
