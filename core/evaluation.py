@@ -36,7 +36,7 @@ from core.errors import InputError
 __all__ = [
     "surface_points_model_mm", "mtre_mm", "summary_tre", "pose_errors_camera", "DOF_COMPONENTS",
     "error_stats", "agreement", "agreement_table", "aggregate_tables", "format_table",
-    "wilcoxon_compare", "KINEMATICS_COLUMNS", "read_kinematics_csv", "evaluate_poses",
+    "wilcoxon_compare", "compare_methods", "KINEMATICS_COLUMNS", "read_kinematics_csv", "evaluate_poses",
     "evaluate_output", "format_evaluation", "to_jsonable", "dumps_json",
 ]
 
@@ -270,11 +270,12 @@ def _fmt(v, digits: int) -> str:
         return "-"
     if isinstance(v, (int, np.integer)):
         return str(int(v))
-    return f"{v:.{digits}f}"
+    s = f"{v:.{digits}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0 else s  # no "-0.00"
 
 
 def format_table(table: dict, *, title: str | None = None, digits: int = 2,
-                 columns=("MAD", "bias", "precision", "R2", "n")) -> str:
+                 columns=("MAD", "bias", "precision", "R2", "n"), first: str = "component") -> str:
     """Plain-text table: one row per component, columns MAD, bias, precision, R², n.
 
     ``table`` is ``{component: {metric: value}}`` as :func:`agreement_table` or
@@ -282,7 +283,7 @@ def format_table(table: dict, *, title: str | None = None, digits: int = 2,
     metrics a table lacks print as ``-``. Units are those in the component names.
     """
     heads = {"R2": "R²", "R2_identity": "R²(identity)"}
-    rows = [["component"] + [heads.get(c, c) for c in columns]]
+    rows = [[first] + [heads.get(c, c) for c in columns]]
     for comp, m in table.items():
         rows.append([comp] + [_fmt(m.get(c), digits) if c != "R2" else _fmt(m.get(c), max(digits, 2) + 1)
                               for c in columns])
@@ -327,6 +328,34 @@ def wilcoxon_compare(errors_a, errors_b) -> dict:
         return {"statistic": 0.0, "p_value": 1.0, "n": n, "median_diff": 0.0}
     res = stats.wilcoxon(a, b)
     return {"statistic": float(res.statistic), "p_value": float(res.pvalue), "n": n, "median_diff": med}
+
+
+def compare_methods(tables_a: list, tables_b: list, metric: str = "precision") -> dict:
+    """Wilcoxon test per component of one metric across trials (e.g. SbMBT vs MbMBT).
+
+    Parameters
+    ----------
+    tables_a, tables_b : per-trial agreement tables (:func:`agreement_table`) of
+        methods A and B, paired by position (same trials, same order).
+    metric : ``'MAD'``, ``'bias'``, ``'precision'`` or ``'R2'``; ``'bias'`` is
+        compared as ``|bias|``.
+
+    Returns
+    -------
+    ``{component: wilcoxon_compare(a, b) plus mean_a, mean_b}``.
+    """
+    if len(tables_a) != len(tables_b):
+        raise ValueError(f"compare_methods: {len(tables_a)} vs {len(tables_b)} trials (must be paired)")
+    out = {}
+    for comp in (tables_a[0] if tables_a else {}):
+        a = np.array([t[comp][metric] for t in tables_a], dtype=float)
+        b = np.array([t[comp][metric] for t in tables_b], dtype=float)
+        if metric == "bias":
+            a, b = np.abs(a), np.abs(b)
+        r = wilcoxon_compare(a, b)
+        r["mean_a"], r["mean_b"] = float(np.nanmean(a)), float(np.nanmean(b))
+        out[comp] = r
+    return out
 
 
 # --- files ---------------------------------------------------------------------------
@@ -503,7 +532,7 @@ def format_evaluation(result: dict, *, digits: int = 2) -> str:
                           "n": t["n"], "missing": t.get("n_missing", 0)}
     thr = next(iter(result["bones"].values()))["tre"]["success_mm"]
     lines += ["", format_table(tre_rows, title=f"mTRE (success: mTRE < {thr:g} mm)", digits=digits,
-                               columns=("mmTRE_mm", "peak_mm", "success_%", "n", "missing"))]
+                               columns=("mmTRE_mm", "peak_mm", "success_%", "n", "missing"), first="bone")]
     for bone, r in result["bones"].items():
         if "dof" in r:
             lines += ["", format_table(r["dof"], title=f"{bone}: pose errors (estimate - truth)", digits=digits,

@@ -60,14 +60,22 @@ class OptimResult:
     message: str
 
 
-class _BudgetExhausted(Exception):
-    """Raised inside a wrapped cost when ``max_evals`` is reached."""
+class _Stop(Exception):
+    """Raised inside a wrapped cost to end a run early."""
+
+
+class _BudgetExhausted(_Stop):
+    """``max_evals`` reached."""
+
+
+class _Cancelled(_Stop):
+    """The callback asked to stop."""
 
 
 class _Problem:
     """Box scaling, clipping, evaluation counting and best-so-far tracking."""
 
-    def __init__(self, fun, x0, lower, upper, max_evals, fun_batch=None):
+    def __init__(self, fun, x0, lower, upper, max_evals, fun_batch=None, callback=None):
         self.lower = np.asarray(lower, dtype=float).reshape(-1)
         self.upper = np.asarray(upper, dtype=float).reshape(-1)
         x0 = np.asarray(x0, dtype=float).reshape(-1)
@@ -89,6 +97,8 @@ class _Problem:
         self.max_evals = None if max_evals is None else int(max_evals)
         if self.max_evals is not None and self.max_evals < 1:
             raise ValueError("optimize: max_evals must be >= 1")
+        self.callback = callback
+        self.cancelled = False
         self.n_evals = 0
         self.best_x = self.x0.copy()
         self.best_f = math.inf
@@ -126,7 +136,14 @@ class _Problem:
             raise _BudgetExhausted
         x = np.clip(np.asarray(x, dtype=float), self.lower, self.upper)
         f = self.fun(x) if self.fun is not None else self.fun_batch([x])[0]
-        return self._record(x, f)
+        f = self._record(x, f)
+        self._poll()
+        return f
+
+    def _poll(self) -> None:
+        if self.callback is not None and self.callback(self.n_evals, self.best_f, self.best_x.copy()):
+            self.cancelled = True
+            raise _Cancelled
 
     def eval_z(self, z) -> float:
         return self.eval_x(self.x_of_z(z))
@@ -142,7 +159,12 @@ class _Problem:
                 raise ValueError(f"optimize: fun_batch returned {len(fs)} costs for {len(X)} points")
         else:
             fs = [self.fun(x.copy()) for x in X]
-        return np.array([self._record(x, f) for x, f in zip(X, fs)])
+        out = np.array([self._record(x, f) for x, f in zip(X, fs)])
+        self._poll()
+        return out
+
+    def stop_message(self, default: str) -> str:
+        return "stopped by callback" if self.cancelled else default
 
     def result(self, n_iters: int, message: str) -> OptimResult:
         return OptimResult(self.best_x.copy(), float(self.best_f), int(self.n_evals), int(n_iters), message)
@@ -155,7 +177,8 @@ class _Problem:
 def cmaes(fun: Callable | None, x0, lower, upper, *, sigma0_frac: float = 0.3,
           popsize: int | None = None, max_evals: int | None = 2000, tol_fun: float = 1e-6,
           tol_x_frac: float = 1e-4, seed: int = 0, fun_batch: Callable | None = None,
-          restarts: int = 0, cma_options: dict | None = None) -> OptimResult:
+          restarts: int = 0, callback: Callable | None = None,
+          cma_options: dict | None = None) -> OptimResult:
     """CMA-ES (``cma`` package) inside the box.
 
     Parameters
@@ -173,6 +196,8 @@ def cmaes(fun: Callable | None, x0, lower, upper, *, sigma0_frac: float = 0.3,
     fun_batch : optional ``f(list of x) -> list of float`` evaluating a generation.
     restarts : IPOP restarts after a converged run (population doubled, start
         uniform in the box) while budget remains; 0 = a single run.
+    callback : optional ``callback(n_evals, best_f, best_x) -> bool``, called
+        after each generation; returning True stops the run (best so far kept).
     cma_options : extra ``cma`` options (override the above).
 
     Returns
@@ -181,8 +206,11 @@ def cmaes(fun: Callable | None, x0, lower, upper, *, sigma0_frac: float = 0.3,
     """
     import cma
 
-    P = _Problem(fun, x0, lower, upper, max_evals, fun_batch)
-    P.eval_x(P.x0)
+    P = _Problem(fun, x0, lower, upper, max_evals, fun_batch, callback)
+    try:
+        P.eval_x(P.x0)
+    except _Stop:
+        return P.result(0, P.stop_message("stopped"))
     if P.n_free == 0:
         return P.result(0, "no free dimension")
     rng = np.random.default_rng(seed)
@@ -198,39 +226,42 @@ def cmaes(fun: Callable | None, x0, lower, upper, *, sigma0_frac: float = 0.3,
     }
     if cma_options:
         opts.update(cma_options)
-    n_iters, message = 0, ""
+    n_iters, message, run = 0, "", 0
     pop_k = None if popsize is None else int(popsize)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for run in range(int(restarts) + 1):
-            o = dict(opts)
-            if run > 0:  # IPOP: double the population, restart from a uniform random point
-                pop_k = 2 * (pop_k if pop_k is not None else es.popsize)
-                o["seed"] = int(seed) + 1 + 7919 * run
-            if pop_k is not None:
-                o["popsize"] = pop_k
-            start = z0 if run == 0 else rng.random(P.n_free)
-            es = cma.CMAEvolutionStrategy(start.tolist(), float(sigma0_frac), o)
-            budget_hit = False
-            while True:
-                stop = es.stop()
-                if stop:
-                    message = "cma: " + ", ".join(f"{k}={v}" for k, v in stop.items())
+        try:
+            for run in range(int(restarts) + 1):
+                o = dict(opts)
+                if run > 0:  # IPOP: double the population, restart from a uniform random point
+                    pop_k = 2 * (pop_k if pop_k is not None else es.popsize)
+                    o["seed"] = int(seed) + 1 + 7919 * run
+                if pop_k is not None:
+                    o["popsize"] = pop_k
+                start = z0 if run == 0 else rng.random(P.n_free)
+                es = cma.CMAEvolutionStrategy(start.tolist(), float(sigma0_frac), o)
+                budget_hit = False
+                while True:
+                    stop = es.stop()
+                    if stop:
+                        message = "cma: " + ", ".join(f"{k}={v}" for k, v in stop.items())
+                        break
+                    if P.remaining < es.popsize:
+                        message, budget_hit = f"max_evals={P.max_evals} reached", True
+                        break
+                    Z = es.ask()
+                    # BoundTransform already maps into [0, 1]; clipping is a no-op safeguard.
+                    costs = P.eval_batch_z(np.clip(np.array(Z), 0.0, 1.0))
+                    es.tell(Z, costs.tolist())
+                    n_iters += 1
+                # cma's recommendation (distribution mean) may beat the sampled best.
+                if P.remaining >= 1:
+                    P.eval_z(np.clip(np.asarray(es.result.xfavorite, dtype=float), 0.0, 1.0))
+                if budget_hit:
                     break
-                if P.remaining < es.popsize:
-                    message, budget_hit = f"max_evals={P.max_evals} reached", True
-                    break
-                Z = es.ask()
-                # BoundTransform already maps into [0, 1]; clipping is a no-op safeguard.
-                costs = P.eval_batch_z(np.clip(np.array(Z), 0.0, 1.0))
-                es.tell(Z, costs.tolist())
-                n_iters += 1
-            # cma's recommendation (distribution mean) may beat the sampled best.
-            if P.remaining >= 1:
-                P.eval_z(np.clip(np.asarray(es.result.xfavorite, dtype=float), 0.0, 1.0))
-            if budget_hit:
-                break
-        if restarts:
+        except _Stop:
+            message = P.stop_message(f"max_evals={P.max_evals} reached")
+        if restarts and not P.cancelled:
             message += f" ({run} restart{'s' if run != 1 else ''})"
     return P.result(n_iters, message)
 
@@ -249,7 +280,7 @@ def genetic(fun: Callable | None, x0, lower, upper, *, population: int = 50, gen
             seed: int = 0, elite: int = 2, crossover: float = 0.9, mutation: float = 0.1,
             mutation_rate: float | None = None, sbx_eta: float = 15.0, tournament: int = 2,
             mutation_final_frac: float = 0.02, max_evals: int | None = None,
-            fun_batch: Callable | None = None) -> OptimResult:
+            fun_batch: Callable | None = None, callback: Callable | None = None) -> OptimResult:
     """Real-coded genetic algorithm (the papers' optimiser: population 50, 60 generations).
 
     Generation 1 is ``x0`` plus ``population - 1`` points drawn uniformly in
@@ -266,7 +297,7 @@ def genetic(fun: Callable | None, x0, lower, upper, *, population: int = 50, gen
 
     Parameters
     ----------
-    fun, x0, lower, upper, seed, max_evals, fun_batch : as in :func:`cmaes`.
+    fun, x0, lower, upper, seed, max_evals, fun_batch, callback : as in :func:`cmaes`.
     population, generations, elite : GA sizes.
     crossover : SBX crossover probability per pair.
     mutation : initial mutation SD as a fraction of each box width.
@@ -275,54 +306,61 @@ def genetic(fun: Callable | None, x0, lower, upper, *, population: int = 50, gen
     -------
     OptimResult
     """
-    P = _Problem(fun, x0, lower, upper, max_evals, fun_batch)
+    P = _Problem(fun, x0, lower, upper, max_evals, fun_batch, callback)
     population, generations = int(population), int(generations)
     elite = int(np.clip(elite, 0, population - 1))
     if population < 2 or generations < 1:
         raise ValueError("genetic: need population >= 2 and generations >= 1")
     if P.n_free == 0:
-        P.eval_x(P.x0)
+        try:
+            P.eval_x(P.x0)
+        except _Stop:
+            pass
         return P.result(0, "no free dimension")
     rng = np.random.default_rng(seed)
     n = P.n_free
     pm = (1.0 / n) if mutation_rate is None else float(mutation_rate)
 
-    n0 = int(min(population, P.remaining))
-    pop = np.vstack([P.z_of_x(P.x0)[None, :], rng.random((n0 - 1, n))])
-    fit = P.eval_batch_z(pop)
-    n_gen = 1
+    n_gen = 0
     message = f"{generations} generations"
-    for g in range(1, generations):
-        n_child = population - elite
-        if P.remaining < n_child or len(pop) < 2:
-            message = f"max_evals={P.max_evals} reached"
-            break
-        sigma = mutation * (mutation_final_frac ** (g / max(1, generations - 1)))
-        order = np.argsort(fit, kind="stable")
-        elites, elite_fit = pop[order[:elite]], fit[order[:elite]]
+    try:
+        n0 = int(min(population, P.remaining))
+        pop = np.vstack([P.z_of_x(P.x0)[None, :], rng.random((n0 - 1, n))])
+        fit = P.eval_batch_z(pop)
+        n_gen = 1
+        for g in range(1, generations):
+            n_child = population - elite
+            if P.remaining < n_child or len(pop) < 2:
+                message = f"max_evals={P.max_evals} reached"
+                break
+            sigma = mutation * (mutation_final_frac ** (g / max(1, generations - 1)))
+            order = np.argsort(fit, kind="stable")
+            elites, elite_fit = pop[order[:elite]], fit[order[:elite]]
 
-        def pick(k):
-            idx = rng.integers(0, len(pop), size=(k, tournament))
-            return idx[np.arange(k), np.argmin(fit[idx], axis=1)]
+            def pick(k, pop=pop, fit=fit):
+                idx = rng.integers(0, len(pop), size=(k, tournament))
+                return idx[np.arange(k), np.argmin(fit[idx], axis=1)]
 
-        n_pairs = (n_child + 1) // 2
-        pa, pb = pop[pick(n_pairs)], pop[pick(n_pairs)]
-        # SBX crossover
-        u = rng.random((n_pairs, n))
-        beta = np.where(u <= 0.5, (2 * u) ** (1 / (sbx_eta + 1)), (1 / (2 * (1 - u))) ** (1 / (sbx_eta + 1)))
-        do_x = (rng.random(n_pairs) < crossover)[:, None] & (rng.random((n_pairs, n)) < 0.5)
-        ca = np.where(do_x, 0.5 * ((1 + beta) * pa + (1 - beta) * pb), pa)
-        cb = np.where(do_x, 0.5 * ((1 - beta) * pa + (1 + beta) * pb), pb)
-        children = np.vstack([ca, cb])[:n_child]
-        # Gaussian mutation, at least one gene per child
-        mask = rng.random(children.shape) < pm
-        mask[np.arange(n_child), rng.integers(0, n, n_child)] = True
-        children = children + mask * rng.normal(0.0, sigma, children.shape)
-        children = _reflect01(children)
-        child_fit = P.eval_batch_z(children)
-        pop = np.vstack([elites, children])
-        fit = np.concatenate([elite_fit, child_fit])
-        n_gen += 1
+            n_pairs = (n_child + 1) // 2
+            pa, pb = pop[pick(n_pairs)], pop[pick(n_pairs)]
+            # SBX crossover
+            u = rng.random((n_pairs, n))
+            beta = np.where(u <= 0.5, (2 * u) ** (1 / (sbx_eta + 1)), (1 / (2 * (1 - u))) ** (1 / (sbx_eta + 1)))
+            do_x = (rng.random(n_pairs) < crossover)[:, None] & (rng.random((n_pairs, n)) < 0.5)
+            ca = np.where(do_x, 0.5 * ((1 + beta) * pa + (1 - beta) * pb), pa)
+            cb = np.where(do_x, 0.5 * ((1 - beta) * pa + (1 + beta) * pb), pb)
+            children = np.vstack([ca, cb])[:n_child]
+            # Gaussian mutation, at least one gene per child
+            mask = rng.random(children.shape) < pm
+            mask[np.arange(n_child), rng.integers(0, n, n_child)] = True
+            children = children + mask * rng.normal(0.0, sigma, children.shape)
+            children = _reflect01(children)
+            child_fit = P.eval_batch_z(children)
+            pop = np.vstack([elites, children])
+            fit = np.concatenate([elite_fit, child_fit])
+            n_gen += 1
+    except _Stop:
+        message = P.stop_message(f"max_evals={P.max_evals} reached")
     return P.result(n_gen, message)
 
 
@@ -332,7 +370,7 @@ def genetic(fun: Callable | None, x0, lower, upper, *, population: int = 50, gen
 
 def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals: int | None = 500,
           xtol_frac: float = 1e-4, ftol: float = 1e-6, init_step_frac: float = 0.1,
-          seed: int = 0) -> OptimResult:
+          seed: int = 0, callback: Callable | None = None) -> OptimResult:
     """Local refinement from ``x0`` inside the box (scipy, or pybobyqa for BOBYQA).
 
     Parameters
@@ -345,6 +383,7 @@ def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals:
     init_step_frac : initial step (Powell directions, Nelder-Mead simplex edge,
         BOBYQA radius) as a fraction of each box width.
     seed : unused (deterministic methods); accepted for a uniform signature.
+    callback : as in :func:`cmaes`, called after every evaluation.
 
     Returns
     -------
@@ -357,8 +396,11 @@ def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals:
         m = "nelder-mead"
     if m not in ("powell", "nelder-mead", "bobyqa"):
         raise ValueError(f"local: unknown method {method!r} (powell, nelder-mead, bobyqa)")
-    P = _Problem(fun, x0, lower, upper, max_evals)
-    P.eval_x(P.x0)
+    P = _Problem(fun, x0, lower, upper, max_evals, callback=callback)
+    try:
+        P.eval_x(P.x0)
+    except _Stop:
+        return P.result(0, P.stop_message("stopped"))
     if P.n_free == 0:
         return P.result(0, "no free dimension")
     z0 = P.z_of_x(P.x0)
@@ -396,8 +438,8 @@ def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals:
                               options={"xatol": xtol_frac, "fatol": ftol, "maxfev": maxfev,
                                        "initial_simplex": sim})
             n_iters, message = int(getattr(res, "nit", 0)), f"nelder-mead: {res.message}"
-    except _BudgetExhausted:
-        message = f"max_evals={P.max_evals} reached"
+    except _Stop:
+        message = P.stop_message(f"max_evals={P.max_evals} reached")
     return P.result(n_iters, message)
 
 
@@ -432,7 +474,7 @@ def brent_scalar(fun: Callable[[float], float], lower: float, upper: float, *, x
     try:
         minimize_scalar(lambda x: P.eval_x([x]), bounds=(lo, hi), method="bounded",
                         options={"xatol": float(xtol), "maxiter": int(max_evals)})
-    except _BudgetExhausted:
+    except _Stop:
         pass
     return float(P.best_x[0]), float(P.best_f), int(P.n_evals)
 

@@ -149,6 +149,19 @@ def test_wilcoxon():
     assert wilcoxon_compare(a, a)["p_value"] == 1.0
 
 
+def test_compare_methods_across_trials():
+    from core.evaluation import compare_methods
+
+    rng = np.random.default_rng(2)
+    ref = np.linspace(0, 50, 100)
+    ta, tb = [], []
+    for _ in range(10):  # method A noisier than B on every trial
+        ta.append(agreement_table({"medial_mm": ref + rng.normal(0, 3.0, 100)}, {"medial_mm": ref}))
+        tb.append(agreement_table({"medial_mm": ref + rng.normal(0, 1.0, 100)}, {"medial_mm": ref}))
+    r = compare_methods(ta, tb, "precision")["medial_mm"]
+    assert r["mean_a"] > r["mean_b"] and r["p_value"] < 0.01 and r["n"] == 10
+
+
 def test_evaluate_poses_combines(sphere):
     T_true = _true_poses()
     T_est = np.array([translation_pose(2.0 * _camera().optical_axis_world) @ T for T in T_true])

@@ -156,3 +156,17 @@ def test_brent_scalar_planted_minimum():
 def test_brent_scalar_budget():
     x, fx, n = brent_scalar(lambda x: abs(x - 0.3), -5.0, 5.0, xtol=1e-9, max_evals=5)
     assert n <= 5
+
+
+@pytest.mark.parametrize("method", ["cmaes", "ga", "powell", "nelder-mead"])
+def test_callback_stops_early(method):
+    seen = []
+
+    def cb(n_evals, best_f, best_x):
+        seen.append((n_evals, best_f))
+        return n_evals >= 60
+
+    r = minimize(sphere6, np.zeros(6), LO, HI, method=method, max_evals=3000, callback=cb)
+    assert r.message == "stopped by callback"
+    assert 60 <= r.n_evals <= 60 + 50  # at most one population past the request
+    assert all(b >= a for (_, a), (_, b) in zip(seen[1:], seen[:-1]))  # best never worsens
