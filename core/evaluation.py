@@ -112,10 +112,13 @@ def mtre_mm(T_est, T_true, pts_model_mm) -> np.ndarray:
     P = np.asarray(pts_model_mm, dtype=float).reshape(-1, 3)
     ok = _valid(A, B)
     out = np.full(len(A), np.nan)
-    if np.any(ok):
-        D = A[ok] - B[ok]
-        d = np.einsum("nij,mj->nmi", D[:, :3, :3], P) + D[:, None, :3, 3]
-        out[ok] = np.linalg.norm(d, axis=2).mean(axis=1)
+    idx = np.flatnonzero(ok)
+    step = max(1, 2_000_000 // max(1, len(P)))  # bound memory to ~2e6 points per block
+    for s in range(0, len(idx), step):
+        k = idx[s:s + step]
+        D = A[k] - B[k]
+        d = P[None] @ np.transpose(D[:, :3, :3], (0, 2, 1)) + D[:, None, :3, 3]
+        out[k] = np.linalg.norm(d, axis=2).mean(axis=1)
     return out
 
 
