@@ -1,0 +1,343 @@
+"""Image similarity between a DRR and a radiograph: gradient correlation and NCC.
+
+A radiograph is prepared once per frame and pyramid level (:func:`prepare_fixed`):
+converted to a bone-bright polarity (a DRR shows bone bright; fluoroscopy shows
+bone dark on a bright background), its Sobel gradients computed, and the
+circular field of view of an image intensifier masked. Every measure has one
+signature, ``f(fixed, drr, *, roi=None, mask=None) -> float`` with +1 a perfect
+match (:data:`SIMILARITY`):
+
+* :func:`gradient_correlation` (Penney et al. 1998): the mean of the normalized
+  cross-correlations of the horizontal and of the vertical Sobel gradients. The
+  DRR's gradients are computed only inside the roi (fused into the sums).
+* :func:`ncc`: normalized cross-correlation of intensities.
+
+Both are invariant to ``a * I + b`` (a > 0) of either image. Images are (H, W),
+pixel (u right, v down); a roi is ``(u0, v0, u1, v1)`` with exclusive ends.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit
+
+__all__ = ["FixedImage", "prepare_fixed", "gradient_correlation", "ncc", "footprint_mask",
+           "detect_fov_mask", "SIMILARITY", "POLARITIES"]
+
+POLARITIES = ("auto", "dark_bone", "bright_bone")
+
+
+@dataclass
+class FixedImage:
+    """A radiograph prepared for scoring (one frame, one pyramid level).
+
+    Attributes
+    ----------
+    image : (H, W) float32, bone bright (``polarity_sign * raw`` plus an offset).
+    gx, gy : (H, W) float32 Sobel gradients (cv2.Sobel, ksize 3) of ``image``.
+    fov_mask : (H, W) bool, True inside the field of view.
+    polarity_sign : +1 if the raw image already showed bone bright, -1 if inverted.
+    polarity : 'bright_bone' or 'dark_bone', the raw image's polarity as decided.
+    level_factor : resampling factor from the raw image (1 = full resolution).
+    fov_all : True when ``fov_mask`` is all True (lets the kernels skip it).
+    """
+
+    image: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    fov_mask: np.ndarray
+    polarity_sign: int
+    polarity: str
+    level_factor: float = 1.0
+    fov_all: bool = True
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.image.shape
+
+
+# --------------------------------------------------------------------------- preparation
+def _to_gray_float(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
+    if img.ndim != 2:
+        raise ValueError(f"expected a (H, W) image, got shape {img.shape}")
+    return np.ascontiguousarray(img, dtype=np.float32)
+
+
+def _resize(img: np.ndarray, level_factor: float) -> np.ndarray:
+    H, W = img.shape
+    W2 = max(1, int(round(W * level_factor)))
+    H2 = max(1, int(round(H * level_factor)))
+    if (W2, H2) == (W, H):
+        return img
+    interp = cv2.INTER_AREA if level_factor < 1 else cv2.INTER_LINEAR
+    return np.ascontiguousarray(cv2.resize(img, (W2, H2), interpolation=interp), np.float32)
+
+
+def detect_fov_mask(image: np.ndarray, *, black_frac: float = 0.05, margin_px: int | None = None) -> np.ndarray:
+    """Auto-detect an image intensifier's circular field of view.
+
+    Pixels within ``black_frac`` of the intensity range above the darkest level
+    and connected to the image border form the outside. If the outside is
+    absent (< 2 % of the image), all pixels are inside. Otherwise a circle is
+    fitted to the inside region's boundary; if it explains the region (IoU >
+    0.95) the mask is that circle shrunk by ``margin_px`` (default 2 px + 1 % of
+    the radius, to keep the rim out of the gradients), else the inside region
+    eroded by the margin.
+
+    Returns
+    -------
+    (H, W) bool, True inside the field of view.
+    """
+    img = _to_gray_float(image)
+    H, W = img.shape
+    lo, hi = np.percentile(img[::2, ::2], [0.5, 99.5])
+    if hi <= lo:
+        return np.ones((H, W), bool)
+    black = (img <= lo + black_frac * (hi - lo)).astype(np.uint8)
+    n_lab, lab = cv2.connectedComponents(black, connectivity=4)
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    border = border[border > 0]
+    outside = np.isin(lab, border) if len(border) else np.zeros((H, W), bool)
+    if outside.mean() < 0.02:
+        return np.ones((H, W), bool)
+    inside = ~outside
+    er = cv2.erode(inside.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    edge = inside & ~er.astype(bool)
+    edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = False
+    vv, uu = np.nonzero(edge)
+    mask = None
+    if len(uu) >= 10:
+        A = np.column_stack([uu, vv, np.ones(len(uu))]).astype(float)
+        b = -(uu.astype(float) ** 2 + vv.astype(float) ** 2)
+        (D, E, F), *_ = np.linalg.lstsq(A, b, rcond=None)
+        cu, cv = -D / 2, -E / 2
+        r2 = cu * cu + cv * cv - F
+        if r2 > 0:
+            r = float(np.sqrt(r2))
+            v, u = np.mgrid[0:H, 0:W]
+            d = np.hypot(u - cu, v - cv)
+            circle = d <= r
+            iou = (circle & inside).sum() / max(1, (circle | inside).sum())
+            if iou > 0.95:
+                m = 2 + 0.01 * r if margin_px is None else margin_px
+                mask = d <= r - m
+    if mask is None:
+        m = 2 if margin_px is None else int(margin_px)
+        k = 2 * int(m) + 1
+        mask = cv2.erode(inside.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool) if m > 0 else inside
+    if not mask.any():
+        return np.ones((H, W), bool)
+    return mask
+
+
+def _decide_polarity(img: np.ndarray, fov: np.ndarray) -> str:
+    """'dark_bone' if most of the field of view is bright (a radiograph), else 'bright_bone'.
+
+    Rule: inside the FOV, the median intensity above the midpoint of the 1st and
+    99th percentiles means a bright background with dark structures.
+    """
+    vals = img[::2, ::2][fov[::2, ::2]]
+    if vals.size < 16:
+        vals = img[fov]
+    if vals.size == 0:
+        return "bright_bone"
+    p1, med, p99 = np.percentile(vals, [1, 50, 99])
+    return "dark_bone" if med > 0.5 * (p1 + p99) else "bright_bone"
+
+
+def prepare_fixed(image, *, polarity: str = "auto", fov_mask="auto", level_factor: float = 1.0) -> FixedImage:
+    """Prepare a radiograph once per frame and pyramid level.
+
+    Parameters
+    ----------
+    image : (H, W) float or uint8/uint16 radiograph (row 0 = top).
+    polarity : 'auto' (decide from the image, see :func:`_decide_polarity`),
+        'dark_bone' (bone dark: invert) or 'bright_bone' (keep).
+    fov_mask : 'auto' (:func:`detect_fov_mask`), None (all pixels), or a bool
+        (H, W) array at full or at the level's resolution (True = inside).
+    level_factor : resampling factor (0.5 = half resolution); the image is resized
+        with cv2.INTER_AREA to ``(round(W f), round(H f))``, consistent with
+        :meth:`core.camera.Camera.scaled`.
+
+    Returns
+    -------
+    FixedImage
+    """
+    if polarity not in POLARITIES:
+        raise ValueError(f"unknown polarity {polarity!r}; expected one of {POLARITIES}")
+    raw = _to_gray_float(image)
+    img = _resize(raw, float(level_factor))
+    H, W = img.shape
+    if isinstance(fov_mask, str):
+        if fov_mask != "auto":
+            raise ValueError(f"fov_mask must be 'auto', None or an array, got {fov_mask!r}")
+        fov = detect_fov_mask(img)
+    elif fov_mask is None:
+        fov = np.ones((H, W), bool)
+    else:
+        fm = np.asarray(fov_mask)
+        if fm.shape != (H, W):
+            fm = cv2.resize(fm.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA) > 0.5
+        fov = np.ascontiguousarray(fm, dtype=bool)
+    pol = _decide_polarity(img, fov) if polarity == "auto" else polarity
+    sign = -1 if pol == "dark_bone" else 1
+    if sign < 0:
+        img = np.float32(img.max()) - img
+    img = np.ascontiguousarray(img, np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    return FixedImage(image=img, gx=gx, gy=gy, fov_mask=np.ascontiguousarray(fov), polarity_sign=sign,
+                      polarity=pol, level_factor=float(level_factor), fov_all=bool(fov.all()))
+
+
+# --------------------------------------------------------------------------- kernels
+@njit(cache=True)
+def _ncc_from_sums(n, sa, sb, saa, sbb, sab):
+    if n < 2:
+        return 0.0
+    va = saa - sa * sa / n
+    vb = sbb - sb * sb / n
+    if va <= 1e-12 * max(saa, 1e-300) or vb <= 1e-12 * max(sbb, 1e-300) or va <= 0.0 or vb <= 0.0:
+        return 0.0
+    return (sab - sa * sb / n) / np.sqrt(va * vb)
+
+
+@njit(cache=True, fastmath=True)
+def _ncc2_kernel(a1, b1, a2, b2, w, use_w, two):
+    """NCC of (a1, b1) and, if ``two``, of (a2, b2) over weights ``w`` (0/1); their mean."""
+    H, W = a1.shape
+    n = 0.0
+    sa1 = 0.0
+    sb1 = 0.0
+    saa1 = 0.0
+    sbb1 = 0.0
+    sab1 = 0.0
+    sa2 = 0.0
+    sb2 = 0.0
+    saa2 = 0.0
+    sbb2 = 0.0
+    sab2 = 0.0
+    for v in range(H):
+        for u in range(W):
+            ww = 1.0
+            if use_w:
+                ww = 1.0 if w[v, u] else 0.0
+            x = float(a1[v, u]) * ww
+            y = float(b1[v, u]) * ww
+            n += ww
+            sa1 += x
+            sb1 += y
+            saa1 += x * x
+            sbb1 += y * y
+            sab1 += x * y
+            if two:
+                x2 = float(a2[v, u]) * ww
+                y2 = float(b2[v, u]) * ww
+                sa2 += x2
+                sb2 += y2
+                saa2 += x2 * x2
+                sbb2 += y2 * y2
+                sab2 += x2 * y2
+    r = _ncc_from_sums(n, sa1, sb1, saa1, sbb1, sab1)
+    if two:
+        r = 0.5 * (r + _ncc_from_sums(n, sa2, sb2, saa2, sbb2, sab2))
+    return r
+
+
+_DUMMY_MASK = np.ones((1, 1), bool)
+
+
+def _prepare(fixed: FixedImage, drr, roi, mask):
+    """Checked DRR, clipped roi and the roi's weight mask (fov & mask) or None."""
+    H, W = fixed.image.shape
+    d = np.asarray(drr)
+    if d.shape != (H, W):
+        raise ValueError(f"DRR shape {d.shape} != radiograph shape {(H, W)} (same pyramid level?)")
+    if d.dtype != np.float32:
+        d = d.astype(np.float32)
+    if roi is None:
+        u0, v0, u1, v1 = 0, 0, W, H
+    else:
+        u0, v0, u1, v1 = (int(x) for x in roi)
+        u0, u1 = max(0, u0), min(W, u1)
+        v0, v1 = max(0, v0), min(H, v1)
+    if u1 <= u0 or v1 <= v0:
+        return d, None, None
+    box = (u0, v0, u1, v1)
+    w = None if fixed.fov_all else fixed.fov_mask[v0:v1, u0:u1]
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != (H, W):
+            raise ValueError(f"mask shape {m.shape} != image shape {(H, W)}")
+        w = m[v0:v1, u0:u1] if w is None else (w & m[v0:v1, u0:u1])
+    return d, box, w
+
+
+def _roi_sobel(d: np.ndarray, box):
+    """Sobel gx, gy of ``d`` inside ``box``, using the neighbours just outside it.
+
+    Same values as cv2.Sobel on the whole image (reflect-101 at the image edges).
+    """
+    H, W = d.shape
+    u0, v0, u1, v1 = box
+    a0, b0 = max(0, v0 - 1), max(0, u0 - 1)
+    a1, b1 = min(H, v1 + 1), min(W, u1 + 1)
+    sub = d[a0:a1, b0:b1]
+    r, c = v0 - a0, u0 - b0
+    gx = cv2.Sobel(sub, cv2.CV_32F, 1, 0, ksize=3)[r:r + v1 - v0, c:c + u1 - u0]
+    gy = cv2.Sobel(sub, cv2.CV_32F, 0, 1, ksize=3)[r:r + v1 - v0, c:c + u1 - u0]
+    return gx, gy
+
+
+def gradient_correlation(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:
+    """Gradient correlation (Penney 1998) of a DRR with a prepared radiograph.
+
+    Parameters
+    ----------
+    fixed : the prepared radiograph (its level must match the DRR's size).
+    drr : (H, W) DRR (bone bright).
+    roi : optional ``(u0, v0, u1, v1)`` pixel box (exclusive ends); only its
+        pixels are scored (the DRR's Sobel gradients use the neighbours just
+        outside it).
+    mask : optional (H, W) bool, e.g. :func:`footprint_mask` of the DRR.
+
+    Returns
+    -------
+    float in [-1, 1]: mean of the NCCs of the horizontal and the vertical
+    gradients over roi & fov & mask (0 where a gradient is constant).
+    """
+    d, box, w = _prepare(fixed, drr, roi, mask)
+    if box is None:
+        return 0.0
+    u0, v0, u1, v1 = box
+    gx, gy = _roi_sobel(d, box)
+    return float(_ncc2_kernel(fixed.gx[v0:v1, u0:u1], gx, fixed.gy[v0:v1, u0:u1], gy,
+                              _DUMMY_MASK if w is None else w, w is not None, True))
+
+
+def ncc(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:
+    """Normalized cross-correlation of intensities; same signature as :func:`gradient_correlation`."""
+    d, box, w = _prepare(fixed, drr, roi, mask)
+    if box is None:
+        return 0.0
+    u0, v0, u1, v1 = box
+    a = fixed.image[v0:v1, u0:u1]
+    return float(_ncc2_kernel(a, d[v0:v1, u0:u1], a, a, _DUMMY_MASK if w is None else w, w is not None, False))
+
+
+def footprint_mask(drr: np.ndarray, *, dilate_px: int = 3) -> np.ndarray:
+    """(H, W) bool: pixels where the DRR is non-zero, dilated by a disc of ``dilate_px``."""
+    m = (np.asarray(drr) > 0).astype(np.uint8)
+    if dilate_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        m = cv2.dilate(m, k)
+    return m.astype(bool)
+
+
+#: Similarity measures by name, one signature: ``f(fixed, drr, *, roi=None, mask=None) -> float``.
+SIMILARITY = {"gc": gradient_correlation, "ncc": ncc}
