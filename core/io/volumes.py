@@ -17,6 +17,8 @@ All readers return :class:`core.volume.Volume` with ``voxels_hu[i, j, k]`` and
 """
 from __future__ import annotations
 
+import contextlib
+import locale
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +60,18 @@ def _check_voxel_size(voxel_size_mm, path) -> np.ndarray:
     return v
 
 
+@contextlib.contextmanager
+def _keep_locale():
+    """Restore the process locale afterwards (GDCM/ITK may switch it to "C",
+    which makes later ``Path.read_text()`` calls decode as ASCII)."""
+    saved = locale.setlocale(locale.LC_ALL)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(locale.Error):
+            locale.setlocale(locale.LC_ALL, saved)
+
+
 def _one_line(exc: Exception) -> str:
     s = str(exc).strip().splitlines()
     return s[0] if s else type(exc).__name__
@@ -96,7 +110,8 @@ def _sitk_to_array_affine(img, p: Path):
 def _read_itk(p: Path):
     import SimpleITK as sitk
     try:
-        img = sitk.ReadImage(str(p))
+        with _keep_locale():
+            img = sitk.ReadImage(str(p))
     except Exception as exc:
         raise InputError(f"{p}: unreadable volume ({_one_line(exc)})") from None
     return _sitk_to_array_affine(img, p)
@@ -105,6 +120,13 @@ def _read_itk(p: Path):
 def _read_dicom(p: Path):
     import SimpleITK as sitk
     folder = p if p.is_dir() else p.parent
+    with _keep_locale():
+        return _read_dicom_series(sitk, folder)
+
+
+def _read_dicom_series(sitk, folder: Path):
+    if not any(q.is_file() for q in folder.iterdir()):
+        raise InputError(f"{folder}: no DICOM series in this folder (it is empty)")
     try:
         ids = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder)) or ()
     except Exception as exc:

@@ -403,3 +403,18 @@ def test_info_help(capsys):
     with pytest.raises(SystemExit) as ei:
         main(["info", "--help"])
     assert ei.value.code == 0 and "TRIAL" in capsys.readouterr().out
+
+
+def test_real_autoscoper_sample_as_camera_only_trial(tmp_path, capsys):
+    from tests.conftest import shared_data_dir
+    d = shared_data_dir("autoscoper_sample")
+    cams = [dict(name=f"cam0{i}", calibration=d / "calibration" / f"xr_calib_left_knee_cam0{i}.txt",
+                 frames=d / "radiographs" / f"cam0{i}", frame_rate_hz=250.0) for i in (1, 2)]
+    toml = write_trial_toml(tmp_path, "left_hop", "left", cams, [])
+    t = load_trial(toml)  # radiograph size 1760x1760 must match both calibrations
+    assert [len(t.frames(c)) for c in t.camera_names] == [3, 3]
+    assert t.timeline().is_synchronous and t.timeline().n_instants == 3
+    assert main(["info", str(toml)]) == 0
+    out = capsys.readouterr().out
+    assert "cam01: 1760x1760 px, 3 frames at 250 Hz" in out and "source 1376.0 mm" in out
+    assert "source 1482.0 mm" in out and "bones: 0" in out and "problems: none" in out

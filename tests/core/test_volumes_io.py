@@ -1,6 +1,8 @@
 """Volume and mesh readers: round trips per format preserving voxels and affine."""
 from __future__ import annotations
 
+import locale
+
 import nibabel as nib
 import numpy as np
 import pytest
@@ -88,6 +90,7 @@ def test_dicom_series_folder(tmp_path):
     img = _sitk_image(data, sp, org, np.eye(3))
     d = tmp_path / "dicom"
     d.mkdir()
+    saved_locale = locale.setlocale(locale.LC_ALL)  # GDCM's writer switches it to "C"
     w = sitk.ImageFileWriter()
     w.KeepOriginalImageUIDOn()
     series_uid = "1.2.826.0.1.3680043.2.1125.1.42"
@@ -102,6 +105,7 @@ def test_dicom_series_folder(tmp_path):
             s.SetMetaData(tag, val)
         w.SetFileName(str(d / f"slice{k:03d}.dcm"))
         w.Execute(s)
+    locale.setlocale(locale.LC_ALL, saved_locale)
     v = read_volume(d)
     np.testing.assert_array_equal(v.voxels_hu, data.astype(np.float32))
     np.testing.assert_allclose(v.spacing_mm, sp, atol=1e-4)
