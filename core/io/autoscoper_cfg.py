@@ -202,17 +202,24 @@ def _safe_name(s: str) -> str:
     return out or "bone"
 
 
-def cfg_to_trial_dict(cfg: AutoscoperConfig, trial_dir, *, name: str | None = None, side: str = "right",
-                      frame_rate_hz: float, first_frame_times_s=None, camera_names=None,
+#: Frame rate assumed when none is given (an Autoscoper cfg holds none).
+DEFAULT_FRAME_RATE_HZ = 30.0
+
+
+def cfg_to_trial_dict(cfg: AutoscoperConfig, trial_dir=None, *, name: str | None = None, side: str = "right",
+                      frame_rate_hz: float | None = None, first_frame_times_s=None, camera_names=None,
                       mesh_paths=None) -> dict:
     """Arguments for :func:`core.io.trial.write_trial_toml` from an Autoscoper cfg.
 
     Parameters
     ----------
     cfg : parsed cfg.
-    trial_dir : folder the trial.toml will be in; paths are written relative to it.
+    trial_dir : folder the trial.toml will be in; paths are given relative to it.
+        None: absolute paths (``write_trial_toml`` writes them relative to
+        wherever the file goes).
     name : trial name (default: the cfg's stem). side : 'right' | 'left'.
-    frame_rate_hz : frame rate of every camera (a cfg has none).
+    frame_rate_hz : frame rate of every camera (a cfg has none); None: 30 Hz
+        with a warning (edit trial.toml to the true rate).
     first_frame_times_s : per camera, s (default 0 for all: synchronous).
     camera_names : default ``cam1``, ``cam2``, ...
     mesh_paths : per volume, overrides/provides meshes (1.0/1.1 cfgs have none).
@@ -225,7 +232,11 @@ def cfg_to_trial_dict(cfg: AutoscoperConfig, trial_dir, *, name: str | None = No
     Raises InputError if a volume is flipped (``VolumeFlip`` != 0 0 0: the
     trial format has no flip; flip the volume file first) or has no mesh.
     """
-    root = Path(os.path.abspath(trial_dir))
+    root = Path(os.path.abspath(trial_dir)) if trial_dir is not None else None
+    if frame_rate_hz is None:
+        warnings.warn(f"{cfg.path}: an Autoscoper cfg has no frame rate; assuming {DEFAULT_FRAME_RATE_HZ} Hz "
+                      f"(edit frame_rate_hz in trial.toml)", stacklevel=2)
+        frame_rate_hz = DEFAULT_FRAME_RATE_HZ
     n_cam = len(cfg.cameras)
     t0s = list(first_frame_times_s) if first_frame_times_s is not None else [0.0] * n_cam
     names = list(camera_names) if camera_names is not None else [f"cam{i + 1}" for i in range(n_cam)]
@@ -234,7 +245,13 @@ def cfg_to_trial_dict(cfg: AutoscoperConfig, trial_dir, *, name: str | None = No
     meshes = list(mesh_paths) if mesh_paths is not None else list(cfg.mesh_files)
 
     def rel(q: Path) -> str:
-        return Path(os.path.relpath(q, root)).as_posix() if Path(q).is_absolute() else Path(q).as_posix()
+        q = Path(q)
+        if root is None or not q.is_absolute():
+            return q.as_posix()
+        try:
+            return Path(os.path.relpath(q, root)).as_posix()
+        except ValueError:  # another drive (Windows)
+            return q.as_posix()
 
     cameras = [dict(name=n, calibration=rel(c.calibration_path), frames=rel(c.frames_path),
                     frame_rate_hz=float(frame_rate_hz), first_frame_time_s=float(t))

@@ -418,3 +418,16 @@ def test_real_autoscoper_sample_as_camera_only_trial(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "cam01: 1760x1760 px, 3 frames at 250 Hz" in out and "source 1376.0 mm" in out
     assert "source 1482.0 mm" in out and "bones: 0" in out and "problems: none" in out
+
+
+def test_cfg_to_trial_defaults_absolute_paths_written_relative(tmp_path):
+    root = tmp_path / "study"
+    _autoscoper_folder(root)
+    (root / "hop.cfg").write_text(CFG_12)
+    with pytest.warns(UserWarning, match="30.0 Hz"):
+        d = cfg_to_trial_dict(read_autoscoper_cfg(root / "hop.cfg"))  # as the GUI's import calls it
+    assert Path(d["cameras"][0]["calibration"]).is_absolute()
+    toml = write_trial_toml(tmp_path / "elsewhere" / "trial.toml", d["name"], d["side"], d["cameras"], d["bones"])
+    assert 'calibration = "../study/Calibration/hop-cam01.csv"' in toml.read_text()
+    t = load_trial(toml)
+    assert t.cameras[0].frame_rate_hz == 30.0 and t.timeline().is_synchronous
