@@ -1,0 +1,90 @@
+"""``kneetrack gui [TRIAL] [--demo] [--session FILE] [--screenshot FILE]``."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from core.errors import InputError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("gui", help="open the review and correction window",
+                       description="Open the review and correction GUI on a trial.toml, a session file, "
+                                   "or the built-in demo phantom.")
+    p.add_argument("trial", nargs="?", default=None, help="trial.toml (or its folder) or a session .json")
+    p.add_argument("--demo", action="store_true", help="open the built-in demo phantom (generated once, cached)")
+    p.add_argument("--init", default=None, metavar="INIT_DIR", help="folder of <bone>.tra initial guesses")
+    p.add_argument("--session", default=None, help="session .json to open")
+    p.add_argument("--screenshot", default=None, metavar="FILE",
+                   help="render the main window, save it as FILE (PNG) and exit")
+    p.add_argument("--no-3d", action="store_true", help="do not build the 3D (VTK) view")
+    p.set_defaults(func=run)
+
+
+def demo_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "kneetrack" / "demo"
+
+
+def demo_trial_path() -> Path:
+    """The demo phantom's trial.toml (generated on first use)."""
+    out = demo_dir()
+    trial = out / "trial" / "trial.toml"
+    if not trial.is_file():
+        try:
+            from app.commands.demo import generate_demo
+        except ImportError as exc:
+            raise InputError(f"the demo phantom is not available yet ({exc})") from None
+        generate_demo(out, True)
+    return trial
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.screenshot and not os.environ.get("QT_QPA_PLATFORM") and not os.environ.get("DISPLAY"):
+        os.environ["QT_QPA_PLATFORM"] = "offscreen"
+    from qtpy.QtCore import QTimer
+    from qtpy.QtWidgets import QApplication
+
+    from app.main_window import MainWindow
+
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    app.setApplicationName("kneetrack")
+    offscreen = (os.environ.get("QT_QPA_PLATFORM") == "offscreen")
+    shot = args.screenshot
+    win = MainWindow(enable_3d=not (args.no_3d or offscreen), interactive=shot is None,
+                     auto_answer=False)
+    try:
+        if args.demo:
+            tp = demo_trial_path()
+            win.open_trial(tp, init_dir=tp.parent.parent / "init")
+        elif args.session:
+            win.open_session(args.session)
+        elif args.trial:
+            win.open_path(args.trial) if args.init is None else win.open_trial(args.trial, init_dir=args.init)
+    except InputError:
+        win.shutdown()
+        win.deleteLater()
+        raise
+    win.show()
+    if shot:
+        def grab():
+            for v in win.views:
+                v.render_now("raymarch")
+            if win.scene_view is not None:
+                win.scene_view.render_now()
+            img = win.grab()
+            Path(shot).parent.mkdir(parents=True, exist_ok=True)
+            ok = img.save(str(shot))
+            print(f"screenshot {'saved to' if ok else 'FAILED:'} {shot} ({img.width()}x{img.height()})")
+            win._screenshot_ok = ok
+            win.shutdown()
+            win.close()
+            app.quit()
+
+        QTimer.singleShot(1500, grab)
+        app.exec()
+        return 0 if getattr(win, "_screenshot_ok", False) else 3
+    rc = app.exec()
+    return int(rc)

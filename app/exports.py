@@ -1,0 +1,112 @@
+"""GUI exports (Qt-free): .tra per bone, kinematics.csv / .mot and ligaments.csv
+through the same core functions the CLI uses, and the overlay as PNG or MP4.
+
+Every file is written atomically; existing files are replaced only with
+``force`` / ``overwrite`` (the GUI asks first)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from app.loading import feature_reason
+from core.errors import InputError, OutputExistsError
+from core.io.atomic import atomic_path, atomic_write_bytes
+from core.io.tra import write_tra
+
+__all__ = ["export_tra", "export_kinematics", "export_ligaments", "export_overlay_png", "export_overlay_mp4"]
+
+
+def _check(out_dir: Path, names, force: bool) -> None:
+    if force:
+        return
+    clash = [n for n in names if (out_dir / n).exists()]
+    if clash:
+        raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)}")
+
+
+def export_tra(state, resources, out_dir, *, force: bool = False) -> list[Path]:
+    """``<bone>.tra`` for every bone (NaN lines where an instant has no pose)."""
+    out = Path(out_dir)
+    names = [f"{b}.tra" for b in state.bone_names]
+    _check(out, names, force)
+    files = []
+    for b in state.bone_names:
+        p = out / f"{b}.tra"
+        write_tra(p, state.poses_array(b), overwrite=force)
+        files.append(p)
+    return files
+
+
+def _need_knee(state):
+    if not {"femur", "tibia"} <= set(state.bone_names):
+        raise InputError("kinematics need a femur and a tibia in the trial")
+
+
+def export_kinematics(state, resources, out_dir, *, force: bool = False) -> list[Path]:
+    """kinematics.csv (+ .mot, ligaments.csv when available) via
+    ``core.io.exports.export_kinematics_for_trial`` (what the CLI writes)."""
+    r = feature_reason("exports")
+    if r:
+        raise InputError(f"kinematics export not available yet: {r}")
+    _need_knee(state)
+    from core.io.exports import export_kinematics_for_trial
+    poses = {b: state.poses_array(b) for b in ("femur", "tibia")}
+    written = export_kinematics_for_trial(state.trial, poses, Path(out_dir), force=force)
+    return [Path(p) for p in (written.values() if isinstance(written, dict) else written or [])]
+
+
+def export_ligaments(state, resources, out_dir, *, force: bool = False) -> list[Path]:
+    """ligaments.csv (written together with the kinematics by the core exporter)."""
+    files = export_kinematics(state, resources, out_dir, force=force)
+    return [p for p in files if "ligament" in p.name] or files
+
+
+def export_overlay_png(renderer, path, *, instant: int | None = None, overwrite: bool = False) -> Path:
+    """The overlays of all cameras at one instant, side by side, as a PNG."""
+    img = _mosaic(renderer, renderer.state.current_index if instant is None else instant, "raymarch")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise InputError(f"{path}: PNG encoding failed")
+    atomic_write_bytes(path, buf.tobytes(), overwrite=overwrite)
+    return Path(path)
+
+
+def export_overlay_mp4(renderer, path, *, fps: float | None = None, overwrite: bool = False,
+                       method: str = "splat", instants=None) -> Path:
+    """All instants' overlays as an MP4 (mp4v) via cv2.VideoWriter (atomic)."""
+    st = renderer.state
+    idx = list(range(st.n_instants)) if instants is None else list(instants)
+    if fps is None:
+        fps = float(1.0 / np.median(np.diff(st.times_s))) if st.n_instants > 1 else 10.0
+    first = _mosaic(renderer, idx[0], method)
+    H, W = first.shape[:2]
+    with atomic_path(path, suffix=".mp4", overwrite=overwrite) as tmp:
+        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+        if not vw.isOpened():
+            raise InputError(f"{path}: cannot open an MP4 writer (OpenCV without a video encoder?)")
+        try:
+            for k, i in enumerate(idx):
+                img = first if k == 0 else _mosaic(renderer, i, method)
+                vw.write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        finally:
+            vw.release()
+    return Path(path)
+
+
+def _mosaic(renderer, i: int, method: str) -> np.ndarray:
+    st = renderer.state
+    tiles = []
+    for cam in st.camera_names:
+        t = renderer.render(cam, i, method=method)
+        if t is None:
+            c = st.cameras[cam]
+            t = np.zeros((c.height_px, c.width_px, 3), np.uint8)
+        tiles.append(t)
+    H = max(t.shape[0] for t in tiles)
+    tiles = [np.pad(t, ((0, H - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
+    img = np.concatenate(tiles, axis=1)
+    label = f"instant {i}  t={st.times_s[i]:.3f} s"
+    cv2.putText(img, label, (8, H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.ascontiguousarray(img)
