@@ -1,0 +1,210 @@
+"""DRR renderer: analytic line integrals, splat vs ray marching, sums, determinism, geometry."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from core import transforms as tf
+from core.camera import Camera
+from core.drr import DrrBone, combined_bbox, projected_bbox, render_drr
+from core.volume import MU_WATER_PER_MM, Volume
+
+MU_BONE = 2.0 * MU_WATER_PER_MM          # HU = +1000
+METHODS = ("raymarch", "splat")
+
+
+def _partial_volume(inside_fn, n, spacing_mm, ss=4):
+    """Fraction of each voxel inside a shape (ss^3 sub-samples), grid centred on 0."""
+    c = (n - 1) / 2
+    g = ((np.arange(n * ss) + 0.5) / ss - 0.5 - c) * spacing_mm
+    X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
+    return inside_fn(X, Y, Z).reshape(n, ss, n, ss, n, ss).mean(axis=(1, 3, 5))
+
+
+def _vol_from_fraction(frac, spacing_mm):
+    n = frac.shape[0]
+    hu = (-1000.0 + 2000.0 * frac).astype(np.float32)      # mu = MU_BONE * frac
+    return Volume.from_spacing(hu, [spacing_mm] * 3, origin_mm=[-(n - 1) / 2 * spacing_mm] * 3)
+
+
+@pytest.fixture(scope="module")
+def ball():
+    r_mm, sp = 10.0, 0.5
+    frac = _partial_volume(lambda X, Y, Z: X ** 2 + Y ** 2 + Z ** 2 <= r_mm ** 2, 44, sp)
+    return DrrBone.from_volume(_vol_from_fraction(frac, sp), threshold_hu=-999.9), r_mm
+
+
+@pytest.fixture(scope="module")
+def bone():
+    """Small bone-like body: hollow shaft + ellipsoidal end, 1 mm voxels."""
+    sp = 1.0
+    n = np.array([50, 40, 90])
+    ax = [(np.arange(k) - (k - 1) / 2) * sp for k in n]
+    X, Y, Z = np.meshgrid(*ax, indexing="ij")
+    hu = np.full(n, -100.0, np.float32)
+    e = (X / 22) ** 2 + (Y / 17) ** 2 + ((Z + 25) / 15) ** 2
+    hu[e <= 1] = 1200.0
+    hu[(X / 19) ** 2 + (Y / 14) ** 2 + ((Z + 25) / 12) ** 2 <= 1] = 400.0
+    r = np.hypot(X, Y)
+    shaft = (Z > -25) & (Z < 42)
+    hu[shaft & (r <= 9)] = 1300.0
+    hu[shaft & (r <= 6) & (e > 1)] = 0.0
+    vol = Volume.from_spacing(hu, [sp] * 3, origin_mm=[-(k - 1) / 2 * sp for k in n])
+    return DrrBone.from_volume(vol)
+
+
+def _camera(W=128, f_px=2000.0):
+    K = np.array([[f_px, 0, (W - 1) / 2], [0, f_px, (W - 1) / 2], [0, 0, 1.0]])
+    return Camera(K, np.eye(3), [0, 0, 0], W, W)
+
+
+def _chord_ball(cam, uv, centre_cam_mm, r_mm):
+    d = cam.pixel_rays_world(np.asarray(uv, float))
+    p = np.asarray(centre_cam_mm, float)
+    dist = np.linalg.norm(p[None] - (d @ p)[:, None] * d, axis=1)
+    return 2.0 * np.sqrt(np.clip(r_mm ** 2 - dist ** 2, 0, None))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_ball_equals_analytic_chord(ball, method):
+    b, r = ball
+    cam = _camera(128)
+    c = np.array([3.0, -2.0, 1000.0])
+    img = render_drr([b], [tf.translation_pose(c)], cam, method=method)
+    cu, cv = cam.project(c[None])[0]
+    uv = np.array([[cu, cv], [cu + 8, cv], [cu, cv - 12], [cu + 10, cv + 10], [cu - 15, cv + 3]])
+    uv = np.round(uv)
+    expect = MU_BONE * _chord_ball(cam, uv, c, r)
+    got = img[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    np.testing.assert_allclose(got, expect, rtol=0.02)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_box_equals_analytic_chord(method):
+    sp, half_mm = 0.5, 8.0
+    frac = _partial_volume(lambda X, Y, Z: (np.abs(X) <= half_mm) & (np.abs(Y) <= half_mm) & (np.abs(Z) <= half_mm),
+                           40, sp)
+    b = DrrBone.from_volume(_vol_from_fraction(frac, sp), threshold_hu=-999.9)
+    cam = _camera(128)
+    T = tf.perturb_about(tf.translation_pose([-2, 4, 1000.0]), [0, 0, 0, 20, -15, 30], [-2, 4, 1000.0])
+    img = render_drr([b], [T], cam, method=method)
+    c_uv = cam.project(T[:3, 3][None])[0]
+    uv = np.round(c_uv + np.array([[0, 0], [4, 0], [0, -5], [-4, 3], [3, 4]]))
+    rays = cam.pixel_rays_world(uv)
+    # slab intersection of each ray with the box in the model frame
+    Ti = tf.invert(T)
+    s_m = tf.apply(Ti, cam.source_world_mm)
+    d_m = tf.apply_vectors(Ti, rays)
+    t0 = (-half_mm - s_m) / d_m
+    t1 = (half_mm - s_m) / d_m
+    chord = np.maximum(t0, t1).min(1) - np.minimum(t0, t1).max(1)      # mm, the ray's length inside the box
+    assert np.all(chord > 10)
+    got = img[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    np.testing.assert_allclose(got, MU_BONE * chord, rtol=0.02)
+
+
+@pytest.mark.parametrize("W", [128, 256])
+def test_splat_agrees_with_raymarch(bone, W):
+    f_px = 0.6 * W * 1000.0 / 90.0                        # bone ~60 % of the image height
+    cam = _camera(W, f_px)
+    T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
+    a = render_drr([bone], [T], cam, method="raymarch")
+    s = render_drr([bone], [T], cam, method="splat")
+    m = a > 0.1 * a.max()
+    rel = np.mean(np.abs(s[m] - a[m]) / a[m])
+    assert rel < 0.05, rel
+    assert abs(s.sum() / a.sum() - 1) < 0.02
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_two_bones_sum_and_determinism(bone, ball, method):
+    cam = _camera(128, 1200.0)
+    T1 = tf.perturb_about(tf.translation_pose([5, 0, 1000.0]), [0, 0, 0, 70, 0, 10], [5, 0, 1000.0])
+    T2 = tf.translation_pose([-20, 15, 980.0])
+    both = render_drr([bone, ball[0]], [T1, T2], cam, method=method)
+    one = render_drr([bone], [T1], cam, method=method)
+    two = render_drr([ball[0]], [T2], cam, method=method)
+    np.testing.assert_allclose(both, one + two, rtol=1e-5, atol=1e-6)
+    again = render_drr([bone, ball[0]], [T1, T2], cam, method=method)
+    assert np.array_equal(both, again)
+    out = np.full(cam.shape, 7.0, np.float32)
+    res = render_drr([bone, ball[0]], [T1, T2], cam, method=method, out=out)
+    assert res is out and np.array_equal(out, both)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_pose_change_moves_projection_as_camera_predicts(ball, method):
+    b, _ = ball
+    cam = _camera(128, 1500.0)
+
+    def centroid(img):
+        v, u = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+        return np.array([(u * img).sum(), (v * img).sum()]) / img.sum()
+
+    for c in ([0.0, 0.0, 1000.0], [12.0, -8.0, 950.0], [-15.0, 10.0, 1050.0]):
+        T = tf.perturb_about(tf.translation_pose(c), [0, 0, 0, 30, 40, 0], c)
+        img = render_drr([b], [T], cam, method=method)
+        pred = cam.project(tf.apply(T, b.centre_model_mm)[None])[0]
+        np.testing.assert_allclose(centroid(img), pred, atol=0.15)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_bbox_and_roi_restriction(bone, method):
+    cam = _camera(128, 1200.0)
+    T = tf.perturb_about(tf.translation_pose([0, 0, 1000.0]), [0, 0, 0, 90, 0, 0], [0, 0, 1000.0])
+    box = projected_bbox(bone, T, cam)
+    u0, v0, u1, v1 = box
+    assert 0 <= u0 < u1 <= 128 and 0 <= v0 < v1 <= 128
+    full = render_drr([bone], [T], cam, method=method)
+    outside = full.copy()
+    outside[v0:v1, u0:u1] = 0
+    assert not outside.any()
+    # the bone's silhouette is inside the box, with some margin
+    nz_v, nz_u = np.nonzero(full)
+    assert nz_u.min() >= u0 and nz_u.max() < u1 and nz_v.min() >= v0 and nz_v.max() < v1
+    roi = (u0 + 10, v0 + 15, u1 - 12, v1 - 20)
+    part = render_drr([bone], [T], cam, method=method, roi=roi)
+    assert not np.any(part[:roi[1]]) and not np.any(part[roi[3]:])
+    assert not np.any(part[:, :roi[0]]) and not np.any(part[:, roi[2]:])
+    inner = (slice(roi[1], roi[3]), slice(roi[0], roi[2]))
+    np.testing.assert_allclose(part[inner], full[inner], rtol=1e-5, atol=1e-6)
+    assert combined_bbox([bone, bone], [T, T], cam) == box
+
+
+def test_projected_bbox_none_off_image_or_behind(bone):
+    cam = _camera(128, 1200.0)
+    assert projected_bbox(bone, tf.translation_pose([0, 0, -500.0]), cam) is None
+    assert projected_bbox(bone, tf.translation_pose([900, 0, 1000.0]), cam) is None
+    img = render_drr([bone], [tf.translation_pose([900, 0, 1000.0])], cam)
+    assert not img.any()
+
+
+def test_pyramid_level_matches_downsampled_full_resolution(bone):
+    cam = _camera(256, 0.6 * 256 * 1000 / 90)
+    T = tf.perturb_about(tf.translation_pose([0, 0, 1000.0]), [0, 0, 0, 90, 20, 0], [0, 0, 1000.0])
+    full = render_drr([bone], [T], cam, method="raymarch")
+    half = render_drr([bone], [T], cam.scaled(0.5), method="raymarch")
+    down = cv2.resize(full, (128, 128), interpolation=cv2.INTER_AREA)
+    m = down > 0.2 * down.max()
+    assert np.mean(np.abs(half[m] - down[m]) / down[m]) < 0.05
+
+
+def test_from_volume_threshold_mask_and_centre():
+    sp = 1.0
+    hu = np.full((30, 30, 30), 50.0, np.float32)         # soft tissue everywhere
+    hu[5:15, 5:15, 5:15] = 1000.0                         # bone cube A
+    hu[18:26, 18:26, 18:26] = 1000.0                      # bone cube B
+    vol = Volume.from_spacing(hu, [sp] * 3)
+    b = DrrBone.from_volume(vol)                          # default threshold drops the soft tissue
+    assert b.n_voxels == 1000 + 512
+    mask = np.zeros(hu.shape, bool)
+    mask[:16, :16, :16] = True
+    bm = DrrBone.from_volume(Volume.from_spacing(hu, [sp] * 3, mask=mask))
+    assert bm.n_voxels == 1000
+    np.testing.assert_allclose(bm.centre_model_mm, [9.5, 9.5, 9.5], atol=1e-6)
+    assert bm.bbox_model_mm.shape == (8, 3)
+    np.testing.assert_allclose(bm.bbox_model_mm.min(0), [4, 4, 4])
+    np.testing.assert_allclose(bm.bbox_model_mm.max(0), [15, 15, 15])
+    with pytest.raises(ValueError):
+        DrrBone.from_volume(Volume.from_spacing(np.zeros((4, 4, 4), np.float32), [1, 1, 1]))
