@@ -565,7 +565,9 @@ class MainWindow(QMainWindow):
         self._placeholder = None
         self.timeline = TimelineWidget(st)
         self._panels.append(self.timeline)
-        self._dock("Timeline", self.timeline, Qt.BottomDockWidgetArea, "timeline")
+        self.setCorner(Qt.BottomLeftCorner, Qt.BottomDockWidgetArea)
+        self.setCorner(Qt.BottomRightCorner, Qt.BottomDockWidgetArea)
+        tl_dock = self._dock("Timeline", self.timeline, Qt.BottomDockWidgetArea, "timeline")
         self.pose_panel = PosePanel(st, joint_reason=self.joint_reason())
         self._panels.append(self.pose_panel)
         self._dock("Pose", self.pose_panel, Qt.RightDockWidgetArea, "pose")
@@ -594,7 +596,8 @@ class MainWindow(QMainWindow):
             from app.views.plots_view import PlotsView
             self.plots = PlotsView(st, res)
             self._panels.append(self.plots)
-            self._dock("Kinematics and ligaments", self.plots, Qt.BottomDockWidgetArea, "plots")
+            pd = self._dock("Kinematics and ligaments", self.plots, Qt.BottomDockWidgetArea, "plots")
+            self.splitDockWidget(pd, tl_dock, Qt.Vertical)
         except ImportError as exc:
             self.info(f"plots unavailable: {exc}")
         from app.workers import RegistrationRunner
