@@ -120,6 +120,9 @@ class FrameSequence(Sequence):
             self._n = len(files)
             self._shape_hw = _image_shape_hw(files[0])
             self.names = [p.name for p in files]
+        elif self.source.is_file() and self.source.suffix.lower() in IMAGE_SUFFIXES:
+            raise InputError(f"{self.source}: a single image; give the folder holding the frames "
+                             f"(or a video file)")
         elif self.source.is_file():
             self.files = None
             self.is_video = True
@@ -235,7 +238,8 @@ def write_frames_png(folder, frames: Iterable[np.ndarray], *, overwrite: bool = 
     """Write (H, W) uint8 or uint16 frames as ``<prefix>000000.png``, ... (each atomic).
 
     Refuses (OutputExistsError) if ``folder`` already holds frames, unless
-    ``overwrite`` (then frames of the same name are replaced). Returns the paths.
+    ``overwrite`` (then frames of the same name are replaced and stale
+    ``<prefix>NNNNNN.png`` beyond the new count removed). Returns the paths.
     """
     d = Path(folder)
     if d.is_dir() and not overwrite:
@@ -257,6 +261,11 @@ def write_frames_png(folder, frames: Iterable[np.ndarray], *, overwrite: bool = 
         if not ok:
             raise ValueError(f"{d}: frame {i}: PNG encoding failed")
         p = d / f"{prefix}{i:06d}.png"
-        atomic_write_bytes(p, buf.tobytes(), overwrite=True if overwrite else False)
+        atomic_write_bytes(p, buf.tobytes(), overwrite=overwrite)
         out.append(p)
+    if overwrite:  # drop stale frames of an older, longer sequence of the same prefix
+        keep = set(out)
+        for q in d.glob(f"{prefix}[0-9][0-9][0-9][0-9][0-9][0-9].png"):
+            if q not in keep:
+                q.unlink()
     return out

@@ -31,6 +31,10 @@ def test_png_folder_round_trip_8bit(tmp_path):
         seq[5]
     with pytest.raises(OutputExistsError):
         write_frames_png(tmp_path / "cam1", frames)
+    write_frames_png(tmp_path / "cam1", frames[:2], overwrite=True)  # shorter: stale frames go
+    assert len(open_frames(tmp_path / "cam1")) == 2
+    with pytest.raises(InputError, match="single image"):
+        open_frames(tmp_path / "cam1" / "frame_000000.png")
 
 
 def test_png_16bit_and_row_zero_is_top(tmp_path):
