@@ -224,9 +224,7 @@ def _ncc2_kernel(a1, b1, a2, b2, w, use_w, two):
     sab2 = 0.0
     for v in range(H):
         for u in range(W):
-            ww = 1.0
-            if use_w:
-                ww = 1.0 if w[v, u] else 0.0
+            ww = float(w[v, u]) if use_w else 1.0
             x = float(a1[v, u]) * ww
             y = float(b1[v, u]) * ww
             n += ww
@@ -249,7 +247,7 @@ def _ncc2_kernel(a1, b1, a2, b2, w, use_w, two):
     return r
 
 
-_DUMMY_MASK = np.ones((1, 1), bool)
+_DUMMY_MASK = np.ones((1, 1), np.uint8)
 
 
 def _prepare(fixed: FixedImage, drr, roi, mask):
@@ -317,7 +315,7 @@ def gradient_correlation(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=N
     u0, v0, u1, v1 = box
     gx, gy = _roi_sobel(d, box)
     return float(_ncc2_kernel(fixed.gx[v0:v1, u0:u1], gx, fixed.gy[v0:v1, u0:u1], gy,
-                              _DUMMY_MASK if w is None else w, w is not None, True))
+                              _DUMMY_MASK if w is None else w.view(np.uint8), w is not None, True))
 
 
 def ncc(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:
@@ -327,7 +325,7 @@ def ncc(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:
         return 0.0
     u0, v0, u1, v1 = box
     a = fixed.image[v0:v1, u0:u1]
-    return float(_ncc2_kernel(a, d[v0:v1, u0:u1], a, a, _DUMMY_MASK if w is None else w, w is not None, False))
+    return float(_ncc2_kernel(a, d[v0:v1, u0:u1], a, a, _DUMMY_MASK if w is None else w.view(np.uint8), w is not None, False))
 
 
 def footprint_mask(drr: np.ndarray, *, dilate_px: int = 3) -> np.ndarray:
