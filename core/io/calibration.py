@@ -81,6 +81,8 @@ def _floats(line: str, n: int, path: Path, what: str) -> list[float]:
 def read_mayacam2(path, name: str = "") -> Camera:
     """Read a MayaCam 2.0 calibration (.txt)."""
     p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: calibration file not found")
     lines = [ln.strip() for ln in p.read_text(encoding="utf-8-sig").splitlines()]
     sections: dict[str, list[str]] = {}
     key = None
@@ -101,6 +103,8 @@ def read_mayacam2(path, name: str = "") -> Camera:
             raise InputError(f"{p}: MayaCam 2.0: section '{k}' missing or incomplete")
     W, H = _floats(sections["image size"][0], 2, p, "image size")
     K = np.array([_floats(r, 3, p, "camera matrix") for r in sections["camera matrix"][:3]])
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+        raise InputError(f"{p}: MayaCam 2.0: camera matrix must be upper-triangular with last row 0,0,1")
     R = np.array([_floats(r, 3, p, "rotation") for r in sections["rotation"][:3]])
     t = np.array([_floats(r, 1, p, "translation")[0] for r in sections["translation"][:3]])
     if W <= 0 or H <= 0 or W != int(W) or H != int(H):
@@ -134,6 +138,8 @@ def write_mayacam2(path, cam: Camera, *, overwrite: bool = False) -> None:
 def read_mayacam1(path, name: str = "") -> Camera:
     """Read a MayaCam 1.0 calibration (.csv), as Autoscoper interprets it."""
     p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: calibration file not found")
     lines = [ln for ln in p.read_text(encoding="utf-8-sig").splitlines() if ln.strip()]
     if len(lines) < 5:
         raise InputError(f"{p}: MayaCam 1.0: expected 5 lines of 3 numbers, got {len(lines)}")
@@ -163,7 +169,9 @@ def write_mayacam1(path, cam: Camera, *, overwrite: bool = False) -> None:
                       f"fx={fx:.4f}, fy={fy:.4f} written as their mean", stacklevel=2)
     W, H = cam.width_px, cam.height_px
     M = cam.R.T @ _FLIP
-    c, b, a = Rotation.from_matrix(M).as_euler("ZYX", degrees=True)
+    with warnings.catch_warnings():  # gimbal lock (b = +-90 deg) still yields an exact matrix
+        warnings.simplefilter("ignore", UserWarning)
+        c, b, a = Rotation.from_matrix(M).as_euler("ZYX", degrees=True)
     pos = cam.source_world_mm
     Z = -0.5 * (fx + fy)
     cx, cy = cam.principal_point_px

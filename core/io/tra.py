@@ -26,10 +26,13 @@ def read_tra(path, *, column_major: bool = False, n_instants: int | None = None)
     if not p.is_file():
         raise InputError(f"{p}: pose file not found")
     rows = []
-    for lineno, line in enumerate(p.read_text(encoding="utf-8-sig").splitlines(), 1):
+    text_lines = p.read_text(encoding="utf-8-sig").splitlines()
+    while text_lines and not text_lines[-1].strip():
+        text_lines.pop()  # trailing blank lines are harmless
+    for lineno, line in enumerate(text_lines, 1):
         s = line.strip()
         if not s:
-            continue
+            raise InputError(f"{p}:{lineno}: blank line inside the file (use a line of 16 NaN for a missing pose)")
         parts = [x for x in s.replace("\t", ",").replace(" ", ",").split(",") if x != ""]
         if len(parts) != 16:
             raise InputError(f"{p}:{lineno}: expected 16 numbers, got {len(parts)}")

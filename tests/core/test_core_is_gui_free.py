@@ -9,7 +9,7 @@ def test_core_imports_no_gui():
     core = Path(__file__).resolve().parents[2] / "core"
     offenders = []
     for py in core.rglob("*.py"):
-        tree = ast.parse(py.read_text(), filename=str(py))
+        tree = ast.parse(py.read_text(encoding="utf-8"), filename=str(py))
         for node in ast.walk(tree):
             names = []
             if isinstance(node, ast.Import):
