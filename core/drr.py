@@ -87,6 +87,7 @@ class DrrBone:
     n_voxels: int
     splat_levels: list = field(default_factory=list, repr=False)
     splat_pairs: list = field(default_factory=list, repr=False)
+    _offset_cache: dict = field(default_factory=dict, repr=False, compare=False)
     name: str = ""
 
     @classmethod
@@ -386,11 +387,11 @@ def _splat_kernel(pts, w, P, K, offsets, u0, v0, u1, v1, bufs):
                             buf[iv + 1, iu + 1] += wt * au * av
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True)
 def _sum_chunks(bufs, out, u0, v0):
     """``out[v0+r, u0+c] += sum_k bufs[k, r, c]`` in fixed chunk order."""
     nch, h, w = bufs.shape
-    for r in prange(h):
+    for r in range(h):
         for c in range(w):
             acc = 0.0
             for k in range(nch):
@@ -425,34 +426,41 @@ def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample):
       integrals): half the points.
     * Voxels projecting larger than the limit are supersampled by ``ns x ns``
       sub-points over the two grid axes most perpendicular to the view.
+
+    Returns (level, offsets (S, 3) model mm).
     """
-    c_cam = T_cm[:3, :3] @ bone.centre_model_mm + T_cm[:3, 3]
+    R = T_cm[:3, :3]
+    c_cam = R @ bone.centre_model_mm + T_cm[:3, 3]
     z_mm = max(float(c_cam[2]), 1e-6)
     px_per_mm = max(camera.K[0, 0], camera.K[1, 1]) / z_mm
-    view_model = T_cm[:3, :3].T @ (c_cam / np.linalg.norm(c_cam))
-    A0 = bone.splat_levels[0].A_model_from_voxel
-    sp = np.linalg.norm(A0, axis=0)
-    cos = np.abs((A0 / sp).T @ view_model)
+    view_model = (c_cam @ R) / float(np.sqrt(c_cam @ c_cam))
+    sp = bone.spacing_mm
+    cos = np.abs(view_model @ (bone.T_model_from_voxel[:3, :3] / sp))
     a = int(np.argmax(cos))
-    sin = float(np.sqrt(max(0.0, 1.0 - cos[a] ** 2)))
+    sin = float(np.sqrt(max(0.0, 1.0 - float(cos[a]) ** 2)))
 
-    lev = bone.splat_levels[0]
-    for cand in bone.splat_levels[1:]:
+    levels = bone.splat_levels
+    lev = levels[0]
+    for cand in levels[1:]:
         if cand.voxel_size_mm * px_per_mm <= _SPLAT_MAX_FOOTPRINT_PX:
             lev = cand
-    if lev is bone.splat_levels[0] and bone.splat_pairs and sp[a] * sin * px_per_mm <= 0.5:
+    full_res = lev is levels[0]
+    if full_res and bone.splat_pairs and sp[a] * sin * px_per_mm <= 0.5:
         lev = bone.splat_pairs[a]
-    inplane = [b for b in range(3) if b != a]
-    fp_px = float(max(sp[inplane])) * px_per_mm
-    if lev is bone.splat_levels[0] or lev is (bone.splat_pairs[a] if bone.splat_pairs else None):
-        if supersample is None:
-            ns = int(np.ceil(fp_px / _SPLAT_MAX_FOOTPRINT_PX - 1e-9))
-            ns = int(min(max(ns, 1), 4))
-        else:
-            ns = int(max(1, supersample))
+    inplane = (0, 1, 2)[:a] + (0, 1, 2)[a + 1:]
+    if supersample is not None:
+        ns = int(max(1, supersample))
+    elif full_res:
+        fp_px = float(max(sp[inplane[0]], sp[inplane[1]])) * px_per_mm
+        ns = int(min(max(int(np.ceil(fp_px / _SPLAT_MAX_FOOTPRINT_PX - 1e-9)), 1), 4))
     else:
-        ns = 1 if supersample is None else int(max(1, supersample))
-    return lev, ns, inplane
+        ns = 1
+    key = (id(lev), ns, inplane)
+    offs = bone._offset_cache.get(key)
+    if offs is None:
+        offs = _sub_offsets(lev.A_model_from_voxel, ns, inplane)
+        bone._offset_cache[key] = offs
+    return lev, offs
 
 
 def _sub_offsets(A_model_from_voxel: np.ndarray, ns: int, axes) -> np.ndarray:
@@ -467,11 +475,11 @@ def _sub_offsets(A_model_from_voxel: np.ndarray, ns: int, axes) -> np.ndarray:
 
 def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, supersample):
     T_cm = _T_cam_from_model(T_world_from_model, camera)
-    lev, ns, axes = _choose_splat(bone, T_cm, camera, supersample)
+    lev, offs = _choose_splat(bone, T_cm, camera, supersample)
     u0, v0, u1, v1 = box
     bufs = np.zeros((_N_SPLAT_CHUNKS, v1 - v0, u1 - u0), np.float32)
     _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
-                  _sub_offsets(lev.A_model_from_voxel, ns, axes), u0, v0, u1, v1, bufs)
+                  offs, u0, v0, u1, v1, bufs)
     _sum_chunks(bufs, out, u0, v0)
 
 
