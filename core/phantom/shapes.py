@@ -172,11 +172,16 @@ def _capsule3(p, a, b, r):
     pa = p - a
     ba = b - a
     h = np.clip((pa @ ba) / (ba @ ba), 0.0, 1.0)
-    return np.linalg.norm(pa - h[..., None] * ba, axis=-1) - r
+    return _norm3(pa - h[..., None] * ba) - r
+
+
+def _norm3(q):
+    return np.sqrt(q[..., 0] * q[..., 0] + q[..., 1] * q[..., 1] + q[..., 2] * q[..., 2])
 
 
 def _sphere(p, c, r):
-    return np.linalg.norm(p - np.asarray(c, float), axis=-1) - r
+    c = np.asarray(c, float)
+    return np.sqrt((p[..., 0] - c[0]) ** 2 + (p[..., 1] - c[1]) ** 2 + (p[..., 2] - c[2]) ** 2) - r
 
 
 def _rounded_box(p, lo, hi, rr):
@@ -185,7 +190,7 @@ def _rounded_box(p, lo, hi, rr):
     c = 0.5 * (lo + hi)
     b = 0.5 * (hi - lo) - rr
     q = np.abs(p - c) - b
-    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0) - rr
+    return _norm3(np.maximum(q, 0.0)) + np.minimum(q.max(axis=-1), 0.0) - rr
 
 
 def _ycyl(p, cx, cz, r, y0, y1, rr=1.0):
@@ -349,9 +354,12 @@ def _mirror_z(p):
 
 def bone_sdf(bone: str, pts_mm: np.ndarray, shape: KneeShape, side: str = "right") -> np.ndarray:
     """SDF (mm) of ``bone`` ('femur'|'tibia') for points (..., 3) in that bone's frame."""
-    p = np.asarray(pts_mm, dtype=float)
+    p = np.asarray(pts_mm)
+    if p.dtype != np.float32:
+        p = p.astype(np.float64)
     if side == "left":
-        p = _mirror_z(p)
+        p = p.copy()
+        p[..., 2] *= -1.0
     return _SDF[bone](p, shape)
 
 
@@ -403,24 +411,35 @@ class Knee:
 
 
 def _grid(bone, shape, side, voxel_size_mm, margin_vox=3):
+    """SDF on a voxel grid cropped tightly (``margin_vox`` voxels) around the bone.
+
+    Returns (f (I, J, K) float32 mm, origin (3,) mm of voxel (0, 0, 0), P (I, J, K, 3) voxel centres).
+    """
     lo, hi = _bbox_right(bone, shape)
     if side == "left":
         lo, hi = lo.copy(), hi.copy()
         lo[2], hi[2] = -hi[2], -lo[2]
+    # coarse pass (2 mm) to find the bone's extent
+    h = 2.0
+    axes = [np.arange(lo[i], hi[i] + h, h) for i in range(3)]
+    Pc = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    fc = bone_sdf(bone, Pc, shape, side)
+    near = np.argwhere(fc < h)
+    if np.any(near.min(0) == 0) or np.any(near.max(0) == np.array(fc.shape) - 1):
+        raise RuntimeError(f"phantom {bone}: bone touches its bounding box; enlarge _bbox_right")
     v = float(voxel_size_mm)
-    lo = lo - 0.3137 * v            # keep grid points off the primitives' exact planes
-    n = np.ceil((hi - lo) / v).astype(int) + 1
-    axes = [lo[i] + v * np.arange(n[i]) for i in range(3)]
-    P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    lo2 = np.array([axes[i][near[:, i].min()] for i in range(3)]) - h - margin_vox * v
+    hi2 = np.array([axes[i][near[:, i].max()] for i in range(3)]) + h + margin_vox * v
+    lo2 = lo2 - 0.3137 * v          # keep grid points off the primitives' exact planes
+    n = np.ceil((hi2 - lo2) / v).astype(int) + 1
+    axes = [lo2[i] + v * np.arange(n[i]) for i in range(3)]
+    P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).astype(np.float32)
     f = bone_sdf(bone, P, shape, side).astype(np.float32)
     inside = np.argwhere(f < v)
     i0 = np.maximum(inside.min(0) - margin_vox, 0)
     i1 = np.minimum(inside.max(0) + margin_vox + 1, n)
-    if np.any(inside.min(0) - margin_vox < 0) or np.any(inside.max(0) + margin_vox + 1 > n):
-        raise RuntimeError(f"phantom {bone}: bone touches its bounding box; enlarge _bbox_right")
     sl = tuple(slice(i0[k], i1[k]) for k in range(3))
-    origin = lo + v * i0
-    return f[sl], origin, P[sl]
+    return f[sl], lo2 + v * i0, P[sl]
 
 
 def _hu_from_sdf(bone, f, P, shape, voxel_size_mm, rng):
@@ -536,7 +555,7 @@ def make_knee(shape: KneeShape | None = None, voxel_size_mm: float = 0.8, *, sid
         "lateral_dish_radius_mm": td["R_dl"],
         "medial_dish_bottom_y_mm": td["h_m"] - td["dm"],
         "lateral_dish_bottom_y_mm": td["h_l"] - td["dl"],
-        "proximal_at_contact_mm": neutral_proximal_mm(shape),
+        "neutral_proximal_mm": neutral_proximal_mm(shape),
     }
     return Knee(shape, side, volumes, meshes, ligaments, geometry)
 

@@ -1,0 +1,329 @@
+"""Simulated fluoroscopy frames of the phantom knee.
+
+Deliberately *not* the registration's DRR (no inverse crime):
+
+* every pixel is the mean *intensity* of ``supersample`` x ``supersample`` rays
+  (default 2 x 2), each ray marched through the HU volumes with a 0.4 mm step
+  (default) and a random start offset (stratified jitter), trilinear
+  sampling of the bone's excess attenuation ``max(mu(HU) - mu_soft, 0)``;
+* a soft-tissue envelope (water-like, ``mu_soft = 0.95 mu_water``): the exact
+  path length through the union of a knee sphere, a thigh cylinder (around the
+  femoral axis) and a shank cylinder (around the tibial axis), moving with the
+  bones (:func:`_soft_geometry`);
+* ``I = I0 * heel(v) * exp(-sum mu L)``, plus a low-frequency scatter term,
+  Gaussian blur (``blur_px``, 0.7 px), Poisson quantum noise (``photons`` per
+  pixel in air) and a little Gaussian read noise;
+* display: log-domain window (air white, the leg grey, bone dark), gamma, an
+  optional circular image-intensifier field (black outside), 8-bit.
+
+Frames: poses are ``T_world_from_model`` (4, 4) per bone, the camera maps world
+to pixels (:class:`core.camera.Camera`); images are (H, W), row 0 at the top.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+from scipy.ndimage import gaussian_filter
+
+from core.camera import Camera
+from core.volume import MU_WATER_PER_MM, hu_to_mu_per_mm
+
+__all__ = ["simulate_radiograph", "line_integrals", "MU_SOFT_PER_MM"]
+
+MU_SOFT_PER_MM = 0.95 * MU_WATER_PER_MM
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _trilinear(vol, x, y, z):
+    ni, nj, nk = vol.shape
+    i0 = int(np.floor(x))
+    j0 = int(np.floor(y))
+    k0 = int(np.floor(z))
+    if i0 < 0:
+        i0 = 0
+    if j0 < 0:
+        j0 = 0
+    if k0 < 0:
+        k0 = 0
+    if i0 > ni - 2:
+        i0 = ni - 2
+    if j0 > nj - 2:
+        j0 = nj - 2
+    if k0 > nk - 2:
+        k0 = nk - 2
+    fx = x - i0
+    fy = y - j0
+    fz = z - k0
+    c00 = vol[i0, j0, k0] * (1 - fx) + vol[i0 + 1, j0, k0] * fx
+    c10 = vol[i0, j0 + 1, k0] * (1 - fx) + vol[i0 + 1, j0 + 1, k0] * fx
+    c01 = vol[i0, j0, k0 + 1] * (1 - fx) + vol[i0 + 1, j0, k0 + 1] * fx
+    c11 = vol[i0, j0 + 1, k0 + 1] * (1 - fx) + vol[i0 + 1, j0 + 1, k0 + 1] * fx
+    c0 = c00 * (1 - fy) + c10 * fy
+    c1 = c01 * (1 - fy) + c11 * fy
+    return c0 * (1 - fz) + c1 * fz
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _ray_dir(Kinv, Rt, u, v):
+    dx = Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]
+    dy = Kinv[1, 0] * u + Kinv[1, 1] * v + Kinv[1, 2]
+    dz = Kinv[2, 0] * u + Kinv[2, 1] * v + Kinv[2, 2]
+    wx = Rt[0, 0] * dx + Rt[0, 1] * dy + Rt[0, 2] * dz
+    wy = Rt[1, 0] * dx + Rt[1, 1] * dy + Rt[1, 2] * dz
+    wz = Rt[2, 0] * dx + Rt[2, 1] * dy + Rt[2, 2] * dz
+    n = np.sqrt(wx * wx + wy * wy + wz * wz)
+    return wx / n, wy / n, wz / n
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _march_bone(vol, Tvw, S, Kinv, Rt, ss, step_mm, jitter, out):
+    """Add the line integral (sum mu * step) of ``vol`` along every sub-pixel ray to ``out``."""
+    Hs, Ws = out.shape
+    ni, nj, nk = vol.shape
+    hi = np.array([ni - 1.0, nj - 1.0, nk - 1.0])
+    ov = np.empty(3)
+    for k in range(3):
+        ov[k] = Tvw[k, 0] * S[0] + Tvw[k, 1] * S[1] + Tvw[k, 2] * S[2] + Tvw[k, 3]
+    for r in prange(Hs):
+        v = (r + 0.5) / ss - 0.5
+        for c in range(Ws):
+            u = (c + 0.5) / ss - 0.5
+            wx, wy, wz = _ray_dir(Kinv, Rt, u, v)
+            t0 = -1e30
+            t1 = 1e30
+            miss = False
+            for k in range(3):
+                dv = Tvw[k, 0] * wx + Tvw[k, 1] * wy + Tvw[k, 2] * wz
+                if abs(dv) < 1e-12:
+                    if ov[k] < 0.0 or ov[k] > hi[k]:
+                        miss = True
+                else:
+                    a = (0.0 - ov[k]) / dv
+                    b = (hi[k] - ov[k]) / dv
+                    if a > b:
+                        a, b = b, a
+                    if a > t0:
+                        t0 = a
+                    if b < t1:
+                        t1 = b
+            if miss or t1 <= t0:
+                continue
+            dvx = Tvw[0, 0] * wx + Tvw[0, 1] * wy + Tvw[0, 2] * wz
+            dvy = Tvw[1, 0] * wx + Tvw[1, 1] * wy + Tvw[1, 2] * wz
+            dvz = Tvw[2, 0] * wx + Tvw[2, 1] * wy + Tvw[2, 2] * wz
+            t = t0 + jitter[r, c] * step_mm
+            acc = 0.0
+            while t < t1:
+                acc += _trilinear(vol, ov[0] + t * dvx, ov[1] + t * dvy, ov[2] + t * dvz)
+                t += step_mm
+            out[r, c] += acc * step_mm
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _ycyl_interval(o, d, cx, cz, R, y0, up):
+    """Ray interval inside {(x-cx)^2+(z-cz)^2 <= R^2, y >= y0 (up) or y <= y0}; (t0, t1), t0 >= t1 if none."""
+    ox = o[0] - cx
+    oz = o[2] - cz
+    a = d[0] * d[0] + d[2] * d[2]
+    if a < 1e-12:
+        return 1.0, 0.0
+    b = 2.0 * (ox * d[0] + oz * d[2])
+    c = ox * ox + oz * oz - R * R
+    disc = b * b - 4 * a * c
+    if disc <= 0:
+        return 1.0, 0.0
+    sq = np.sqrt(disc)
+    t0 = (-b - sq) / (2 * a)
+    t1 = (-b + sq) / (2 * a)
+    if abs(d[1]) > 1e-12:
+        th = (y0 - o[1]) / d[1]
+        inside_after = (d[1] > 0) == up       # y >= y0 for t > th when d_y > 0
+        if inside_after:
+            t0 = max(t0, th)
+        else:
+            t1 = min(t1, th)
+    else:
+        if (o[1] >= y0) != up:
+            return 1.0, 0.0
+    return t0, t1
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _soft_tissue(S, Kinv, Rt, ss, Tf, Tt, thigh, shank, knee_c, knee_r, out):
+    """Path length (mm) through the soft-tissue envelope for every sub-pixel ray, into ``out``.
+
+    ``Tf``/``Tt``: (4, 4) model_from_world of femur / tibia. ``thigh``/``shank``:
+    (cx, cz, R, y0) in the femur / tibia frame (thigh: y >= y0, shank: y <= y0).
+    """
+    Hs, Ws = out.shape
+    for r in prange(Hs):
+        v = (r + 0.5) / ss - 0.5
+        of = np.empty(3)
+        df = np.empty(3)
+        ot = np.empty(3)
+        dt = np.empty(3)
+        ts = np.empty(3)
+        te = np.empty(3)
+        for c in range(Ws):
+            u = (c + 0.5) / ss - 0.5
+            wx, wy, wz = _ray_dir(Kinv, Rt, u, v)
+            for k in range(3):
+                of[k] = Tf[k, 0] * S[0] + Tf[k, 1] * S[1] + Tf[k, 2] * S[2] + Tf[k, 3]
+                df[k] = Tf[k, 0] * wx + Tf[k, 1] * wy + Tf[k, 2] * wz
+                ot[k] = Tt[k, 0] * S[0] + Tt[k, 1] * S[1] + Tt[k, 2] * S[2] + Tt[k, 3]
+                dt[k] = Tt[k, 0] * wx + Tt[k, 1] * wy + Tt[k, 2] * wz
+            ts[0], te[0] = _ycyl_interval(of, df, thigh[0], thigh[1], thigh[2], thigh[3], True)
+            ts[1], te[1] = _ycyl_interval(ot, dt, shank[0], shank[1], shank[2], shank[3], False)
+            # knee sphere (world)
+            ox = S[0] - knee_c[0]
+            oy = S[1] - knee_c[1]
+            oz = S[2] - knee_c[2]
+            b = ox * wx + oy * wy + oz * wz
+            cc = ox * ox + oy * oy + oz * oz - knee_r * knee_r
+            disc = b * b - cc
+            if disc > 0:
+                sq = np.sqrt(disc)
+                ts[2] = -b - sq
+                te[2] = -b + sq
+            else:
+                ts[2] = 1.0
+                te[2] = 0.0
+            # union length of up to three intervals
+            for i in range(3):
+                for j in range(2 - i):
+                    if ts[j] > ts[j + 1]:
+                        ts[j], ts[j + 1] = ts[j + 1], ts[j]
+                        te[j], te[j + 1] = te[j + 1], te[j]
+            total = 0.0
+            cur_s = 0.0
+            cur_e = -1e30
+            have = False
+            for i in range(3):
+                if te[i] <= ts[i]:
+                    continue
+                if not have:
+                    cur_s, cur_e, have = ts[i], te[i], True
+                elif ts[i] <= cur_e:
+                    if te[i] > cur_e:
+                        cur_e = te[i]
+                else:
+                    total += cur_e - cur_s
+                    cur_s, cur_e = ts[i], te[i]
+            if have:
+                total += cur_e - cur_s
+            out[r, c] = total
+
+
+def _inv(T):
+    T = np.asarray(T, float)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia):
+    """Soft-tissue envelope (mm, scaled with the knee) for one pair of poses.
+
+    A knee sphere of radius ``R_thigh`` centred on the femur-frame point
+    ``(-4, 0, 0)`` (near the condyle axis); the thigh cylinder (radius R_thigh,
+    axis along femoral y through the sphere centre) for femoral y >= 0, the shank
+    cylinder (radius R_shank < R_thigh, axis along tibial y through the sphere
+    centre) below it. Both cylinders end in the sphere's equatorial planes, so
+    the envelope has no step edges.
+    """
+    s = knee.shape.scale
+    r_thigh, r_shank = 60.0 * s, 52.0 * s
+    c_f = np.array([-4.0 * s, 0.0, 0.0])
+    c_w = T_world_from_femur[:3, :3] @ c_f + T_world_from_femur[:3, 3]
+    Tt_inv = _inv(T_world_from_tibia)
+    c_t = Tt_inv[:3, :3] @ c_w + Tt_inv[:3, 3]
+    thigh = np.array([c_f[0], c_f[2], r_thigh, c_f[1]])     # cx, cz, R, y0 (y >= y0)
+    shank = np.array([c_t[0], c_t[2], r_shank, c_t[1]])     # cx, cz, R, y0 (y <= y0)
+    return thigh, shank, c_w, r_thigh
+
+
+def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, *,
+                   supersample: int = 2, step_mm: float = 0.4, soft_tissue: bool = True) -> np.ndarray:
+    """Total attenuation ``sum mu L`` (dimensionless) per sub-pixel ray.
+
+    Returns
+    -------
+    (H * supersample, W * supersample) float64.
+    """
+    ss = int(supersample)
+    Hs, Ws = camera.height_px * ss, camera.width_px * ss
+    out = np.zeros((Hs, Ws))
+    S = camera.source_world_mm.astype(np.float64)
+    Kinv = np.linalg.inv(camera.K)
+    Rt = np.ascontiguousarray(camera.R.T)
+    jitter = rng.random((Hs, Ws))
+    for bone, T in poses.items():
+        vol = knee.volumes[bone]
+        mu = hu_to_mu_per_mm(vol.voxels_hu) - np.float32(MU_SOFT_PER_MM)
+        np.maximum(mu, 0.0, out=mu)
+        Tvw = vol.T_voxel_from_model @ _inv(T)
+        _march_bone(np.ascontiguousarray(mu), Tvw, S, Kinv, Rt, ss, float(step_mm), jitter, out)
+    if soft_tissue and "femur" in poses and "tibia" in poses:
+        L = np.zeros((Hs, Ws))
+        Tf, Tt = poses["femur"], poses["tibia"]
+        thigh, shank, p_knee, kr = _soft_geometry(knee, Tf, Tt)
+        _soft_tissue(S, Kinv, Rt, ss, _inv(Tf), _inv(Tt), thigh, shank, p_knee, kr, L)
+        out += MU_SOFT_PER_MM * L
+    return out
+
+
+def simulate_radiograph(knee, poses: dict, camera: Camera, rng: np.random.Generator, *,
+                        supersample: int = 2, step_mm: float = 0.4, soft_tissue: bool = True,
+                        photons: float = 4000.0, scatter_fraction: float = 0.06, heel: float = 0.08,
+                        blur_px: float = 0.7, read_noise_gray: float = 1.0, noise: bool = True,
+                        fov_circle: bool = True, gamma: float = 0.7) -> np.ndarray:
+    """Simulated 8-bit fluoroscopy frame, bone dark on a bright background.
+
+    Parameters
+    ----------
+    knee : :class:`core.phantom.shapes.Knee`.
+    poses : bone -> (4, 4) ``T_world_from_model``.
+    camera : the view.
+    rng : random generator (jitter and noise).
+    supersample : rays per pixel along each axis.
+    step_mm : ray-marching step.
+    soft_tissue : add the soft-tissue envelope.
+    photons : quanta per pixel in air (Poisson noise); ``noise=False`` disables noise.
+    scatter_fraction, heel : scatter (low-pass) fraction; heel-effect intensity gradient along v.
+    blur_px : Gaussian blur sigma in pixels.
+    fov_circle : black outside a centred circle of diameter 0.96 W.
+    gamma : display gamma of the log-domain window.
+
+    Returns
+    -------
+    (H, W) uint8.
+    """
+    H, W = camera.height_px, camera.width_px
+    ss = int(supersample)
+    p = line_integrals(knee, poses, camera, rng, supersample=ss, step_mm=step_mm, soft_tissue=soft_tissue)
+    I = np.exp(-p)
+    I = I.reshape(H, ss, W, ss).mean(axis=(1, 3))
+    v = (np.arange(H) + 0.5) / H - 0.5
+    I *= (1.0 - heel * v)[:, None]
+    if scatter_fraction > 0:
+        I += scatter_fraction * gaussian_filter(I, sigma=W / 10.0, mode="nearest")
+    if blur_px > 0:
+        I = gaussian_filter(I, sigma=blur_px, mode="nearest")
+    if noise and photons > 0:
+        I = rng.poisson(np.maximum(I, 0) * photons) / float(photons)
+    pm = -np.log(np.maximum(I, 0.5 / max(photons, 1.0)))
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = np.hypot(xx - (W - 1) / 2.0, yy - (H - 1) / 2.0)
+    inside = r <= 0.48 * W if fov_circle else np.ones((H, W), bool)
+    ref = pm[inside]
+    lo = float(np.percentile(ref, 1.0))
+    hi = float(np.percentile(ref, 99.9)) * 1.05
+    x = np.clip((pm - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    g = 255.0 * (1.0 - x) ** gamma
+    if noise and read_noise_gray > 0:
+        g += rng.normal(0.0, read_noise_gray, g.shape)
+    if fov_circle:
+        edge = np.clip((0.48 * W - r) / 1.5 + 0.5, 0.0, 1.0)
+        g *= edge
+    return np.clip(np.rint(g), 0, 255).astype(np.uint8)
