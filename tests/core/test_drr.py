@@ -104,9 +104,9 @@ def test_box_equals_analytic_chord(method):
     np.testing.assert_allclose(got, MU_BONE * chord, rtol=0.02)
 
 
-@pytest.mark.parametrize("W", [128, 256])
-def test_splat_agrees_with_raymarch(bone, W):
-    f_px = 0.6 * W * 1000.0 / 90.0                        # bone ~60 % of the image height
+@pytest.mark.parametrize("W,f_px", [(128, 853.0), (256, 1707.0)])
+def test_splat_agrees_with_raymarch(bone, W, f_px):
+    # bone ~60 % of the image height; 1 mm voxels project to 0.85 / 1.7 px (supersampled)
     cam = _camera(W, f_px)
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
     a = render_drr([bone], [T], cam, method="raymarch")
@@ -115,6 +115,22 @@ def test_splat_agrees_with_raymarch(bone, W):
     rel = np.mean(np.abs(s[m] - a[m]) / a[m])
     assert rel < 0.05, rel
     assert abs(s.sum() / a.sum() - 1) < 0.02
+
+
+def test_coarse_splat_level_agrees_with_full_resolution(bone, monkeypatch):
+    import core.drr as drr_mod
+    cam = _camera(64, 300.0)                               # 1 mm voxels project to 0.3 px
+    T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
+    lev, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
+    assert lev is bone.splat_levels[1] and len(lev.weight_mm3) < bone.n_voxels / 5
+    coarse = render_drr([bone], [T], cam, method="splat")
+    monkeypatch.setattr(drr_mod, "_SPLAT_MAX_FOOTPRINT_PX", 0.01)
+    fine = render_drr([bone], [T], cam, method="splat", supersample=1)
+    ray = render_drr([bone], [T], cam, method="raymarch")
+    m = ray > 0.1 * ray.max()
+    assert np.mean(np.abs(coarse[m] - fine[m]) / fine[m]) < 0.03
+    assert np.mean(np.abs(coarse[m] - ray[m]) / ray[m]) < 0.08     # 30-px bone: edge pixels dominate
+    assert abs(coarse.sum() / ray.sum() - 1) < 0.02
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -208,3 +224,18 @@ def test_from_volume_threshold_mask_and_centre():
     np.testing.assert_allclose(bm.bbox_model_mm.max(0), [15, 15, 15])
     with pytest.raises(ValueError):
         DrrBone.from_volume(Volume.from_spacing(np.zeros((4, 4, 4), np.float32), [1, 1, 1]))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_same_output_with_any_thread_count(bone, method):
+    import numba
+    cam = _camera(128, 1200.0)
+    T = tf.perturb_about(tf.translation_pose([0, 0, 1000.0]), [0, 0, 0, 60, 30, 0], [0, 0, 1000.0])
+    n0 = numba.get_num_threads()
+    try:
+        ref = render_drr([bone], [T], cam, method=method)
+        numba.set_num_threads(1)
+        one = render_drr([bone], [T], cam, method=method)
+    finally:
+        numba.set_num_threads(n0)
+    assert np.array_equal(ref, one)
