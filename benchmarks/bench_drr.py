@@ -1,15 +1,18 @@
 """DRR speed per bone at 128^2, 256^2, 512^2 for ray marching and splatting.
 
-Run: ``python benchmarks/bench_drr.py [--runs 30]``. Prints the median ms of
-``--runs`` renders after warm-up, and the mean relative difference between the
-two methods in the bone area. Targets (2-core machine): one bone at 256^2 <= 2 ms
+Run: ``python benchmarks/bench_drr.py [--runs 30] [--bone auto|phantom|synthetic]``.
+Prints the median (and min) ms of ``--runs`` renders after warm-up, and the mean
+relative difference between the two methods in the bone area (pixels above 10 %
+of the maximum). Targets (2-core machine): one bone at 256^2 <= 2 ms
 by splatting, <= 20 ms by ray marching.
 
-The bone is a synthetic distal femur (core.phantom's, if that module offers a
-femur volume; else built here): a hollow cortical cylinder shaft plus an
-ellipsoidal condylar end with a cortical shell and cancellous interior, 0.8 mm
-voxels, a few 100k bone voxels; seen from 1000 mm with the bone filling ~60 %
-of the image height.
+Bones: core.phantom's femur and tibia (0.8 mm voxels, 200-300k bone voxels),
+at their neutral pose in its medio-lateral camera (source 1100 mm from the
+knee, each bone ~55 % of the image height); or (``--bone synthetic``, or when
+core.phantom is absent) a synthetic distal femur built here: a hollow cortical
+cylinder shaft plus an ellipsoidal condylar end with a cortical shell and
+cancellous interior, 0.8 mm voxels, 342k bone voxels, seen from 1000 mm and
+filling ~60 % of the image height.
 """
 from __future__ import annotations
 
@@ -61,7 +64,8 @@ def bench_pose(distance_mm: float = 1000.0) -> np.ndarray:
     return tf.make_pose(R, [5.0, 10.0, distance_mm])
 
 
-def median_ms(fn, runs: int) -> float:
+def median_ms(fn, runs: int) -> tuple[float, float]:
+    """(median, min) ms of ``runs`` calls after 3 warm-up calls."""
     for _ in range(3):
         fn()
     ts = []
@@ -69,36 +73,58 @@ def median_ms(fn, runs: int) -> float:
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(ts))
+    return 1000.0 * float(np.median(ts)), 1000.0 * float(np.min(ts))
+
+
+def _cases(source: str):
+    """[(label, DrrBone, T_world_from_model, Camera at 512 px)]."""
+    if source in ("auto", "phantom"):
+        try:
+            from core.phantom import make_knee, make_setup
+        except ImportError:
+            if source == "phantom":
+                raise
+        else:
+            knee = make_knee(voxel_size_mm=0.8)
+            cam = make_setup("ml", image_size_px=512).cameras[0]
+            return [(f"phantom {b}", DrrBone.from_volume(knee.volumes[b], name=b), np.eye(4), cam)
+                    for b in ("femur", "tibia")]
+    vol = bone_like_volume()
+    return [("synthetic femur", DrrBone.from_volume(vol, name="femur"), bench_pose(), bench_camera(512))]
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=30)
+    ap.add_argument("--bone", choices=("auto", "phantom", "synthetic"), default="auto",
+                    help="core.phantom's knee (auto: if available) or the synthetic femur built here")
     args = ap.parse_args(argv)
+    import os
 
-    t0 = time.perf_counter()
-    vol = bone_like_volume()
-    bone = DrrBone.from_volume(vol)
-    print(f"volume {vol.shape} @ {vol.spacing_mm[0]:.2f} mm, {bone.n_voxels} bone voxels, "
-          f"DrrBone.from_volume + build {time.perf_counter() - t0:.2f} s; "
-          f"splat levels: {[len(l.weight_mm3) for l in bone.splat_levels]}")
-    cam0 = bench_camera(512)
-    T = bench_pose()
     import numba
-    print(f"numba threads: {numba.get_num_threads()}; runs per figure: {args.runs} (median, after warm-up)")
-    print(f"{'size':>6} {'bbox px':>9} {'raymarch ms':>12} {'splat ms':>9} {'splat vs raymarch':>18}")
-    for W in (128, 256, 512):
-        cam = cam0.scaled(W / 512)
-        box = projected_bbox(bone, T, cam)
-        out = np.zeros(cam.shape, np.float32)
-        rm = median_ms(lambda: render_drr([bone], [T], cam, method="raymarch", out=out), args.runs)
-        sp = median_ms(lambda: render_drr([bone], [T], cam, method="splat", out=out), args.runs)
-        a = render_drr([bone], [T], cam, method="raymarch")
-        b = render_drr([bone], [T], cam, method="splat")
-        m = a > 0.1 * a.max()
-        rel = float(np.mean(np.abs(b[m] - a[m]) / a[m]))
-        print(f"{W:>4}^2 {(box[2]-box[0])*(box[3]-box[1]):>9d} {rm:>12.2f} {sp:>9.2f} {100*rel:>16.1f} %")
+    t0 = time.perf_counter()
+    cases = _cases(args.bone)
+    print(f"bones built in {time.perf_counter() - t0:.1f} s; numba threads {numba.get_num_threads()}; "
+          f"{args.runs} runs per figure after warm-up; load average before: {os.getloadavg()[0]:.2f}")
+    print(f"{'bone':>16} {'size':>6} {'bbox px':>8} {'raymarch ms':>18} {'splat ms':>16} {'splat vs ray':>13}")
+    print(f"{'':>16} {'':>6} {'':>8} {'median (min)':>18} {'median (min)':>16} {'mean rel diff':>13}")
+    for label, bone, T, cam0 in cases:
+        for W in (128, 256, 512):
+            cam = cam0.scaled(W / cam0.width_px)
+            box = projected_bbox(bone, T, cam)
+            out = np.zeros(cam.shape, np.float32)
+            rm = median_ms(lambda: render_drr([bone], [T], cam, method="raymarch", out=out), args.runs)
+            sp = median_ms(lambda: render_drr([bone], [T], cam, method="splat", out=out), args.runs)
+            a = render_drr([bone], [T], cam, method="raymarch")
+            b = render_drr([bone], [T], cam, method="splat")
+            m = a > 0.1 * a.max()
+            rel = float(np.mean(np.abs(b[m] - a[m]) / a[m]))
+            print(f"{label:>16} {W:>4}^2 {(box[2] - box[0]) * (box[3] - box[1]):>8d} "
+                  f"{rm[0]:>9.2f} ({rm[1]:>6.2f}) {sp[0]:>7.2f} ({sp[1]:>6.2f}) {100 * rel:>11.1f} %")
+        print(f"{label:>16}: {bone.n_voxels} bone voxels, splat point lists "
+              f"{[len(lv.weight_mm3) for lv in bone.splat_levels]} + pairs "
+              f"{[len(lv.weight_mm3) for lv in bone.splat_pairs]}")
+    print(f"load average after: {os.getloadavg()[0]:.2f} (2 cores; figures are unreliable when it is > 1)")
 
 
 if __name__ == "__main__":
