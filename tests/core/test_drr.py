@@ -239,3 +239,31 @@ def test_same_output_with_any_thread_count(bone, method):
     finally:
         numba.set_num_threads(n0)
     assert np.array_equal(ref, one)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_oblique_anisotropic_affine_ball(method):
+    """A flipped, rotated, anisotropic voxel grid renders the same physical ball."""
+    r_mm = 8.0
+    sp = np.array([0.45, 0.6, 0.5])
+    Q = tf.pose_from_params([0, 0, 0, 20, -35, 50])[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    n = np.array([44, 34, 40])
+    A = np.eye(4)
+    A[:3, :3] = Q @ np.diag(sp)
+    A[:3, 3] = -A[:3, :3] @ ((n - 1) / 2) + [1.0, -0.5, 2.0]          # ball centre at (1, -0.5, 2) model mm
+    ss = 3
+    g = [((np.arange(k * ss) + 0.5) / ss - 0.5) for k in n]
+    I, J, K = np.meshgrid(*g, indexing="ij")
+    P = np.stack([I, J, K], -1) @ A[:3, :3].T + A[:3, 3] - [1.0, -0.5, 2.0]
+    frac = ((P ** 2).sum(-1) <= r_mm ** 2).reshape(n[0], ss, n[1], ss, n[2], ss).mean(axis=(1, 3, 5))
+    vol = Volume((-1000.0 + 2000.0 * frac).astype(np.float32), A)
+    b = DrrBone.from_volume(vol, threshold_hu=-999.9)
+    np.testing.assert_allclose(b.centre_model_mm, [1.0, -0.5, 2.0], atol=0.02)
+    cam = _camera(128, 2500.0)
+    T = tf.translation_pose([0.0, 0.0, 1000.0])
+    img = render_drr([b], [T], cam, method=method)
+    c_cam = tf.apply(T, b.centre_model_mm)
+    cu, cv = cam.project(c_cam[None])[0]
+    uv = np.round(np.array([[cu, cv], [cu + 6, cv], [cu, cv - 9], [cu - 7, cv + 7]]))
+    expect = MU_BONE * _chord_ball(cam, uv, c_cam, r_mm)
+    np.testing.assert_allclose(img[uv[:, 1].astype(int), uv[:, 0].astype(int)], expect, rtol=0.02)
