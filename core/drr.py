@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit, prange
 
 from core.camera import Camera
-from core.volume import MU_WATER_PER_MM, Volume
+from core.volume import MU_WATER_PER_MM, Volume, hu_to_mu_per_mm
 
 __all__ = [
     "DrrBone", "projected_bbox", "combined_bbox", "render_drr",
@@ -92,8 +92,8 @@ class DrrBone:
 
     @classmethod
     def from_volume(cls, vol: Volume, *, threshold_hu: float | None = None,
-                    mu_water_per_mm: float = MU_WATER_PER_MM, n_splat_levels: int = 3,
-                    name: str = "") -> "DrrBone":
+                    mu_water_per_mm: float = MU_WATER_PER_MM, subtract_hu: float | None = None,
+                    n_splat_levels: int = 3, name: str = "") -> "DrrBone":
         """Prepare a bone from its CT sub-volume.
 
         Parameters
@@ -102,11 +102,16 @@ class DrrBone:
         threshold_hu : voxels below it contribute 0 (default
             :data:`DEFAULT_THRESHOLD_HU`; pass e.g. -1000 to keep everything).
         mu_water_per_mm : attenuation of water (1/mm) for the HU -> mu conversion.
+        subtract_hu : optional: render ``max(mu - mu(subtract_hu), 0)``, the bone's
+            contrast against the soft tissue it displaces (e.g. 40 HU); default
+            None renders mu itself.
         n_splat_levels : number of splat point lists (full, 2x, 4x, ... blocks).
         name : label (e.g. 'femur').
         """
         thr = DEFAULT_THRESHOLD_HU if threshold_hu is None else float(threshold_hu)
         mu = vol.mu_per_mm(mu_water_per_mm)
+        if subtract_hu is not None:
+            mu = np.maximum(mu - hu_to_mu_per_mm(np.float32(subtract_hu), mu_water_per_mm), 0.0)
         mu = np.where(vol.voxels_hu >= thr, mu, 0.0).astype(np.float32)
         nz = np.nonzero(mu > 0)
         if len(nz[0]) == 0:

@@ -222,6 +222,9 @@ def test_from_volume_threshold_mask_and_centre():
     assert bm.bbox_model_mm.shape == (8, 3)
     np.testing.assert_allclose(bm.bbox_model_mm.min(0), [4, 4, 4])
     np.testing.assert_allclose(bm.bbox_model_mm.max(0), [15, 15, 15])
+    np.testing.assert_allclose(bm.mu_per_mm.max(), MU_BONE, rtol=1e-6)
+    bs = DrrBone.from_volume(Volume.from_spacing(hu, [sp] * 3, mask=mask), subtract_hu=50.0)
+    np.testing.assert_allclose(bs.mu_per_mm.max(), MU_BONE - 1.05 * MU_WATER_PER_MM, rtol=1e-5)
     with pytest.raises(ValueError):
         DrrBone.from_volume(Volume.from_spacing(np.zeros((4, 4, 4), np.float32), [1, 1, 1]))
 
