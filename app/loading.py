@@ -109,6 +109,44 @@ def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
         p = p / "trial.toml"
     trial = load_trial(p)
     tl = trial.timeline()
+    key = _resource_key(trial)
+    cached = _RES_CACHE.get(key)
+    if cached is not None:
+        res, centres = cached
+        res = Resources(dict(res.drr_bones), dict(res.meshes), dict(res.acs), list(res.messages))
+        centres = dict(centres)
+    else:
+        res, centres = _build_resources(trial)
+        _RES_CACHE.clear()  # keep one trial's resources (volumes can be large)
+        _RES_CACHE[key] = (res, dict(centres))
+    cams = {c.name: c.camera for c in trial.cameras}
+    state = SessionState(trial.bone_names, trial.camera_names, tl.times_s, trial=trial,
+                         centres_model_mm=centres, cameras=cams, camera_frames=tl.camera_frames,
+                         side=trial.side, trial_path=str(Path(trial.path).resolve()))
+    for b in trial.bone_names:
+        state.set_default_pose(b, default_pose_for(list(cams.values()), centres[b]))
+    if init_dir is not None:
+        load_init_dir(state, init_dir)
+    state.dirty = False
+    return state, res
+
+
+_RES_CACHE: dict = {}
+
+
+def _resource_key(trial) -> tuple:
+    """Trial file + every bone file with its modification time and size."""
+    parts = [str(Path(trial.path).resolve())]
+    for b in trial.bones:
+        for f in (b.volume_path, b.mesh_path, b.mask_path):
+            if f is not None and Path(f).exists():
+                st = Path(f).stat()
+                parts.append((str(f), st.st_mtime_ns, st.st_size))
+    return tuple(parts)
+
+
+def _build_resources(trial) -> tuple[Resources, dict]:
+    """DRR bones, meshes, ACS and nudge centres of a trial (the slow part of opening)."""
     res = Resources()
     centres = {}
     for b in trial.bone_names:
@@ -144,16 +182,7 @@ def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
                     res.acs[b] = np.asarray(getattr(anatomy, fn)(res.meshes[b], trial.side), float)
                 except Exception as exc:  # noqa: BLE001 - ACS fitting is best-effort for display
                     res.messages.append(f"{b} ACS: {exc}")
-    cams = {c.name: c.camera for c in trial.cameras}
-    state = SessionState(trial.bone_names, trial.camera_names, tl.times_s, trial=trial,
-                         centres_model_mm=centres, cameras=cams, camera_frames=tl.camera_frames,
-                         side=trial.side, trial_path=str(Path(trial.path).resolve()))
-    for b in trial.bone_names:
-        state.set_default_pose(b, default_pose_for(list(cams.values()), centres[b]))
-    if init_dir is not None:
-        load_init_dir(state, init_dir)
-    state.dirty = False
-    return state, res
+    return res, centres
 
 
 def load_init_dir(state: SessionState, init_dir) -> list[str]:

@@ -125,6 +125,7 @@ class MainWindow(QMainWindow):
         self.journal: Journal | None = None
         self.session_path: Path | None = None
         self.runner = None
+        self.config_override = None  # a core.tracking.TrackingConfig used instead of the panel's (scripts, tests)
         self.scene_view = None
         self.plots = None
         self._docks: list[QDockWidget] = []
@@ -505,7 +506,7 @@ class MainWindow(QMainWindow):
         self._build_views()
         self._add_recent(state.trial_path)
         self.setWindowTitle(f"kneetrack — {Path(state.trial_path).parent.name}"
-                            + (f" — {self.session_path.name}" if self.session_path else ""))
+                            + (f" — {self.session_path.name}" if self.session_path else "") + "[*]")
         msg = f"opened {state.trial_path}: {len(state.camera_names)} camera(s), {len(state.bone_names)} bone(s), " \
               f"{state.n_instants} instants"
         if recovered:
@@ -625,7 +626,7 @@ class MainWindow(QMainWindow):
         return cfg
 
     def _config_for_run(self):
-        cfg = self._tracking_config()
+        cfg = self.config_override or self._tracking_config()
         if self.runner.config is None or self.runner.config != cfg:
             self.runner.config = cfg
         return cfg

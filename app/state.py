@@ -383,15 +383,16 @@ class SessionState:
         self._set_dirty(True)
 
     def toggle_keyframe(self, i: int | None = None) -> None:
+        """Toggle a keyframe; setting one also fixes the displayed pose of every
+        bone that has none there (one undo step)."""
         i = self.current_index if i is None else i
+        self.begin_group("keyframe")
         if i not in self.keyframes:
-            # a keyframe holds a pose for every bone: fix the displayed ones
-            self.begin_group("keyframe")
             for b in self.bone_names:
                 if not self.has_pose(b, i):
                     self.set_pose(b, i, self.display_pose(b, i), status=InstantStatus.EDITED)
-            self.end_group()
         self.set_keyframe(i, i not in self.keyframes)
+        self.end_group()
 
     def _apply_keyframe(self, i: int, on: bool) -> None:
         if on:

@@ -1,0 +1,72 @@
+"""Background registration: optimise one instant, track, cancel mid-run."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.loading import feature_reason
+from app.state import InstantStatus, RunStatus
+
+pytestmark = pytest.mark.skipif(feature_reason("tracking") is not None,
+                                reason=f"core.tracking not available: {feature_reason('tracking')}")
+
+
+def _quick(w):
+    """A tiny budget: these tests check the GUI wiring, not registration accuracy."""
+    from core.tracking import LevelConfig, TrackingConfig
+    w.reg_panel.speed.setCurrentText("quick")
+    w.config_override = TrackingConfig(levels=(LevelConfig(0.25, "cmaes", 40, 1.0, "splat"),
+                                               LevelConfig(0.5, "powell", 30, 0.3, "splat")))
+
+
+def test_optimise_this_instant_in_background(make_window, small_trial, qtbot):
+    from core.io.tra import read_tra
+    w = make_window(small_trial)
+    _quick(w)
+    st = w.state
+    truth = {b: read_tra(small_trial / "truth" / f"{b}.tra") for b in st.bone_names}
+    # start from a pose nudged 2 mm off the truth at instant 1
+    st.set_current(1)
+    for b in st.bone_names:
+        st.set_pose(b, 1, truth[b][1], status=InstantStatus.EDITED)
+    st.set_active_bone("femur")
+    st.nudge(0, +1, coarse=False)
+    st.nudge(1, +1, coarse=True)
+    T_start = st.display_poses(1)
+    with qtbot.waitSignal(w.runner.finished, timeout=120000) as blocker:
+        w.optimise_instant()
+        assert st.run_status == RunStatus.RUNNING
+        assert not w.reg_panel.optimise_btn.isEnabled() and w.reg_panel.cancel_btn.isEnabled()
+    cancelled, error = blocker.args
+    assert not cancelled and error == ""
+    assert st.run_status == RunStatus.IDLE
+    for b in st.bone_names:
+        assert st.status[b][1] == InstantStatus.AUTOMATIC and np.isfinite(st.scores[b][1])
+        assert not np.allclose(st.poses[b][1], T_start[b])  # the optimiser moved it
+    # the registration is one undoable step
+    assert st.undo_label() == "registration"
+    st.undo()
+    assert st.status["femur"][1] == InstantStatus.EDITED
+
+
+def test_cancel_mid_run_leaves_consistent_state(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    _quick(w)
+    st = w.state
+    seen = []
+    w.runner.progress.connect(lambda d, t, m: seen.append(d))
+    w.runner.progress.connect(lambda d, t, m: d >= 2 and w.cancel_run())
+    with qtbot.waitSignal(w.runner.finished, timeout=120000) as blocker:
+        w.track("forward")
+    cancelled, error = blocker.args
+    assert cancelled and error == ""
+    assert st.run_status == RunStatus.IDLE
+    done = [i for i in range(st.n_instants) if st.status["femur"][i] == InstantStatus.AUTOMATIC]
+    assert 1 <= len(done) < st.n_instants
+    for i in range(st.n_instants):  # every instant fully updated (all bones) or untouched
+        assert st.status["femur"][i] == st.status["tibia"][i]
+        assert st.has_pose("femur", i) == st.has_pose("tibia", i)
+    # the keyframe pose at instant 0 was kept (hand-set), and got a score
+    assert st.status["femur"][0] == InstantStatus.EDITED and np.isfinite(st.scores["femur"][0])
+    # the window is usable again
+    assert w.reg_panel.fwd_btn.isEnabled() and not w.reg_panel.cancel_btn.isEnabled()

@@ -1,0 +1,180 @@
+"""Main window: open, scrub, nudge with keys, drag, undo/redo, keyframes, flags."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from qtpy.QtCore import Qt
+
+from app.state import InstantStatus
+
+
+def test_open_trial_shows_views(make_window, small_trial):
+    w = make_window(small_trial)
+    st = w.state
+    assert st.n_instants == 4 and st.bone_names == ["femur", "tibia"]
+    assert len(w.views) == len(st.camera_names) == 1
+    v = w.views[0]
+    v.render_now("splat")
+    assert v.last_image is not None and v.last_image.shape == (256, 256, 3)
+    # init file: instant 0 is a hand-set keyframe, the rest untracked
+    assert 0 in st.keyframes
+    assert [int(s) for s in st.instant_statuses()] == [InstantStatus.EDITED] + [InstantStatus.UNTRACKED] * 3
+    # the overlay is really drawn: coloured pixels where the bones are
+    img = v.last_image.astype(int)
+    assert (np.abs(img[:, :, 0] - img[:, :, 2]) > 40).sum() > 200
+    assert v.renderer.fallback_label == ""  # core.drr renders the DRR
+
+
+def test_scrub_with_keys_and_timeline(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    v = w.views[0]
+    qtbot.keyClick(v, Qt.Key_Right)
+    assert w.state.current_index == 1
+    qtbot.keyClick(v, Qt.Key_End)
+    assert w.state.current_index == 3
+    bar = w.timeline.bar
+    qtbot.mouseClick(bar, Qt.LeftButton, pos=bar.rect().center() - bar.rect().center() * 0.9)
+    assert w.state.current_index == 0
+    # held pose shown at an untracked instant
+    w.state.set_current(2)
+    assert not w.state.has_pose("femur", 2)
+    np.testing.assert_allclose(w.state.display_pose("femur"), w.state.poses["femur"][0])
+
+
+def test_nudge_keys_change_state_and_overlay_then_undo(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    st, v = w.state, w.views[0]
+    v.render_now("splat")
+    img0 = v.last_image.copy()
+    T0 = st.pose("femur").copy()
+    cam = st.cameras[st.nudge_camera]
+    qtbot.keyClick(v, Qt.Key_D)  # +x in camera axes, 0.5 mm
+    T1 = st.pose("femur")
+    d_cam = cam.R @ (T1[:3, 3] - T0[:3, 3])
+    np.testing.assert_allclose(d_cam, [0.5, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(T1[:3, :3], T0[:3, :3], atol=1e-12)
+    qtbot.keyClick(v, Qt.Key_D, Qt.ShiftModifier)  # coarse: 2.5 mm more
+    T2 = st.pose("femur")
+    np.testing.assert_allclose(cam.R @ (T2[:3, 3] - T0[:3, 3]), [3.0, 0, 0], atol=1e-9)
+    qtbot.waitUntil(lambda: v.render_count >= 2, timeout=3000)
+    v.render_now("splat")
+    assert np.abs(v.last_image.astype(int) - img0.astype(int)).sum() > 1000  # overlay moved
+    # rotation about the bone centre keeps the centre fixed
+    c0 = st.centre_world_mm("femur")
+    qtbot.keyClick(v, Qt.Key_O)
+    np.testing.assert_allclose(st.centre_world_mm("femur"), c0, atol=1e-9)
+    # undo x3, redo x1
+    for _ in range(3):
+        qtbot.keyClick(v, Qt.Key_Z, Qt.ControlModifier)
+    np.testing.assert_allclose(st.pose("femur"), T0, atol=1e-12)
+    assert not st.can_undo or st.undo_label() != "nudge"
+    qtbot.keyClick(v, Qt.Key_Z, Qt.ControlModifier | Qt.ShiftModifier)
+    np.testing.assert_allclose(st.pose("femur"), T1, atol=1e-12)
+    # Tab switches the active bone; nudges then move the tibia only
+    qtbot.keyClick(v, Qt.Key_Tab)
+    assert st.active_bone == "tibia"
+    Tf = st.pose("femur").copy()
+    qtbot.keyClick(v, Qt.Key_W)
+    np.testing.assert_allclose(st.pose("femur"), Tf)
+
+
+def test_nudge_untracked_instant_marks_edited(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    st = w.state
+    st.set_current(2)
+    qtbot.keyClick(w.views[0], Qt.Key_S)
+    assert st.has_pose("femur", 2) and st.status["femur"][2] == InstantStatus.EDITED
+    assert st.instant_status(2) == InstantStatus.EDITED
+    qtbot.keyClick(w.views[0], Qt.Key_F)
+    assert st.instant_status(2) == InstantStatus.FLAGGED
+    qtbot.keyClick(w.views[0], Qt.Key_M)
+    assert 2 in st.keyframes and st.has_pose("tibia", 2)
+    st.undo()  # keyframe (with the tibia pose it fixed) undone in one step
+    assert 2 not in st.keyframes and not st.has_pose("tibia", 2)
+
+
+def test_mouse_drag_translates_in_plane_one_undo_step(make_window, small_trial):
+    w = make_window(small_trial)
+    st, v = w.state, w.views[0]
+    v.render_now("splat")
+    T0 = st.pose("femur").copy()
+    cam = v._image_camera()
+    uv0 = cam.project(st.centre_world_mm("femur")[None])[0]
+    v.begin_drag(uv0[0], uv0[1])
+    v.drag_to(uv0[0] + 5, uv0[1])
+    v.drag_to(uv0[0] + 10, uv0[1] - 4)
+    v.end_drag()
+    uv1 = cam.project(st.centre_world_mm("femur")[None])[0]
+    np.testing.assert_allclose(uv1 - uv0, [10, -4], atol=1e-6)  # the bone follows the cursor
+    assert st.undo_label() == "drag"
+    st.undo()
+    np.testing.assert_allclose(st.pose("femur"), T0, atol=1e-12)
+    # Ctrl-drag: in-plane rotation, centre projection stays put
+    v.begin_drag(uv0[0] + 20, uv0[1], rotate=True)
+    v.drag_to(uv0[0], uv0[1] + 20)
+    v.end_drag()
+    Tr = st.pose("femur")
+    ang = np.degrees(np.arccos(np.clip((np.trace(Tr[:3, :3].T @ T0[:3, :3]) - 1) / 2, -1, 1)))
+    assert ang == pytest.approx(90.0, abs=1e-6)
+    np.testing.assert_allclose(cam.project(st.centre_world_mm("femur")[None])[0], uv0, atol=1e-6)
+
+
+def test_overlay_modes_and_display_settings(make_window, small_trial):
+    w = make_window(small_trial)
+    st, v = w.state, w.views[0]
+    imgs = {}
+    for mode in ("blend", "edges", "off"):
+        st.update_view(overlay_mode=mode)
+        v.render_now("raymarch")
+        imgs[mode] = v.last_image.copy()
+    grey = imgs["off"]
+    assert np.all(grey[:, :, 0] == grey[:, :, 1])
+    assert (imgs["edges"] != grey).any(axis=2).sum() < (imgs["blend"] != grey).any(axis=2).sum()
+    st.update_view(overlay_mode="off", contrast=2.0)
+    v.render_now()
+    assert v.last_image.std() > grey.std()
+    w.display_panel.mode.setCurrentText("edges")
+    assert st.view.overlay_mode == "edges"
+
+
+def test_joint_mode_nudges_tibia_in_grood_suntay(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    if w.joint_reason():
+        pytest.skip(f"joint coordinates not available: {w.joint_reason()}")
+    from core.kinematics import grood_suntay
+    st = w.state
+    acs_f, acs_t = w.resources.acs["femur"], w.resources.acs["tibia"]
+    jc0 = grood_suntay(st.pose("femur"), st.pose("tibia"), acs_f, acs_t, st.side).as_array()
+    Tf0 = st.pose("femur").copy()
+    qtbot.keyClick(w.views[0], Qt.Key_G)
+    assert st.joint_mode and st.active_bone == "tibia"
+    qtbot.keyClick(w.views[0], Qt.Key_K)  # flexion +0.5 deg
+    jc1 = grood_suntay(st.pose("femur"), st.pose("tibia"), acs_f, acs_t, st.side).as_array()
+    np.testing.assert_allclose(jc1 - jc0, [0.5, 0, 0, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(st.pose("femur"), Tf0)
+
+
+def test_bad_input_is_one_line_message(make_window, tmp_path):
+    w = make_window()
+    w._guard(w.open_trial, tmp_path / "missing" / "trial.toml")
+    assert w.state is None
+    assert len(w.messages) == 1 and "\n" not in w.messages[0] and "Traceback" not in w.messages[0]
+
+
+def test_help_keys_table_lists_every_binding():
+    from app.main_window import keybindings_markdown, load_keybindings
+    kb = load_keybindings()
+    md = keybindings_markdown(kb)
+    for k in list(kb["nudge"].values()) + list(kb["actions"].values()):
+        assert k in md
+    assert md.startswith("| Key | Action |")
+
+
+def test_unavailable_features_are_disabled_with_tooltip(make_window, small_trial):
+    from app.loading import feature_reason
+    w = make_window(small_trial)
+    for act, feat in ((w.a_demo, "demo"), (w.a_export_lig, "kneemodel")):
+        r = feature_reason(feat)
+        if r:
+            assert not act.isEnabled() and "not available yet" in act.toolTip().lower()
+    assert not w.a_assemble.isEnabled() and "not available yet" in w.a_assemble.toolTip().lower()
