@@ -316,9 +316,12 @@ def tibia_sdf(p: np.ndarray, shape: KneeShape) -> np.ndarray:
     # posterior intercondylar fossa (PCL insertion)
     fossa = _ycyl(p, -d["a"] - 1.0 * sc, 0.0, 8.0 * sc, -0.5 * d["a"], 10.0 * sc, 2.0 * sc)
     out = _smax(out, -fossa, 2.0 * sc)
-    # shaft with a flare into the metaphysis
+    # metaphysis tapering into the shaft
+    meta = _ellipse_cyl(p, 0.05 * d["a"], 0.6 * d["ze"], 0.75 * d["a"], 0.68 * d["c"],
+                        -1.45 * d["a"], -0.6 * d["a"], 4.0 * sc)
+    out = _smin(out, meta, 8.0 * sc)
     shaft = _ycyl(p, 0.1 * d["a"], 0.0, d["rs"], d["y_bot"], -0.5 * d["a"], 1.5 * sc)
-    out = _smin(out, shaft, 14.0 * sc)
+    out = _smin(out, shaft, 12.0 * sc)
     # tibial tuberosity
     out = _smin(out, _sphere(p, (0.75 * d["a"], -1.1 * d["a"], 2.0 * sc), 7.0 * sc), 6.0 * sc)
     # fibula: head fused to the posterolateral tibia, shaft down to the cut
