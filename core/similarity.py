@@ -136,17 +136,30 @@ def detect_fov_mask(image: np.ndarray, *, black_frac: float = 0.05, margin_px: i
 
 
 def _decide_polarity(img: np.ndarray, fov: np.ndarray) -> str:
-    """'dark_bone' if most of the field of view is bright (a radiograph), else 'bright_bone'.
+    """'dark_bone' if the image looks like a radiograph, else 'bright_bone'.
 
-    Rule: inside the FOV, the median intensity above the midpoint of the 1st and
-    99th percentiles means a bright background with dark structures.
+    Rule: bones sit in the middle of the field of view, air and soft tissue at
+    its edge. A radiograph (bone dark) is brighter in the outer ring of the field
+    (the 10 % of its size nearest to its edge or the image border) than inside
+    it; a DRR (bone bright on 0) is darker. When the two means are too close to
+    call, the histogram decides: a median above the midpoint of the 1st and
+    99th percentiles means mostly bright pixels, i.e. a bright background.
     """
-    vals = img[::2, ::2][fov[::2, ::2]]
-    if vals.size < 16:
-        vals = img[fov]
+    H, W = img.shape
+    pad = np.zeros((H + 2, W + 2), np.uint8)
+    pad[1:-1, 1:-1] = fov
+    dist = cv2.distanceTransform(pad, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    width = max(2.0, 0.1 * float(dist.max()))
+    ring = fov & (dist <= width)
+    inner = fov & (dist > width)
+    vals = img[fov]
     if vals.size == 0:
         return "bright_bone"
-    p1, med, p99 = np.percentile(vals, [1, 50, 99])
+    p1, med, p99 = np.percentile(vals[::4] if vals.size > 4000 else vals, [1, 50, 99])
+    if ring.any() and inner.any():
+        diff = float(img[ring].mean() - img[inner].mean())
+        if abs(diff) > 0.02 * max(float(p99 - p1), 1e-12):
+            return "dark_bone" if diff > 0 else "bright_bone"
     return "dark_bone" if med > 0.5 * (p1 + p99) else "bright_bone"
 
 
@@ -156,7 +169,8 @@ def prepare_fixed(image, *, polarity: str = "auto", fov_mask="auto", level_facto
     Parameters
     ----------
     image : (H, W) float or uint8/uint16 radiograph (row 0 = top).
-    polarity : 'auto' (decide from the image, see :func:`_decide_polarity`),
+    polarity : 'auto' (decide from the image: a radiograph is brighter at the
+        edge of its field of view than in its middle, see ``_decide_polarity``),
         'dark_bone' (bone dark: invert) or 'bright_bone' (keep).
     fov_mask : 'auto' (:func:`detect_fov_mask`), None (all pixels), or a bool
         (H, W) array at full or at the level's resolution (True = inside).

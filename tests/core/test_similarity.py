@@ -163,3 +163,17 @@ def test_similarity_registry_and_fixed_type():
     assert f.gx.shape == f.image.shape and f.gy.dtype == np.float32
     with pytest.raises(ValueError):
         prepare_fixed(_drr_like(), polarity="sideways")
+
+
+def test_polarity_auto_when_soft_tissue_fills_most_of_the_field():
+    H, W = 100, 120
+    v, u = np.mgrid[0:H, 0:W]
+    radio = np.ones((H, W), np.float32)                      # air: bright
+    radio[:, 18:102] = 0.6                                   # the leg fills most of the field
+    radio[(np.abs(u - 60) < 9) & (v > 8)] = 0.3              # the bone shaft: dark
+    f = prepare_fixed(radio, fov_mask=None)
+    assert f.polarity == "dark_bone"
+    drr = np.zeros((H, W), np.float32)
+    drr[(np.abs(u - 60) < 9) & (v > 8)] = 1.0                # a DRR of the bone alone
+    assert prepare_fixed(drr, fov_mask=None).polarity == "bright_bone"
+    assert gradient_correlation(f, drr, roi=(40, 0, 80, 100)) > 0.99   # the leg edges lie outside
