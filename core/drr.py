@@ -74,6 +74,11 @@ class DrrBone:
         the rendered bone.
     step_mm : ray-marching step (half the smallest voxel size).
     n_voxels : number of non-zero (bone) voxels.
+    splat_levels : splat point lists of 1x1x1, 2x2x2, 4x4x4 voxel blocks
+        (positions = attenuation-weighted centroids in model mm, weights =
+        mu * volume in mm^2).
+    splat_pairs : point lists of voxel pairs merged along i, j and k (used when
+        that axis is nearly along the rays).
     name : optional label.
     """
 
