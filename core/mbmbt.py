@@ -1,0 +1,371 @@
+"""Multibody model-based tracking (MbMBT) for single-plane fluoroscopy.
+
+Method of ../shared/papers/000 §2.3 (Eq. 1-3), three steps:
+
+1. **Single-body tracking** of femur and tibia (:class:`core.tracking.Tracker`).
+   The ligament-ratio model predicts ``phi = L3D / L2D`` per ligament from the
+   step-1 joint coordinates (deviations from the CT pose) and gives the target
+   lengths ``L3D = phi * L2D`` (``L2D`` measured on the step-1 poses: the
+   projection on the mid-sagittal plane is what a mediolateral view fixes well).
+2. **Two-level multibody registration** per instant: the femur and tibia DRRs
+   are summed into one image scored against the radiograph (GC). Outer
+   optimiser: 11 parameters (6 DOF of the femur, the tibia's DOF except its
+   translation along the camera's optical axis). For each outer candidate an
+   inner Brent search over that tibial translation minimises Eq. (1)
+   ``sum_l (L*_l - L_l)^2 + sum_c S_c^2``.
+3. After step 2 over the trial, cubic polynomials ``F_l(theta_F)`` of each
+   ligament length and ``F_c(theta_F)`` of each compartment's vertical shift
+   ``S_V`` against flexion; then per instant a 12-DOF optimisation of the
+   hybrid objective Eq. (2)-(3)::
+
+       (2 - GC) + E / (E + (|l| + |c|) * delta^2),
+       E = sum_l (L*_l - F_l(theta_F))^2 + sum_c (S*_V,c - F_c(theta_F))^2
+
+   where GC is the *sum* of the horizontal and vertical gradient NCCs (range
+   [-2, 2], as in the papers' Eq. 1; :func:`core.similarity.gradient_correlation`
+   returns their mean, so GC = 2 * mean).
+
+Poses are searched as increments about each bone's attenuation centroid in the
+camera axes (x, y in-plane, z along the optical axis), as in
+:mod:`core.tracking`. Femur and tibia volumes are assumed to come from one CT
+scan (shared scanner frame) unless ``T_femur_from_tibia_ct`` is given.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from core import transforms as tf
+from core.drr import combined_bbox, render_drr
+from core.errors import InputError
+from core.optimize import brent_scalar, minimize
+from core.similarity import gradient_correlation
+
+__all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
+           "mbmbt_params_from_config"]
+
+
+@dataclass(frozen=True)
+class MbmbtParams:
+    """Parameters of steps 2 and 3 (defaults in resources/kneetrack.toml ``[mbmbt]``)."""
+
+    delta_mm: float = 1.0
+    step2_optimizer: str = "cmaes"
+    step2_max_evals: int = 300
+    step3_optimizer: str = "cmaes"
+    step3_max_evals: int = 300
+    search_translation_mm: float = 3.0
+    search_rotation_deg: float = 3.0
+    brent_range_mm: float = 15.0
+    brent_xtol_mm: float = 0.05
+    scale: float = 0.5
+
+    def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        t, r = self.search_translation_mm, self.search_rotation_deg
+        half6 = np.array([t, t, t, r, r, r])
+        half = np.concatenate([half6[list(d)] for d in n_bones_dofs])
+        return -half, half
+
+
+def mbmbt_params_from_config(cfg: dict) -> MbmbtParams:
+    """MbmbtParams from the ``[mbmbt]`` table of :func:`core.config.load_config`."""
+    try:
+        return MbmbtParams(**cfg)
+    except TypeError as exc:
+        raise InputError(f"config: bad [mbmbt] table: {exc}") from None
+
+
+def hybrid_objective(gc_sum: float, E: float, n_terms: int, delta_mm: float) -> float:
+    """Eq. (2): ``(2 - GC) + E / (E + n_terms * delta^2)``.
+
+    Parameters
+    ----------
+    gc_sum : gradient correlation as the sum of the two gradient NCCs ([-2, 2]).
+    E : Eq. (3) model deviation, mm^2.
+    n_terms : number of ligaments + compartments (|l| + |c|).
+    delta_mm : weight parameter delta (mm).
+    """
+    return (2.0 - gc_sum) + E / (E + n_terms * delta_mm ** 2)
+
+
+class KneeTerms:
+    """Fast evaluation of the knee-model quantities for one relative pose.
+
+    Wraps :mod:`core.kneemodel` so the optimisers call one method:
+    :meth:`terms` -> (L3D per ligament (n_l,), S per compartment (n_c,),
+    S_V per compartment (n_c,)) for ``T_femur_from_tibia`` in model frames.
+    """
+
+    def __init__(self, model):
+        from core import kneemodel as km
+        self.model = model
+        self._km = km
+        self.ligaments = list(model.ligaments)
+        self.compartments = ["medial", "lateral"]
+
+    def lengths(self, T_femur_from_tibia: np.ndarray) -> np.ndarray:
+        L = self._km.ligament_lengths_mm(self.model, T_femur_from_tibia)
+        return np.array([float(np.asarray(L[n]).reshape(-1)[0]) for n in self.ligaments])
+
+    def lengths_2d(self, T_femur_from_tibia: np.ndarray) -> np.ndarray:
+        L = self._km.ligament_lengths_2d_mm(self.model, T_femur_from_tibia)
+        return np.array([float(np.asarray(L[n]).reshape(-1)[0]) for n in self.ligaments])
+
+    def terms(self, T_femur_from_tibia: np.ndarray):
+        L = self.lengths(T_femur_from_tibia)
+        cs = self._km.contact_shifts(self.model, T_femur_from_tibia)
+        S = np.array([float(np.asarray(cs[c][0]).reshape(-1)[0]) for c in self.compartments])
+        SV = np.array([float(np.asarray(cs[c][1]).reshape(-1)[0]) for c in self.compartments])
+        return L, S, SV
+
+    def flexion_deg(self, T_femur_from_tibia: np.ndarray) -> float:
+        from core.kinematics import joint_from_relative_pose, relative_acs_pose
+        T = relative_acs_pose(T_femur_from_tibia, self.model.T_femur_from_acs, self.model.T_tibia_from_acs)
+        return float(np.asarray(joint_from_relative_pose(T, self.model.side).flexion_deg).reshape(-1)[0])
+
+
+class MultibodyRegistrar:
+    """Steps 2 and 3 of MbMBT for one single-plane trial.
+
+    Parameters
+    ----------
+    tracker : a :class:`core.tracking.Tracker` of femur and tibia (its DRR
+        bones, prepared radiographs and camera are reused).
+    terms : :class:`KneeTerms` of the subject's knee model.
+    params : :class:`MbmbtParams`.
+    """
+
+    def __init__(self, tracker, terms: KneeTerms, params: MbmbtParams):
+        self.tracker = tracker
+        self.terms = terms
+        self.params = params
+        self.bones = [tracker.drr_bones["femur"], tracker.drr_bones["tibia"]]
+
+    # --- shared pieces ---------------------------------------------------------
+    def _setup(self, index: int, Tf0: np.ndarray, Tt0: np.ndarray):
+        tr = self.tracker
+        views = tr.views_at(index)
+        if len(views) != 1:
+            raise InputError(f"instant {index}: MbMBT needs exactly one view, got {len(views)}")
+        cam_full = tr.trial.camera(views[0])
+        s = self.params.scale
+        cam = cam_full if s == 1.0 else cam_full.scaled(s)
+        fixed = tr.fixed_image(views[0], index, s)
+        pad = int(round((tr.config.roi_margin_px + 2 * self.params.search_translation_mm
+                         * cam_full.focal_length_px[0] / max(np.linalg.norm(cam_full.source_world_mm), 1.0)) * s)) + 2
+        roi = combined_bbox(self.bones, [Tf0, Tt0], cam, margin_px=pad)
+        if roi is None:
+            raise InputError(f"instant {index}: femur and tibia project outside the image")
+        R_axes = cam_full.R.T
+        cf = tf.apply(Tf0, self.bones[0].centre_model_mm)
+        ct = tf.apply(Tt0, self.bones[1].centre_model_mm)
+        return cam, fixed, roi, R_axes, cf, ct
+
+    def _gc_sum(self, cam, fixed, roi, Tf, Tt) -> float:
+        drr = render_drr(self.bones, [Tf, Tt], cam, method="splat", roi=roi)
+        return 2.0 * gradient_correlation(fixed, drr, roi=roi)
+
+    # --- step 2 ------------------------------------------------------------------
+    def inner_tibial_z(self, Tf: np.ndarray, Tt_z0: np.ndarray, axis_world: np.ndarray,
+                       L_target: np.ndarray) -> tuple[float, float]:
+        """Eq. (1): Brent search of the tibial translation along ``axis_world``.
+
+        ``Tt(z) = translate(z * axis_world) @ Tt_z0``. Returns (z_mm, cost_mm2).
+        """
+        T_f_inv = tf.invert(Tf)
+        base = T_f_inv @ Tt_z0
+        d = T_f_inv[:3, :3] @ axis_world
+        T = base.copy()
+        terms = self.terms
+
+        def eq1(z: float) -> float:
+            T[:3, 3] = base[:3, 3] + z * d
+            L, S, _ = terms.terms(T)
+            return float(np.sum((L - L_target) ** 2) + np.sum(S ** 2))
+
+        r = self.params.brent_range_mm
+        z, f, _ = brent_scalar(eq1, -r, r, xtol=self.params.brent_xtol_mm)
+        return float(z), float(f)
+
+    def step2_instant(self, index: int, Tf1: np.ndarray, Tt1: np.ndarray, L_target: np.ndarray):
+        """Two-level registration of one instant from the step-1 poses.
+
+        Returns (T_world_from_femur, T_world_from_tibia, gc_sum).
+        """
+        p = self.params
+        cam, fixed, roi, R_axes, cf, ct = self._setup(index, Tf1, Tt1)
+        axis = R_axes[:, 2]
+        lower, upper = p.box([range(6), [0, 1, 3, 4, 5]])
+
+        def poses(x):
+            Tf = tf.perturb_about(Tf1, x[:6], cf, R_axes)
+            dt = np.array([x[6], x[7], 0.0, x[8], x[9], x[10]])
+            Tt0 = tf.perturb_about(Tt1, dt, ct, R_axes)
+            z, _ = self.inner_tibial_z(Tf, Tt0, axis, L_target)
+            Tt = Tt0.copy()
+            Tt[:3, 3] += z * axis
+            return Tf, Tt
+
+        def cost(x):
+            Tf, Tt = poses(x)
+            return -self._gc_sum(cam, fixed, roi, Tf, Tt)
+
+        res = minimize(cost, np.zeros(11), lower, upper, method=p.step2_optimizer,
+                       seed=self.tracker.config.seed + 104729 + index, max_evals=p.step2_max_evals)
+        Tf, Tt = poses(res.x)
+        return Tf, Tt, -float(res.fun)
+
+    # --- step 3 ------------------------------------------------------------------
+    def model_deviation(self, T_femur_from_tibia: np.ndarray, F_lig: Sequence[Callable],
+                        F_sv: Sequence[Callable]) -> float:
+        """Eq. (3): E (mm^2) for a relative pose given the flexion polynomials."""
+        L, _, SV = self.terms.terms(T_femur_from_tibia)
+        th = self.terms.flexion_deg(T_femur_from_tibia)
+        Fl = np.array([f(th) for f in F_lig])
+        Fc = np.array([f(th) for f in F_sv])
+        return float(np.sum((L - Fl) ** 2) + np.sum((SV - Fc) ** 2))
+
+    def step3_instant(self, index: int, Tf2: np.ndarray, Tt2: np.ndarray, F_lig, F_sv):
+        """12-DOF hybrid-objective registration of one instant from the step-2 poses.
+
+        Returns (T_world_from_femur, T_world_from_tibia, objective).
+        """
+        p = self.params
+        cam, fixed, roi, R_axes, cf, ct = self._setup(index, Tf2, Tt2)
+        n_terms = len(F_lig) + len(F_sv)
+        lower, upper = p.box([range(6), range(6)])
+        scale = np.array([1, 1, 1, 1, 1, 1.0] * 2) * 0.5  # step 3 refines around step 2
+        lower, upper = lower * scale, upper * scale
+
+        def poses(x):
+            return (tf.perturb_about(Tf2, x[:6], cf, R_axes), tf.perturb_about(Tt2, x[6:], ct, R_axes))
+
+        def cost(x):
+            Tf, Tt = poses(x)
+            E = self.model_deviation(tf.invert(Tf) @ Tt, F_lig, F_sv)
+            return hybrid_objective(self._gc_sum(cam, fixed, roi, Tf, Tt), E, n_terms, p.delta_mm)
+
+        res = minimize(cost, np.zeros(12), lower, upper, method=p.step3_optimizer,
+                       seed=self.tracker.config.seed + 1299709 + index, max_evals=p.step3_max_evals)
+        Tf, Tt = poses(res.x)
+        return Tf, Tt, float(res.fun)
+
+
+def _joint_deltas(terms: KneeTerms, T_ft: np.ndarray, T_ft_ct: np.ndarray) -> np.ndarray:
+    """(N, 5) deviations [dFE, dAA, dIER, dAP, dPD] of joint coordinates from the CT pose."""
+    from core.kinematics import joint_from_relative_pose, relative_acs_pose
+    m = terms.model
+
+    def jc(T):
+        J = joint_from_relative_pose(relative_acs_pose(T, m.T_femur_from_acs, m.T_tibia_from_acs), m.side)
+        return np.column_stack([np.atleast_1d(J.flexion_deg), np.atleast_1d(J.adduction_deg),
+                                np.atleast_1d(J.internal_rotation_deg), np.atleast_1d(J.anterior_mm),
+                                np.atleast_1d(J.proximal_mm)])
+
+    return jc(T_ft) - jc(T_ft_ct[None])
+
+
+def predict_target_lengths(terms: KneeTerms, ratio_model, T_ft_step1: np.ndarray) -> np.ndarray:
+    """Step 1 -> L3D targets (N, n_l): phi from the ratio model times L2D of the step-1 poses."""
+    m = terms.model
+    N = len(T_ft_step1)
+    L2 = np.array([terms.lengths_2d(T) for T in T_ft_step1])  # (N, n_l)
+    if ratio_model is None:  # constant phi_CT
+        phi = np.array([[m.phi_ct[n] for n in terms.ligaments]] * N)
+    else:
+        d = _joint_deltas(terms, T_ft_step1, m.T_femur_from_tibia_ct)
+        phi = np.column_stack([ratio_model.predict_phi(n, m.phi_ct[n], d) for n in terms.ligaments])
+    return phi * L2
+
+
+def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None, config_path=None,
+              model=None, ratio_model="default"):
+    """Run the three MbMBT steps over ``instants`` of a single-plane trial.
+
+    Returns (poses, scores, seconds, steps, interrupted) in the shape
+    :func:`core.pipeline.run_tracking` writes: poses[bone] (N, 4, 4), scores
+    (final GC mean per bone), seconds per instant per bone (the three steps'
+    time split evenly between the bones), steps = {'step1': ..., 'step2': ...}.
+    """
+    from core.config import load_config
+    from core.tracking import Tracker
+
+    if len(trial.cameras) != 1:
+        raise InputError(f"{trial.path}: method mbmbt needs a single-plane trial ({len(trial.cameras)} cameras)")
+    for b in ("femur", "tibia"):
+        if b not in [x.name for x in trial.bones]:
+            raise InputError(f"{trial.path}: method mbmbt needs bones femur and tibia")
+    params = mbmbt_params_from_config(load_config(config_path)["mbmbt"])
+    n = trial.timeline().n_instants
+    inst = sorted(set(int(i) for i in instants))
+    tracker = Tracker(trial, ["femur", "tibia"], cfg)
+    if model is None:
+        from core.kneemodel import knee_model_for_trial
+        model = knee_model_for_trial(trial)
+    terms = KneeTerms(model)
+    if ratio_model == "default":
+        from core.kneemodel import default_ratio_model
+        ratio_model = default_ratio_model()
+    reg = MultibodyRegistrar(tracker, terms, params)
+
+    poses = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
+    step1 = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
+    step2 = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
+    scores = {b: np.full(n, np.nan) for b in ("femur", "tibia")}
+    secs = {b: np.full(n, 0.0) for b in ("femur", "tibia")}
+    interrupted = False
+    bar = progress(3 * len(inst), "mbmbt") if progress else None
+    try:
+        gen = tracker.track({b: init[b] for b in ("femur", "tibia")}, inst)
+        try:
+            for r in gen:
+                for b in ("femur", "tibia"):
+                    step1[b][r.index] = r.poses[b]
+                    secs[b][r.index] += r.seconds[b]
+                if bar:
+                    bar.update(f"step 1, instant {r.index}")
+        finally:
+            gen.close()
+        Tf1, Tt1 = step1["femur"][inst], step1["tibia"][inst]
+        T_ft1 = np.array([tf.invert(a) @ b for a, b in zip(Tf1, Tt1)])
+        L_target = predict_target_lengths(terms, ratio_model, T_ft1)
+        flex2, L2s, SV2 = [], [], []
+        for k, i in enumerate(inst):
+            t0 = time.perf_counter()
+            Tf, Tt, _ = reg.step2_instant(i, Tf1[k], Tt1[k], L_target[k])
+            step2["femur"][i], step2["tibia"][i] = Tf, Tt
+            T_ft = tf.invert(Tf) @ Tt
+            L, _, SV = terms.terms(T_ft)
+            flex2.append(terms.flexion_deg(T_ft))
+            L2s.append(L)
+            SV2.append(SV)
+            dt = time.perf_counter() - t0
+            for b in ("femur", "tibia"):
+                secs[b][i] += dt / 2
+            if bar:
+                bar.update(f"step 2, instant {i}")
+        from core.kneemodel import fit_flexion_polynomial
+        flex2, L2s, SV2 = np.array(flex2), np.array(L2s), np.array(SV2)
+        order = 3 if len(inst) >= 6 else max(0, len(inst) - 2)
+        F_lig = [fit_flexion_polynomial(flex2, L2s[:, j], order=order) for j in range(L2s.shape[1])]
+        F_sv = [fit_flexion_polynomial(flex2, SV2[:, j], order=order) for j in range(SV2.shape[1])]
+        for i in inst:
+            t0 = time.perf_counter()
+            Tf, Tt, _ = reg.step3_instant(i, step2["femur"][i], step2["tibia"][i], F_lig, F_sv)
+            poses["femur"][i], poses["tibia"][i] = Tf, Tt
+            scores["femur"][i] = tracker.similarity("femur", Tf, i, scale=params.scale, method="splat")
+            scores["tibia"][i] = tracker.similarity("tibia", Tt, i, scale=params.scale, method="splat")
+            dt = time.perf_counter() - t0
+            for b in ("femur", "tibia"):
+                secs[b][i] += dt / 2
+            if bar:
+                bar.update(f"step 3, instant {i}")
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar:
+            bar.close()
+    return poses, scores, secs, {"step1": step1, "step2": step2}, interrupted
