@@ -81,6 +81,8 @@ class OverlayRenderer:
         self._norm: dict[tuple[str, str], float] = {}
         self.has_drr = feature_reason("drr") is None and bool(resources.drr_bones)
         self.has_filter = feature_reason("similarity") is None
+        #: resolution factor of the fast ('splat') preview DRR, upsampled to the view
+        self.preview_scale = 0.5
         if self.has_drr:
             self.fallback_label = ""
         elif resources.meshes:
@@ -129,7 +131,16 @@ class OverlayRenderer:
         camera = self.camera_for(cam, shape_hw)
         if self.has_drr and bone in self.res.drr_bones:
             from core.drr import render_drr
-            d = render_drr([self.res.drr_bones[bone]], [T], camera, method=method)
+            H, W = shape_hw
+            if method == "splat" and self.preview_scale < 1.0 and max(H, W) * self.preview_scale >= 128:
+                # interactive preview: splat at reduced resolution (no holes, ~4x
+                # fewer pixels), bilinear-upsampled to the view's resolution; the
+                # view re-renders with 'raymarch' at full resolution once still
+                small = camera.scaled(self.preview_scale)
+                d = render_drr([self.res.drr_bones[bone]], [T], small, method="splat")
+                d = cv2.resize(d, (W, H), interpolation=cv2.INTER_LINEAR)
+            else:
+                d = render_drr([self.res.drr_bones[bone]], [T], camera, method=method)
             key = (cam, bone)
             n = self._norm.get(key)
             if n is None:

@@ -22,7 +22,8 @@ def make_small_trial(out_dir, *, n_frames: int = 4, image_size_px: int = 256, vi
     except ImportError:
         write_phantom = None
     if write_phantom is not None:
-        write_phantom(out, views=views, n_frames=n_frames, image_size_px=image_size_px)
+        write_phantom(out, views=views, n_frames=n_frames, image_size_px=image_size_px,
+                      voxel_size_mm=voxel_size_mm, seed=seed, overwrite=True)
         return out
     from core.io.calibration import write_mayacam2
     from core.io.meshes import write_mesh
