@@ -395,6 +395,8 @@ class Knee:
     meshes : bone -> closed ``trimesh.Trimesh`` (mm, model frame).
     ligaments : name -> (pt_femur_mm (3,), pt_tibia_mm (3,)), each in its bone's model frame.
     geometry : truths for tests (condyle centres / radii in the femur frame, ...).
+    sdf_grids : bone -> (I, J, K) float32 signed distance (mm) on the volume's grid
+        (used by the X-ray simulator to skip empty space).
     """
 
     shape: KneeShape
@@ -403,6 +405,7 @@ class Knee:
     meshes: dict
     ligaments: dict
     geometry: dict = field(default_factory=dict)
+    sdf_grids: dict = field(default_factory=dict, repr=False)
 
     def anatomical_frames(self) -> dict:
         """bone -> (4, 4) ``T_model_from_anatomical`` (identity: bones are built in their ACS)."""
@@ -525,7 +528,7 @@ def make_knee(shape: KneeShape | None = None, voxel_size_mm: float = 0.8, *, sid
     if side not in ("right", "left"):
         raise ValueError(f"side must be 'right' or 'left', got {side!r}")
     rng = np.random.default_rng(seed)
-    volumes, meshes = {}, {}
+    volumes, meshes, grids = {}, {}, {}
     v = float(voxel_size_mm)
     for bone in BONES:
         f, origin, P = _grid(bone, shape, side, v)
@@ -534,6 +537,7 @@ def make_knee(shape: KneeShape | None = None, voxel_size_mm: float = 0.8, *, sid
         A[:3, :3] = np.diag([v, v, v])
         A[:3, 3] = origin
         volumes[bone] = Volume(hu, A, mask=f < 0.5 * v, source=f"phantom {bone}")
+        grids[bone] = f
         meshes[bone] = _mesh_from_sdf(f, origin, v)
     ligaments = {}
     for name, (pf, pt) in _ligament_guesses(shape).items():
@@ -560,7 +564,7 @@ def make_knee(shape: KneeShape | None = None, voxel_size_mm: float = 0.8, *, sid
         "lateral_dish_bottom_y_mm": td["h_l"] - td["dl"],
         "neutral_proximal_mm": neutral_proximal_mm(shape),
     }
-    return Knee(shape, side, volumes, meshes, ligaments, geometry)
+    return Knee(shape, side, volumes, meshes, ligaments, geometry, grids)
 
 
 def neutral_proximal_mm(shape: KneeShape) -> float:

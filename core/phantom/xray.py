@@ -76,10 +76,16 @@ def _ray_dir(Kinv, Rt, u, v):
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def _march_bone(vol, Tvw, S, Kinv, Rt, ss, step_mm, jitter, out):
-    """Add the line integral (sum mu * step) of ``vol`` along every sub-pixel ray to ``out``."""
+def _march_bone(vol, dist_mm, skip_margin_mm, Tvw, S, Kinv, Rt, ss, step_mm, jitter, out):
+    """Add the line integral (sum mu * step) of ``vol`` along every sub-pixel ray to ``out``.
+
+    ``dist_mm``: distance-to-bone grid (same shape, mm; an SDF) for empty-space
+    skipping, or a (1, 1, 1) array to disable it. Skipped samples are whole
+    steps, so the sample positions are those of the plain march.
+    """
     Hs, Ws = out.shape
     ni, nj, nk = vol.shape
+    skip_ok = dist_mm.shape[0] == ni and dist_mm.shape[1] == nj and dist_mm.shape[2] == nk
     hi = np.array([ni - 1.0, nj - 1.0, nk - 1.0])
     ov = np.empty(3)
     for k in range(3):
@@ -114,7 +120,19 @@ def _march_bone(vol, Tvw, S, Kinv, Rt, ss, step_mm, jitter, out):
             t = t0 + jitter[r, c] * step_mm
             acc = 0.0
             while t < t1:
-                acc += _trilinear(vol, ov[0] + t * dvx, ov[1] + t * dvy, ov[2] + t * dvz)
+                x = ov[0] + t * dvx
+                y = ov[1] + t * dvy
+                z = ov[2] + t * dvz
+                if skip_ok:
+                    # empty-space skipping: whole steps while the bone is > skip_margin_mm away
+                    ii = min(max(int(x + 0.5), 0), ni - 1)
+                    jj = min(max(int(y + 0.5), 0), nj - 1)
+                    kk = min(max(int(z + 0.5), 0), nk - 1)
+                    dist = dist_mm[ii, jj, kk] - skip_margin_mm
+                    if dist > step_mm:
+                        t += step_mm * np.floor(dist / step_mm)
+                        continue
+                acc += _trilinear(vol, x, y, z)
                 t += step_mm
             out[r, c] += acc * step_mm
 
@@ -263,7 +281,14 @@ def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, 
         mu = hu_to_mu_per_mm(vol.voxels_hu) - np.float32(MU_SOFT_PER_MM)
         np.maximum(mu, 0.0, out=mu)
         Tvw = vol.T_voxel_from_model @ _inv(T)
-        _march_bone(np.ascontiguousarray(mu), Tvw, S, Kinv, Rt, ss, float(step_mm), jitter, out)
+        grids = getattr(knee, "sdf_grids", None) or {}
+        dist = grids.get(bone)
+        if dist is None or dist.shape != mu.shape:
+            dist = np.zeros((1, 1, 1), np.float32)
+        # margin: partial-volume shell (1 voxel) + nearest-voxel lookup (0.9 voxel) + smooth-SDF slack
+        margin = 2.0 * float(np.max(vol.spacing_mm)) + 1.0
+        _march_bone(np.ascontiguousarray(mu), np.ascontiguousarray(dist, dtype=np.float32), margin, Tvw, S,
+                    Kinv, Rt, ss, float(step_mm), jitter, out)
     if soft_tissue and "femur" in poses and "tibia" in poses:
         L = np.zeros((Hs, Ws))
         Tf, Tt = poses["femur"], poses["tibia"]
