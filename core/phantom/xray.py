@@ -21,6 +21,7 @@ to pixels (:class:`core.camera.Camera`); images are (H, W), row 0 at the top.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numba import njit, prange
 from scipy.ndimage import gaussian_filter
@@ -332,9 +333,13 @@ def simulate_radiograph(knee, poses: dict, camera: Camera, rng: np.random.Genera
     v = (np.arange(H) + 0.5) / H - 0.5
     I *= (1.0 - heel * v)[:, None]
     if scatter_fraction > 0:
-        I += scatter_fraction * gaussian_filter(I, sigma=W / 10.0, mode="nearest")
+        # low-frequency scatter: Gaussian of sigma W/10, computed at 1/8 resolution
+        f = 8
+        small = cv2.resize(I, (max(W // f, 1), max(H // f, 1)), interpolation=cv2.INTER_AREA)
+        small = gaussian_filter(small, sigma=W / 10.0 / f, mode="nearest")
+        I = I + scatter_fraction * cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
     if blur_px > 0:
-        I = gaussian_filter(I, sigma=blur_px, mode="nearest")
+        I = cv2.GaussianBlur(I, (0, 0), sigmaX=blur_px, borderType=cv2.BORDER_REPLICATE)
     if noise and photons > 0:
         I = rng.poisson(np.maximum(I, 0) * photons) / float(photons)
     pm = -np.log(np.maximum(I, 0.5 / max(photons, 1.0)))
