@@ -1,9 +1,9 @@
 """GUI test setup.
 
-* Qt platform: pytest-xvfb starts Xvfb and sets DISPLAY before this file is
-  imported; then the xcb platform is used (VTK inside Qt renders only there).
-  Without a display, plain widgets run on the offscreen platform and the 3D
-  view is left out (``HAS_DISPLAY`` False).
+* Qt platform: pytest-xvfb starts Xvfb and sets DISPLAY (after this file is
+  imported, before collection ends); then the xcb platform is used (VTK inside
+  Qt renders only there). Without a display, plain widgets run on the
+  offscreen platform and the 3D view is left out (``has_display()`` False).
 * ``small_trial``: a 256 px, 4-frame single-plane phantom trial, built once
   per session.
 * Every test fails if it leaks a pyvista/pyvistaqt plotter.
@@ -11,16 +11,29 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
-if os.environ.get("DISPLAY"):
-    os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
-else:
-    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-os.environ.setdefault("QT_XCB_GL_INTEGRATION", "xcb_glx")
+import pytest
 
-import pytest  # noqa: E402
+# QSettings (recent files) of the tests go to a throw-away folder, not ~/.config
+os.environ["XDG_CONFIG_HOME"] = tempfile.mkdtemp(prefix="kneetrack-test-config-")
 
-HAS_DISPLAY = os.environ.get("QT_QPA_PLATFORM") == "xcb"
+
+def has_display() -> bool:
+    """True once pytest-xvfb (or a real X server) provides DISPLAY.
+
+    pytest-xvfb sets DISPLAY in its pytest_configure, i.e. after this file is
+    imported, so this is checked at fixture/collection time, not at import.
+    """
+    return bool(os.environ.get("DISPLAY")) and os.environ.get("QT_QPA_PLATFORM", "xcb") == "xcb"
+
+
+def pytest_collection_modifyitems(config, items):
+    # before any QApplication exists (it is created by the first qtbot fixture)
+    if os.environ.get("DISPLAY"):
+        os.environ.setdefault("QT_QPA_PLATFORM", "xcb")
+    else:
+        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 
 
 @pytest.fixture(autouse=True)
@@ -57,7 +70,7 @@ def make_window(qtbot, tmp_path):
     made = []
 
     def factory(trial_out=None, *, enable_3d: bool = False, init: bool = True, **kw):
-        w = MainWindow(enable_3d=enable_3d and HAS_DISPLAY, journal_dir=tmp_path / "journals",
+        w = MainWindow(enable_3d=enable_3d and has_display(), journal_dir=tmp_path / "journals",
                        interactive=False, **kw)
         qtbot.addWidget(w)
         made.append(w)

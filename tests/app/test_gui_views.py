@@ -1,0 +1,89 @@
+"""3D view (VTK under Xvfb), plots, the screenshot command, state model basics."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from app.state import InstantStatus, SessionState
+
+def _has_display() -> bool:
+    return bool(os.environ.get("DISPLAY")) and os.environ.get("QT_QPA_PLATFORM", "xcb") == "xcb"
+
+
+needs_display = pytest.mark.skipif("not os.environ.get('DISPLAY')", reason="VTK in Qt needs Xvfb (pytest-xvfb) / a display")
+
+
+@needs_display
+def test_3d_view_follows_pose_and_closes_its_plotter(make_window, small_trial, qtbot):
+    w = make_window(small_trial, enable_3d=True)
+    sv = w.scene_view
+    assert sv is not None and set(sv._bone_actors) == {"femur", "tibia"}
+    sv.render_now()
+    img0 = w.scene_view.grab().toImage()
+    assert img0.width() > 100
+    w.state.nudge(0, +1, coarse=True)
+    sv.render_now()
+    np.testing.assert_allclose(np.array(sv._bone_actors["femur"].user_matrix), w.state.pose("femur"), atol=1e-9)
+    w.shutdown()  # closes the plotter; the leak fixture checks it
+    assert w.scene_view is None
+
+
+def test_state_model_events_and_journal_records():
+    st = SessionState(["femur"], ["cam1"], np.arange(3) * 0.1)
+    seen, recs = [], []
+    st.poses_changed.connect(lambda b, i: seen.append((b, i)))
+    st.recorded.connect(recs.append)
+    st.set_pose("femur", 1, np.eye(4))
+    assert seen == [("femur", 1)] and recs[-1]["op"] == "pose" and recs[-1]["status"] == InstantStatus.EDITED
+    assert st.instant_status(1) == InstantStatus.EDITED and st.instant_status(0) == InstantStatus.UNTRACKED
+    st.set_flag(2, True)
+    assert st.instant_statuses().tolist() == [0, 2, 3]
+    st.undo()
+    st.undo()
+    assert not st.has_pose("femur", 1) and not st.flagged.any()
+    d = st.to_dict()
+    st2 = SessionState(["femur"], ["cam1"], np.arange(3) * 0.1)
+    st2.load_dict(d)
+    assert st2.to_dict() == d
+
+
+def test_plots_show_kinematics_with_marker(make_window, small_trial):
+    w = make_window(small_trial)
+    p = w.plots
+    if p.kinematics is None:
+        pytest.skip("kinematics not available: " + p.note.text())
+    assert p.kinematics.shape == (4, 6)
+    assert np.all(np.isfinite(p.kinematics[0])) and np.all(np.isnan(p.kinematics[1]))
+    w.state.set_current(2)
+    assert p._markers[0].get_xdata()[0] == pytest.approx(w.state.times_s[2])
+
+
+def test_screenshot_command(small_trial, tmp_path):
+    shot = tmp_path / "shot.png"
+    env = dict(os.environ)
+    if not _has_display():
+        env["QT_QPA_PLATFORM"] = "offscreen"
+    env["XDG_STATE_HOME"] = str(tmp_path / "state")
+    env["XDG_CONFIG_HOME"] = str(tmp_path / "config")
+    r = subprocess.run([sys.executable, "-m", "app.cli", "gui", str(small_trial / "trial" / "trial.toml"),
+                        "--init", str(small_trial / "init"), "--screenshot", str(shot)],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    import cv2
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[0] > 400 and img.shape[1] > 800
+    assert img.std() > 10  # not a blank window
+
+
+def test_gui_command_bad_trial_is_one_line(tmp_path):
+    env = dict(os.environ, QT_QPA_PLATFORM="offscreen", XDG_CONFIG_HOME=str(tmp_path))
+    r = subprocess.run([sys.executable, "-m", "app.cli", "gui", str(tmp_path / "nope" / "trial.toml"),
+                        "--screenshot", str(tmp_path / "x.png")], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("kneetrack")]
+    assert len(lines) == 1 and "Traceback" not in r.stderr
