@@ -64,23 +64,16 @@ def bench_pose(distance_mm: float = 1000.0) -> np.ndarray:
     return tf.make_pose(R, [5.0, 10.0, distance_mm])
 
 
-def median_ms(fn, runs: int) -> tuple[float, float, float]:
-    """(median wall, min wall, median process CPU) ms of ``runs`` calls after 3 warm-up calls.
-
-    The CPU time sums all threads; on an otherwise idle 2-core machine with 2
-    threads the wall time is about half of it. It is the figure to trust when
-    other processes compete for the cores (wall times then include waiting).
-    """
+def median_ms(fn, runs: int) -> tuple[float, float]:
+    """(median, min) wall-clock ms of ``runs`` calls after 3 warm-up calls."""
     for _ in range(3):
         fn()
-    ts, cs = [], []
+    ts = []
     for _ in range(runs):
-        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
-    return 1000.0 * float(np.median(ts)), 1000.0 * float(np.min(ts)), 1000.0 * float(np.median(cs))
+    return 1000.0 * float(np.median(ts)), 1000.0 * float(np.min(ts))
 
 
 def _cases(source: str):
@@ -113,8 +106,8 @@ def main(argv=None):
     cases = _cases(args.bone)
     print(f"bones built in {time.perf_counter() - t0:.1f} s; numba threads {numba.get_num_threads()}; "
           f"{args.runs} runs per figure after warm-up; load average before: {os.getloadavg()[0]:.2f}")
-    print(f"{'bone':>16} {'size':>6} {'bbox px':>8} {'raymarch ms':>24} {'splat ms':>24} {'splat vs ray':>13}")
-    print(f"{'':>16} {'':>6} {'':>8} {'median (min) [cpu]':>24} {'median (min) [cpu]':>24} {'mean rel diff':>13}")
+    print(f"{'bone':>16} {'size':>6} {'bbox px':>8} {'raymarch ms':>17} {'splat ms':>17} {'splat vs ray':>13}")
+    print(f"{'':>16} {'':>6} {'':>8} {'median (min)':>17} {'median (min)':>17} {'mean rel diff':>13}")
     for label, bone, T, cam0 in cases:
         for W in (128, 256, 512):
             cam = cam0.scaled(W / cam0.width_px)
@@ -127,12 +120,12 @@ def main(argv=None):
             m = a > 0.1 * a.max()
             rel = float(np.mean(np.abs(b[m] - a[m]) / a[m]))
             print(f"{label:>16} {W:>4}^2 {(box[2] - box[0]) * (box[3] - box[1]):>8d} "
-                  f"{rm[0]:>8.2f} ({rm[1]:>6.2f}) [{rm[2]:>6.2f}] {sp[0]:>8.2f} ({sp[1]:>6.2f}) [{sp[2]:>6.2f}] "
-                  f"{100 * rel:>11.1f} %")
+                  f"{rm[0]:>8.2f} ({rm[1]:>6.2f}) {sp[0]:>8.2f} ({sp[1]:>6.2f}) {100 * rel:>11.1f} %")
         print(f"{label:>16}: {bone.n_voxels} bone voxels, splat point lists "
               f"{[len(lv.weight_mm3) for lv in bone.splat_levels]} + pairs "
               f"{[len(lv.weight_mm3) for lv in bone.splat_pairs]}")
-    print(f"load average after: {os.getloadavg()[0]:.2f} (2 cores; figures are unreliable when it is > 1)")
+    print(f"load average after: {os.getloadavg()[0]:.2f} (2 cores: with other work running, numba's OpenMP "
+          f"threads wait for a core and the medians grow several-fold; try OMP_WAIT_POLICY=PASSIVE)")
 
 
 if __name__ == "__main__":
