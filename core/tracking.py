@@ -28,6 +28,9 @@ from core.errors import InputError
 from core.optimize import minimize
 from core.similarity import FixedImage, gradient_correlation, ncc, prepare_fixed
 
+#: Image size (px) for which the configured pyramid scales hold.
+REFERENCE_SIZE_PX = 512
+
 __all__ = ["TrackingConfig", "InstantResult", "Tracker", "predict_initial_pose",
            "tracking_order"]
 
@@ -38,7 +41,9 @@ class LevelConfig:
 
     Attributes
     ----------
-    scale : image scale factor of this pyramid level (1.0 = full resolution).
+    scale : image scale factor of this pyramid level for a 512-px image (1.0 =
+        full resolution); other image sizes use ``scale * 512 / max(W, H)``
+        clipped to 1, so a level always has about the same pixel count.
     optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead'.
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
@@ -211,6 +216,11 @@ class Tracker:
             self._fixed_cache[key] = fx
         return fx
 
+    def level_scale(self, cam_name: str, scale: float) -> float:
+        """Effective pyramid factor of a configured level for this camera's image size."""
+        cam = self.trial.camera(cam_name)
+        return float(min(1.0, scale * REFERENCE_SIZE_PX / max(cam.width_px, cam.height_px)))
+
     def _camera(self, cam_name: str, scale: float):
         cam = self.trial.camera(cam_name)
         return cam if scale == 1.0 else cam.scaled(scale)
@@ -232,9 +242,10 @@ class Tracker:
         R_axes = self.trial.camera(views[0]).R.T  # world <- camera axes
         per_view = []
         for v in views:
-            cam = self._camera(v, scale)
-            fixed = self.fixed_image(v, index, scale)
-            box = projected_bbox(db, T0, cam, margin_px=int(round((self.config.roi_margin_px + roi_pad_px) * scale)) + 2)
+            s = self.level_scale(v, scale)
+            cam = self._camera(v, s)
+            fixed = self.fixed_image(v, index, s)
+            box = projected_bbox(db, T0, cam, margin_px=int(round((self.config.roi_margin_px + roi_pad_px) * s)) + 2)
             if box is None:
                 continue
             per_view.append((cam, fixed, box))

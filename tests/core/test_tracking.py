@@ -1,0 +1,90 @@
+"""Single-body tracking: planted poses recovered from phantom radiographs.
+
+Small fast cases (160 px images, 0.8 mm CT). The phantom's radiographs are
+simulated independently of the DRR used for registration (finer ray sampling,
+soft tissue, noise, blur), so these are not inverse crimes.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core import transforms as tf
+from core.config import load_tracking_config
+from core.evaluation import mtre_mm, pose_errors_camera, surface_points_model_mm
+from core.io.tra import read_tra
+from core.io.trial import load_trial
+from core.phantom import write_phantom
+from core.tracking import Tracker, predict_initial_pose, tracking_order
+
+
+@pytest.fixture(scope="module")
+def phantoms(tmp_path_factory):
+    root = tmp_path_factory.mktemp("track_phantoms")
+    out = {}
+    for views in ("ml", "biplane"):
+        d = root / views
+        write_phantom(d, views=views, n_frames=3, seed=3, image_size_px=160)
+        out[views] = d
+    return out
+
+
+def _offset(T, centre_model, d6, cam):
+    return tf.perturb_about(T, d6, tf.apply(T, centre_model), cam.R.T)
+
+
+@pytest.mark.parametrize("views", ["ml", "biplane"])
+def test_planted_pose_recovered(phantoms, views):
+    d = phantoms[views]
+    trial = load_trial(d / "trial")
+    tracker = Tracker(trial, ["tibia"], load_tracking_config())
+    truth = read_tra(d / "truth" / "tibia.tra")[1]
+    cam = trial.camera("cam1")
+    db = tracker.drr_bones["tibia"]
+    start = _offset(truth, db.centre_model_mm, [2.0, -1.5, 3.0, 2.0, -2.0, 1.5], cam)
+    T, score = tracker.register_bone("tibia", 1, start)
+    pts = surface_points_model_mm(trial.load_mesh("tibia"), 1000)
+    e = pose_errors_camera(T, truth, cam, db.centre_model_mm)
+    m0 = float(mtre_mm(start, truth, pts)[0])
+    m = float(mtre_mm(T, truth, pts)[0])
+    assert score > 0.3
+    # in-plane translation and the in-plane rotation are what a single view fixes well
+    assert abs(e["x_mm"][0]) < 0.5 and abs(e["y_mm"][0]) < 0.5
+    assert abs(e["rz_deg"][0]) < 0.5
+    if views == "biplane":
+        assert m < 0.6, (m0, m)  # both views: all six DOF
+        assert e["rotation_deg"][0] < 1.2  # 160 px images: ~1.4 mm pixels at the knee
+    else:
+        # out-of-plane translation is poorly fixed by one view (what MbMBT corrects);
+        # it must stay inside the search box, the out-of-plane rotations near the truth
+        assert abs(e["z_mm"][0]) < 12.0
+        assert abs(e["rx_deg"][0]) < 2.5 and abs(e["ry_deg"][0]) < 2.5, e  # 160 px image
+
+
+def test_track_generator_stops_cleanly(phantoms):
+    d = phantoms["ml"]
+    trial = load_trial(d / "trial")
+    tracker = Tracker(trial, ["femur"], load_tracking_config())
+    init = {"femur": read_tra(d / "init" / "femur.tra", n_instants=3)}
+    gen = tracker.track(init)
+    first = next(gen)
+    assert first.index == 0 and np.all(np.isfinite(first.poses["femur"]))
+    gen.close()  # no exception, no further work
+    with pytest.raises(StopIteration):
+        next(gen)
+
+
+def test_constant_velocity_prediction():
+    T0 = np.eye(4)
+    T1 = tf.pose_from_params([1.0, 0, 0, 0, 0, 2.0])
+    P = np.full((4, 4, 4), np.nan)
+    P[0], P[1] = T0, T1
+    T2 = predict_initial_pose(P, 2, +1, mode="velocity")
+    assert np.allclose(T2, T1 @ T1, atol=1e-12)  # same increment again
+    assert np.allclose(predict_initial_pose(P, 2, +1, mode="previous"), T1)
+    assert predict_initial_pose(P, 3, +1) is None  # no neighbour tracked
+
+
+def test_tracking_order_forward_then_backward():
+    order = tracking_order(6, [2], range(6))
+    assert order == [(2, 1), (3, 1), (4, 1), (5, 1), (1, -1), (0, -1)]
