@@ -192,8 +192,7 @@ class MainWindow(QMainWindow):
         self.a_import = self._act(f, "Import Autoscoper .cfg…", self._import_cfg_dialog,
                                   reason=feature_reason("autoscoper_cfg") or feature_reason("trial_writer"))
         self.a_assemble = self._act(f, "Assemble trial from files…", self._assemble_dialog,
-                                    reason="the trial assembly dialog is not written yet; "
-                                           "write a trial.toml (see docs) or import an Autoscoper .cfg")
+                                    reason=feature_reason("trial_writer"))
         self.a_demo = self._act(f, "Open demo", self.open_demo, reason=feature_reason("demo"))
         self.recent_menu = f.addMenu("Recent")
         self._fill_recent()
@@ -440,25 +439,37 @@ class MainWindow(QMainWindow):
             self.open_trial(p)
 
     def _import_cfg_dialog(self):
-        from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg
-        from core.io.trial import write_trial_toml
         p, _ = QFileDialog.getOpenFileName(self, "Import Autoscoper .cfg", "", "Autoscoper config (*.cfg)")
         if not p:
             return
-        d = cfg_to_trial_dict(read_autoscoper_cfg(p))
         out, _ = QFileDialog.getSaveFileName(self, "Write trial.toml", str(Path(p).with_name("trial.toml")),
                                              "trial.toml (*.toml)")
-        if not out:
-            return
-        overwrite = Path(out).exists() and self.ask("Overwrite?", f"{out} exists. Replace it?")
-        if Path(out).exists() and not overwrite:
-            return
-        write_trial_toml(out, d.get("name", Path(p).stem), d.get("side", "right"), d["cameras"], d["bones"],
-                         overwrite=overwrite)
-        self.open_trial(out)
+        if out:
+            self.import_cfg(p, out, overwrite=True)  # the save dialog asked about replacing
+
+    def import_cfg(self, cfg_path, out_toml, *, overwrite: bool = False):
+        """Autoscoper .cfg -> trial.toml (atomic, no silent overwrite) -> open it."""
+        import warnings
+
+        from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg
+        from core.io.trial import write_trial_toml
+        with warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")
+            d = cfg_to_trial_dict(read_autoscoper_cfg(cfg_path), Path(out_toml).parent)
+        try:
+            p = write_trial_toml(out_toml, d["name"], d["side"], d["cameras"], d["bones"], overwrite=overwrite)
+        except ValueError as exc:
+            raise InputError(f"{cfg_path}: {exc}") from None
+        for w_ in warned:
+            self.info(str(w_.message).splitlines()[0])
+        self.open_trial(p)
+        return p
 
     def _assemble_dialog(self):
-        self.error("assembling a trial from separate files is not available yet")
+        from app.widgets.assemble_dialog import AssembleTrialDialog
+        dlg = AssembleTrialDialog(self)
+        if dlg.exec() and dlg.written is not None:
+            self.open_trial(dlg.written)
 
     def open_demo(self):
         from app.commands.gui import demo_trial_path

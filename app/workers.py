@@ -138,7 +138,12 @@ class RegistrationRunner(QObject):
         cfg = self.config or TrackingConfig()
         key = id(cfg)
         if self._tracker is None or self._tracker_key != key:
-            self._tracker = Tracker(self.state.trial, self.state.bone_names, cfg)
+            # the worker gets its own Trial (frame caches are not shared across threads)
+            trial = self.state.trial
+            if self.state.trial_path:
+                from core.io.trial import load_trial
+                trial = load_trial(self.state.trial_path)
+            self._tracker = Tracker(trial, self.state.bone_names, cfg)
             self._tracker_key = key
         return self._tracker
 

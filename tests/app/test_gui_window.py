@@ -177,4 +177,35 @@ def test_unavailable_features_are_disabled_with_tooltip(make_window, small_trial
         r = feature_reason(feat)
         if r:
             assert not act.isEnabled() and "not available yet" in act.toolTip().lower()
-    assert not w.a_assemble.isEnabled() and "not available yet" in w.a_assemble.toolTip().lower()
+    assert w.a_assemble.isEnabled()
+
+
+def test_assemble_trial_dialog_writes_a_loadable_trial(qtbot, small_trial, tmp_path):
+    from app.widgets.assemble_dialog import AssembleTrialDialog
+    from core.errors import InputError
+    from core.io.trial import load_trial
+    src = small_trial / "trial"
+    dlg = AssembleTrialDialog()
+    qtbot.addWidget(dlg)
+    with pytest.raises(InputError):
+        dlg.spec()  # nothing filled in
+    dlg.out.setText(tmp_path / "new" / "trial.toml")
+    (tmp_path / "new").mkdir()
+    c = dlg.cameras[0]
+    c["calibration"].setText(src / "calibration" / "cam1.txt")
+    c["frames"].setText(src / "radiographs" / "cam1")
+    for row, b in zip(dlg.bones, ("femur", "tibia")):
+        row["volume"].setText(src / "volumes" / f"{b}.nii.gz")
+        row["mesh"].setText(src / "models" / f"{b}.stl")
+    p = dlg.write()
+    t = load_trial(p)
+    assert t.camera_names == ["cam1"] and t.bone_names == ["femur", "tibia"]
+    # a bad file is reported in one line and leaves no trial.toml behind
+    dlg2 = AssembleTrialDialog()
+    qtbot.addWidget(dlg2)
+    dlg2.out.setText(tmp_path / "new" / "bad.toml")
+    dlg2.cameras[0]["calibration"].setText(tmp_path / "missing.txt")
+    dlg2.cameras[0]["frames"].setText(src / "radiographs" / "cam1")
+    with pytest.raises(InputError):
+        dlg2.write()
+    assert not (tmp_path / "new" / "bad.toml").exists()
