@@ -46,9 +46,7 @@ def composite(base01: np.ndarray, layers: list[tuple[np.ndarray, tuple[int, int,
     a = float(np.clip(opacity, 0.0, 1.0))
     for w, colour in layers:
         if mode == "edges":
-            w8 = np.clip(w * 255.0, 0, 255).astype(np.uint8)
-            e = cv2.Canny(w8, 20, 60)
-            m = e > 0
+            m = _edges(w)
             if not m.any():
                 continue
             col = np.array(colour, np.float32)
@@ -63,6 +61,18 @@ def composite(base01: np.ndarray, layers: list[tuple[np.ndarray, tuple[int, int,
             col = np.array(colour, np.float32)[None, None, :]
             rgb[y0:y1, x0:x1] = (sub * (1.0 - ww) + col * ww).astype(np.uint8)
     return np.ascontiguousarray(rgb)
+
+
+def _edges(w: np.ndarray) -> np.ndarray:
+    """Bool edge map of a bone weight image: its silhouette outline plus the
+    strong internal (cortical) edges; trabecular texture is smoothed away."""
+    mask = (w > 0.06).astype(np.uint8)
+    k = np.ones((3, 3), np.uint8)
+    outline = (mask - cv2.erode(mask, k)) > 0
+    w8 = np.clip(w * 255.0, 0, 255).astype(np.uint8)
+    w8 = cv2.GaussianBlur(w8, (0, 0), 1.6)
+    inner = cv2.Canny(w8, 50, 120) > 0
+    return outline | inner
 
 
 class OverlayRenderer:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 from core.errors import InputError
@@ -53,8 +54,10 @@ def run(args: argparse.Namespace) -> int:
     app.setApplicationName("kneetrack")
     offscreen = (os.environ.get("QT_QPA_PLATFORM") == "offscreen")
     shot = args.screenshot
+    # a screenshot run must not touch the user's autosave journals
+    jdir = tempfile.mkdtemp(prefix="kneetrack-shot-journal-") if shot else None
     win = MainWindow(enable_3d=not (args.no_3d or offscreen), interactive=shot is None,
-                     auto_answer=False)
+                     auto_answer=False, journal_dir=jdir)
     try:
         if args.demo:
             tp = demo_trial_path()

@@ -91,6 +91,8 @@ class SceneView(QWidget):
         pl.add_axes()
         self.note.setText(self._note_text())
         pl.reset_camera()
+        pl.camera.focal_point = tuple(centre)
+        pl.camera.zoom(1.6)
 
     def _note_text(self) -> str:
         from app.loading import feature_reason
