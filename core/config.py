@@ -55,14 +55,16 @@ def tracking_config_from(section: dict, source: str = "config"):
     from core.tracking import LevelConfig, TrackingConfig
     s = dict(section)
     levels = s.pop("levels", None)
+    kf_levels = s.pop("keyframe_levels", None)
     try:
         lv = tuple(LevelConfig(**d) for d in levels) if levels else TrackingConfig().levels
-        cfg = TrackingConfig(levels=lv, **s)
+        kf = tuple(LevelConfig(**d) for d in kf_levels) if kf_levels is not None else TrackingConfig().keyframe_levels
+        cfg = TrackingConfig(levels=lv, keyframe_levels=kf, **s)
     except TypeError as exc:
         raise InputError(f"{source}: bad [tracking] table: {exc}") from None
     if cfg.optimizer not in ("cmaes", "ga"):
         raise InputError(f"{source}: tracking.optimizer must be cmaes or ga, not {cfg.optimizer!r}")
-    for v in lv:
+    for v in lv + kf:
         if not 0 < v.scale <= 1.0:
             raise InputError(f"{source}: tracking.levels scale must be in (0, 1], got {v.scale}")
         if v.drr_method not in ("splat", "raymarch"):

@@ -69,7 +69,9 @@ class TrackingConfig:
     search_rotation_deg : half-width of the rotation search box.
     out_of_plane_factor : search half-width along the optical axis relative to
         ``search_translation_mm`` (out-of-plane is poorly determined).
-    levels : coarse-to-fine stages (see :class:`LevelConfig`).
+    keyframe_levels : global stages run first when the initial guess is a
+        keyframe or the user's pose (wider search), before ``levels``.
+    levels : coarse-to-fine stages run at every instant (see :class:`LevelConfig`).
     similarity : 'gc' (gradient correlation) or 'ncc'.
     polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
     prediction : initial guess between keyframes: 'velocity' (constant-velocity
@@ -82,10 +84,11 @@ class TrackingConfig:
     search_translation_mm: float = 6.0
     search_rotation_deg: float = 6.0
     out_of_plane_factor: float = 2.0
+    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
     levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 240, 1.0, "splat"),
-        LevelConfig(0.5, "cmaes", 120, 0.35, "splat"),
-        LevelConfig(1.0, "powell", 120, 0.15, "raymarch"),
+        LevelConfig(0.25, "cmaes", 100, 0.4, "splat"),
+        LevelConfig(0.5, "powell", 60, 0.15, "splat"),
+        LevelConfig(1.0, "powell", 30, 0.05, "raymarch"),
     )
     similarity: str = "gc"
     polarity: str = "auto"
@@ -97,9 +100,10 @@ class TrackingConfig:
         """Same config with the global optimiser of the coarse stages replaced."""
         if name not in ("cmaes", "ga"):
             raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")
-        levels = tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
-                       if lv.optimizer in ("cmaes", "ga") else lv for lv in self.levels)
-        return replace(self, optimizer=name, levels=levels)
+        def swap(levels):
+            return tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
+                         if lv.optimizer in ("cmaes", "ga") else lv for lv in levels)
+        return replace(self, optimizer=name, levels=swap(self.levels), keyframe_levels=swap(self.keyframe_levels))
 
     def box(self, frac: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Search box (lower, upper) of the 6-vector increment, camera axes."""
@@ -268,13 +272,18 @@ class Tracker:
         return cost, pose
 
     # --- registration ---------------------------------------------------------
-    def register_bone(self, bone: str, index: int, T_init: np.ndarray) -> tuple[np.ndarray, float]:
-        """Register one bone at one instant from ``T_init``; returns (T_world_from_model, score)."""
+    def register_bone(self, bone: str, index: int, T_init: np.ndarray, *, wide: bool = True) -> tuple[np.ndarray, float]:
+        """Register one bone at one instant from ``T_init``; returns (T_world_from_model, score).
+
+        ``wide``: also run the ``keyframe_levels`` global search first (for a
+        keyframe or a user's pose; tracking from a prediction uses ``levels`` only).
+        """
         cfg = self.config
         T = np.asarray(T_init, dtype=float)
         if not tf.is_rigid(T, tol=1e-4):
             raise InputError(f"initial pose of {bone} at instant {index} is not a rigid transform")
-        for k, lv in enumerate(cfg.levels):
+        stages = (tuple(cfg.keyframe_levels) if wide else ()) + tuple(cfg.levels)
+        for k, lv in enumerate(stages):
             lower, upper = cfg.box(lv.box_frac)
             pad = int(np.ceil(self._pad_px(lv.box_frac)))
             cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad)
@@ -338,7 +347,8 @@ class Tracker:
             raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
         keyset = set(keyframes)
         est = {b: np.full((n, 4, 4), np.nan) for b in self.bones}
-        for index, step in order:
+        for k, (index, step) in enumerate(order):
+            first = k == 0 or order[k - 1][1] != step
             poses, scores, secs = {}, {}, {}
             for b in self.bones:
                 if index in keyset:
@@ -351,7 +361,7 @@ class Tracker:
                     if guess is None:
                         raise InputError(f"no initial pose for {b} at instant {index}: add a keyframe")
                 t0 = time.perf_counter()
-                T, s = self.register_bone(b, index, guess)
+                T, s = self.register_bone(b, index, guess, wide=index in keyset or first)
                 secs[b] = time.perf_counter() - t0
                 est[b][index] = T
                 poses[b], scores[b] = T, s

@@ -10,6 +10,13 @@ from core.errors import OutputExistsError
 __all__ = ["atomic_write_text", "atomic_write_bytes", "atomic_path"]
 
 
+def _file_mode() -> int:
+    """Permissions of a normally created file (0o666 minus the umask); mkstemp uses 0o600."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _check(path: Path, overwrite: bool) -> None:
     if path.exists() and not overwrite:
         raise OutputExistsError(f"{path}: already exists (use --force / overwrite=True to replace it)")
@@ -22,6 +29,7 @@ def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> None:
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     try:
+        os.chmod(tmp, _file_mode())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -59,6 +67,7 @@ class atomic_path:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=self.suffix, dir=self.path.parent)
         os.close(fd)
+        os.chmod(tmp, _file_mode())
         self.tmp = Path(tmp)
         return self.tmp
 
