@@ -24,12 +24,14 @@ Automatic method, in the spirit of Miranda et al. (2010):
   where the condyles protrude less from the shaft axis and where the bone
   reaches on the midline (the trochlea, not the intercondylar notch). Origin =
   midpoint of the two condyle centres (on the axis, between the condyles).
-* **Tibia**: y = long axis (exact, the Grood–Suntay tibial axis); the
-  medial–lateral direction = principal direction, in the transverse plane, of
-  the upward-facing faces of the top slab (the plateau); anterior = the side of the tuberosity (the long tail
-  of the proximal-shaft cross-section); z = x × y. Origin = centre of the
-  plateau outline in the transverse plane, at the median height of the
-  upward-facing plateau faces.
+* **Tibia**: y = long axis (exact, the Grood–Suntay tibial axis). Plateau =
+  upward-facing faces of the top slab; a first medial–lateral direction is
+  their principal direction in the transverse plane; anterior = the side of
+  the tuberosity (the long tail of the proximal-shaft cross-section). The
+  compartment centres are the area centroids of the largest connected patch of
+  plateau faces on each side of the spines; the ML axis runs through them
+  (orthogonalised to y), x = y × z-ish pointing anterior, z = x × y. Origin =
+  midpoint of the two compartment centres, at the median plateau height.
 
 Everything is deterministic (no random sampling). Users may override either
 frame with landmark-defined frames: :func:`load_landmark_frames`.
@@ -376,7 +378,11 @@ def tibia_acs(mesh, side: str, *, proximal_hint=None, anterior_hint=None):
     T_model_from_acs : (4, 4) pose; origin at the plateau centre.
     """
     _check_side(side)
-    c, n, a = _surface(mesh, largest_component=True)
+    m = mesh
+    parts = m.split(only_watertight=False)
+    if len(parts) > 1:
+        m = max(parts, key=lambda p: p.area)
+    c, n, a = _surface(m)
     pt, y, tip, W, ax = _long_axis(c, a, "proximal", proximal_hint)
     # ax points distally here; depth below the proximal tip:
     depth = (c - pt) @ ax - tip
@@ -400,13 +406,48 @@ def tibia_acs(mesh, side: str, *, proximal_hint=None, anterior_hint=None):
             skew = (w * (d - mu) ** 3).sum() / w.sum()
             if skew < 0:
                 ap = -ap
-    x = ap
-    z = np.cross(x, y)
-    # origin: centre of the plateau outline, at the height of the upward faces
-    qx, qz = ct @ x, ct @ z
     h = np.median(c[up] @ y) if up.sum() > 5 else (ct @ y).max()
-    origin = 0.5 * (qx.min() + qx.max()) * x + 0.5 * (qz.min() + qz.max()) * z + h * y
+    # compartment centres: the largest connected patch of upward faces on each side
+    # of the spines (drops e.g. the top of a fused fibular head); ML axis through them
+    centres = _compartment_centres(m, c, a, up, m0, W)
+    if centres is not None:
+        z_ml = centres[1] - centres[0]
+        z_ml = _unit(z_ml - (z_ml @ y) * y)
+        x = _unit(np.cross(y, z_ml))
+        if x @ ap < 0:
+            x = -x
+        mid = 0.5 * (centres[0] + centres[1])
+        origin = mid - (mid @ y) * y + h * y
+    else:
+        x = ap
+        qx, qz = ct @ x, ct @ np.cross(x, y)
+        origin = 0.5 * (qx.min() + qx.max()) * x + 0.5 * (qz.min() + qz.max()) * np.cross(x, y) + h * y
+    z = np.cross(x, y)
     return _pose(x, y, z, origin)
+
+
+def _compartment_centres(mesh, c, a, sel, m0, W):
+    """Area-weighted centroids (2 x (3,)) of the largest connected selected-face patch on
+    each side of the plateau's ML midline (±0.08 W excluded), or None."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    ml = c @ m0
+    mid = 0.5 * (ml[sel].min() + ml[sel].max())
+    out = []
+    adj = np.asarray(mesh.face_adjacency)
+    for side_mask in (sel & (ml < mid - 0.08 * W), sel & (ml > mid + 0.08 * W)):
+        idx = np.flatnonzero(side_mask)
+        if len(idx) < 10:
+            return None
+        keep = side_mask[adj[:, 0]] & side_mask[adj[:, 1]]
+        e = adj[keep]
+        G = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(c), len(c)))
+        _, lab = connected_components(G, directed=False)
+        lab_s = lab[idx]
+        areas = np.bincount(lab_s, weights=a[idx])
+        big = idx[lab_s == np.argmax(areas)]
+        out.append((a[big, None] * c[big]).sum(0) / a[big].sum())
+    return out
 
 
 # ----------------------------------------------------------------------------- landmarks

@@ -50,7 +50,7 @@ def test_phantom_frames_known(side):
         assert _angle_deg(Tf[:3, k], np.eye(3)[k]) < 2.0
     assert np.linalg.norm(Tf[:3, 3]) < 2.0
     assert _angle_deg(Tt[:3, 1], [0, 1, 0]) < 1.0          # tibial long axis
-    assert _angle_deg(Tt[:3, 0], [1, 0, 0]) < 6.0          # plateau-based AP axis
+    assert _angle_deg(Tt[:3, 0], [1, 0, 0]) < 5.0          # plateau-based AP axis
     assert np.linalg.norm(Tt[:3, 3]) < 3.0
     # reproducible
     np.testing.assert_allclose(femur_acs(f, side), femur_acs(f, side))
