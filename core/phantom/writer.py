@@ -50,7 +50,8 @@ class PhantomResult:
     out_dir, trial_toml : paths.
     files : every file written (absolute paths).
     knee, motion, setup : the in-memory phantom.
-    init_poses : bone -> (N, 4, 4), NaN except instant 0.
+    init_poses : bone -> (N, 4, 4), NaN except instant 0 (model = CT frame).
+    T_model_from_acs : bone -> (4, 4) anatomical frame in the written model frame.
     elapsed_s : generation time.
     """
 
@@ -62,6 +63,7 @@ class PhantomResult:
     init_poses: dict
     files: list = field(default_factory=list)
     elapsed_s: float = 0.0
+    T_model_from_acs: dict = field(default_factory=dict)
 
     def summary(self) -> str:
         """Human-readable lines of what was written."""
@@ -119,8 +121,29 @@ def _trial_toml(name: str, side: str, setup: CameraSetup) -> str:
     return "\n".join(out)
 
 
-def _shape_toml(knee: Knee, views: str, profile: str, seed: int, voxel_size_mm: float) -> str:
-    out = ["# Phantom knee geometry truths (femur / tibia model frames = anatomical frames, mm)",
+def ct_frames(knee: Knee, shape: KneeShape, side: str) -> dict:
+    """``T_model_from_acs`` per bone for a shared CT scanner frame.
+
+    The scanner frame is LPS-like for a supine patient (anatomical anterior ->
+    scanner -y, superior -> +z, the anatomical +z -> -x), tilted by a few
+    degrees and offset as a real scan; the tibia sits at the extended pose
+    (Grood-Suntay zeros at the neutral joint space), so the relative pose of
+    the two model frames at the CT scan is the identity.
+    """
+    from scipy.spatial.transform import Rotation
+    from core.phantom.motion import relative_pose
+    R0 = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    tilt = Rotation.from_euler("xyz", [4.0, -3.0, 6.0], degrees=True).as_matrix()
+    T_ct_from_femur = np.eye(4)
+    T_ct_from_femur[:3, :3] = tilt @ R0
+    T_ct_from_femur[:3, 3] = [12.0, -30.0, 410.0]
+    T_f_from_t = relative_pose(0.0, 0.0, 0.0, 0.0, neutral_proximal_mm(shape), 0.0, side=side)
+    return {"femur": T_ct_from_femur, "tibia": T_ct_from_femur @ T_f_from_t}
+
+
+def _shape_toml(knee: Knee, views: str, profile: str, seed: int, voxel_size_mm: float,
+                T_model_from_acs: dict) -> str:
+    out = ["# Phantom knee geometry truths (in each bone's anatomical frame, ACS, mm)",
            f"side = {_toml_str(knee.side)}", f"views = {_toml_str(views)}", f"motion = {_toml_str(profile)}",
            f"seed = {int(seed)}", f"voxel_size_mm = {float(voxel_size_mm)!r}", "", "[shape]"]
     out += [f"{k} = {_toml_val(v)}" for k, v in knee.shape.as_dict().items()]
@@ -128,8 +151,8 @@ def _shape_toml(knee: Knee, views: str, profile: str, seed: int, voxel_size_mm: 
     out += [f"{k} = {_toml_val(np.asarray(v).tolist() if np.ndim(v) else float(v))}"
             for k, v in knee.geometry.items()]
     out += ["", "[anatomical_frames]",
-            "# T_model_from_anatomical (row-major 4x4) per bone: identity, the bones are built in their ACS"]
-    for b, T in knee.anatomical_frames().items():
+            "# T_model_from_anatomical (row-major 4x4) per bone: the ACS in the trial's model (CT) frame"]
+    for b, T in T_model_from_acs.items():
         out.append(f"{b} = {_toml_val(np.asarray(T).reshape(-1).tolist())}")
     return "\n".join(out) + "\n"
 
@@ -145,7 +168,7 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
                   image_size_px: int = 512, shape: KneeShape | None = None, motion: str = "flexion",
                   voxel_size_mm: float = 0.8, side: str = "right", frame_rate_hz: float = 30.0,
                   init_offset_mm: float = 3.0, init_offset_deg: float = 3.0, overwrite: bool = False,
-                  progress=None, **xray_options) -> PhantomResult:
+                  ct_frame: bool = True, progress=None, **xray_options) -> PhantomResult:
     """Generate and write a phantom trial (layout: module docstring).
 
     Parameters
@@ -163,6 +186,11 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     init_offset_mm, init_offset_deg : the initial guess at instant 0 is the truth
         moved by exactly this translation (random direction) and rotated by
         exactly this angle (random axis) about the bone's volume centre.
+    ct_frame : write both bones in one shared CT scanner frame (as a real CT of
+        the knee: supine LPS-like axes, the bones at their extended relative
+        pose), so the model frames are not the anatomical frames; the truth
+        ``T_model_from_acs`` per bone goes to ``truth/shape.toml``. False keeps
+        each bone in its own anatomical frame.
     progress : optional callable(str) for progress messages.
     xray_options : passed to :func:`core.phantom.xray.simulate_radiograph`.
 
@@ -218,10 +246,14 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
                 if not cv2.imwrite(str(tmp), img):
                     raise OSError(f"{p}: could not write PNG")
             wrote(p)
+    # model (CT) frames: T_model_from_acs per bone
+    T_model_from_acs = ct_frames(knee, shape, side) if ct_frame else {b: np.eye(4) for b in BONES}
+    T_acs_from_model = {b: np.linalg.inv(T_model_from_acs[b]) for b in BONES}
+    truth_poses = {b: mot.poses[b] @ T_acs_from_model[b] for b in BONES}
     # volumes, meshes
     for b in BONES:
         v = knee.volumes[b]
-        img = nib.Nifti1Image(np.rint(v.voxels_hu).astype(np.int16), v.T_model_from_voxel)
+        img = nib.Nifti1Image(np.rint(v.voxels_hu).astype(np.int16), T_model_from_acs[b] @ v.T_model_from_voxel)
         img.header.set_xyzt_units("mm", "sec")
         p = trial / "volumes" / f"{b}.nii.gz"
         with atomic_path(p, suffix=".nii.gz", overwrite=ow) as tmp:
@@ -229,7 +261,7 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         wrote(p)
         p = trial / "models" / f"{b}.stl"
         with atomic_path(p, suffix=".stl", overwrite=ow) as tmp:
-            knee.meshes[b].export(str(tmp), file_type="stl")
+            knee.meshes[b].copy().apply_transform(T_model_from_acs[b]).export(str(tmp), file_type="stl")
         wrote(p)
     p = trial / "trial.toml"
     atomic_write_text(p, _trial_toml(f"phantom_{views}_{motion}_s{seed}", side, setup), overwrite=ow)
@@ -239,7 +271,7 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     truth = out / "truth"
     for b in BONES:
         p = truth / f"{b}.tra"
-        write_tra(p, mot.poses[b], overwrite=ow)
+        write_tra(p, truth_poses[b], overwrite=ow)
         wrote(p)
     rows = ["index,time_s," + ",".join(Motion.JOINT_COLUMNS)]
     for i in range(len(mot)):
@@ -256,19 +288,22 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     wrote(p)
     rows = ["ligament,bone,x_mm,y_mm,z_mm"]
     for name, (pf, pt) in knee.ligaments.items():
+        pf = T_model_from_acs["femur"][:3, :3] @ pf + T_model_from_acs["femur"][:3, 3]
+        pt = T_model_from_acs["tibia"][:3, :3] @ pt + T_model_from_acs["tibia"][:3, 3]
         rows.append(f"{name},femur," + ",".join(f"{x:.4f}" for x in pf))
         rows.append(f"{name},tibia," + ",".join(f"{x:.4f}" for x in pt))
     p = truth / "ligaments.csv"
     atomic_write_text(p, "\n".join(rows) + "\n", overwrite=ow)
     wrote(p)
     p = truth / "shape.toml"
-    atomic_write_text(p, _shape_toml(knee, views, motion, seed, voxel_size_mm), overwrite=ow)
+    atomic_write_text(p, _shape_toml(knee, views, motion, seed, voxel_size_mm, T_model_from_acs), overwrite=ow)
     wrote(p)
     # initial guesses: instant 0 only
     init_poses = {}
     for b in BONES:
-        T0 = mot.poses[b][0]
-        centre = T0[:3, :3] @ knee.volumes[b].centre_model_mm() + T0[:3, 3]
+        T0 = truth_poses[b][0]
+        c_model = T_model_from_acs[b][:3, :3] @ knee.volumes[b].centre_model_mm() + T_model_from_acs[b][:3, 3]
+        centre = T0[:3, :3] @ c_model + T0[:3, 3]
         P = np.full((len(mot), 4, 4), np.nan)
         P[0] = perturb_about(T0, init_offsets(rng, init_offset_mm, init_offset_deg), centre)
         init_poses[b] = P
@@ -276,5 +311,5 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         write_tra(p, P, overwrite=ow)
         wrote(p)
     res = PhantomResult(out.resolve(), trial_toml.resolve(), knee, mot, setup, init_poses, files,
-                        time.perf_counter() - t_start)
+                        time.perf_counter() - t_start, T_model_from_acs)
     return res

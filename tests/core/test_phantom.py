@@ -274,12 +274,21 @@ def test_write_phantom_trial_truth_and_init(tmp_path):
         assert np.all(np.isfinite(init[0])) and np.all(np.isnan(init[1:]))
         D = init[0] @ invert(truth[0])
         assert rotation_angle_deg(D) == pytest.approx(3.0, abs=1e-6)
-        c = truth[0][:3, :3] @ res.knee.volumes[b].centre_model_mm() + truth[0][:3, 3]
-        c_init = init[0][:3, :3] @ res.knee.volumes[b].centre_model_mm() + init[0][:3, 3]
+        A = res.T_model_from_acs[b]  # the trial's model frame is the shared CT frame
+        c_model = A[:3, :3] @ res.knee.volumes[b].centre_model_mm() + A[:3, 3]
+        c = truth[0][:3, :3] @ c_model + truth[0][:3, 3]
+        c_init = init[0][:3, :3] @ c_model + init[0][:3, 3]
         assert np.linalg.norm(c_init - c) == pytest.approx(3.0, abs=1e-6)
     # the written relative pose reproduces the written kinematics
     Tf, Tt = read_tra(out / "truth/femur.tra"), read_tra(out / "truth/tibia.tra")
-    rel = invert(Tf[3]) @ Tt[3]
+    Af, At = res.T_model_from_acs["femur"], res.T_model_from_acs["tibia"]
+    rel = invert(Af) @ invert(Tf[3]) @ Tt[3] @ At  # tibia ACS in femur ACS
+    # both bones share one CT frame: their ACS differ by the extended (zero) joint pose
+    from core.phantom.motion import relative_pose
+    from core.phantom.shapes import neutral_proximal_mm
+    ext = relative_pose(0, 0, 0, 0, neutral_proximal_mm(res.knee.shape), 0)
+    assert np.allclose(invert(Af) @ At, ext, atol=1e-9)
+    assert not np.allclose(Af, np.eye(4))
     assert np.allclose(rel[:3, :3], rotz(-float(kin[3]["flexion_deg"])) @ rotx(float(kin[3]["adduction_deg"]))
                        @ roty(float(kin[3]["internal_rotation_deg"])), atol=1e-5)
     # a non-empty folder is refused; overwrite replaces
@@ -308,7 +317,8 @@ def test_write_phantom_interleaved_loads(tmp_path):
     assert all(len(tr.frames(c)) == 3 for c in tr.camera_names)
     assert tr.load_volume("femur").shape == res.knee.volumes["femur"].shape
     vol = tr.load_volume("tibia")
-    assert np.allclose(vol.T_model_from_voxel, res.knee.volumes["tibia"].T_model_from_voxel)
+    assert np.allclose(vol.T_model_from_voxel,
+                       res.T_model_from_acs["tibia"] @ res.knee.volumes["tibia"].T_model_from_voxel, atol=1e-4)
 
 
 def test_cli_phantom(tmp_path, capsys):
