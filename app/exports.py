@@ -44,23 +44,35 @@ def _need_knee(state):
         raise InputError("kinematics need a femur and a tibia in the trial")
 
 
-def export_kinematics(state, resources, out_dir, *, force: bool = False) -> list[Path]:
-    """kinematics.csv (+ .mot, ligaments.csv when available) via
-    ``core.io.exports.export_kinematics_for_trial`` (what the CLI writes)."""
+def export_kinematics(state, resources, out_dir, *, force: bool = False, ligaments: bool = False) -> list[Path]:
+    """kinematics.csv and kinematics.mot (and ligaments.csv when ``ligaments``)
+    through ``core.io.exports.export_kinematics_for_trial``, the function the
+    ``kneetrack kinematics`` / ``track`` commands call, so the files are the same."""
     r = feature_reason("exports")
     if r:
         raise InputError(f"kinematics export not available yet: {r}")
     _need_knee(state)
-    from core.io.exports import export_kinematics_for_trial
+    from core.io.exports import export_kinematics_for_trial, read_kinematics_csv, write_mot
+    out = Path(out_dir)
+    names = ["kinematics.csv", "kinematics.mot"] + (["ligaments.csv"] if ligaments else [])
+    _check(out, names, force)
     poses = {b: state.poses_array(b) for b in ("femur", "tibia")}
-    written = export_kinematics_for_trial(state.trial, poses, Path(out_dir), force=force)
-    return [Path(p) for p in (written.values() if isinstance(written, dict) else written or [])]
+    if not any(np.all(np.isfinite(poses["femur"][i])) and np.all(np.isfinite(poses["tibia"][i]))
+               for i in range(state.n_instants)):
+        raise InputError("no instant has both a femur and a tibia pose: nothing to export")
+    acs = {b: resources.acs[b] for b in ("femur", "tibia") if b in resources.acs} or None
+    written = export_kinematics_for_trial(state.trial, poses, out, force=force, ligaments=ligaments, acs=acs)
+    times, jc = read_kinematics_csv(out / "kinematics.csv")
+    mot = out / "kinematics.mot"
+    write_mot(mot, times, jc, side=state.side, name=Path(state.trial_path).parent.name, overwrite=force)
+    return [Path(p) for p in written] + [mot]
 
 
 def export_ligaments(state, resources, out_dir, *, force: bool = False) -> list[Path]:
-    """ligaments.csv (written together with the kinematics by the core exporter)."""
-    files = export_kinematics(state, resources, out_dir, force=force)
-    return [p for p in files if "ligament" in p.name] or files
+    """ligaments.csv (+ kinematics.csv/.mot) — builds the knee model (seconds)."""
+    if feature_reason("kneemodel"):
+        raise InputError(f"ligament export not available yet: {feature_reason('kneemodel')}")
+    return export_kinematics(state, resources, out_dir, force=force, ligaments=True)
 
 
 def export_overlay_png(renderer, path, *, instant: int | None = None, overwrite: bool = False) -> Path:

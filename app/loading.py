@@ -65,6 +65,12 @@ class Resources:
     meshes: dict = field(default_factory=dict)        # bone -> trimesh.Trimesh
     acs: dict = field(default_factory=dict)           # bone -> T_model_from_acs (4, 4)
     messages: list = field(default_factory=list)      # non-fatal problems (shown in the status bar)
+    shared: dict = field(default_factory=dict)        # shared by every copy of a trial's resources
+
+    @property
+    def knee_model(self):
+        """core.kneemodel.KneeModel once built (in the background), else None."""
+        return self.shared.get("knee_model")
 
 
 def default_pose_for(cameras: list, centre_model_mm: np.ndarray) -> np.ndarray:
@@ -113,7 +119,7 @@ def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
     cached = _RES_CACHE.get(key)
     if cached is not None:
         res, centres = cached
-        res = Resources(dict(res.drr_bones), dict(res.meshes), dict(res.acs), list(res.messages))
+        res = Resources(dict(res.drr_bones), dict(res.meshes), dict(res.acs), list(res.messages), res.shared)
         centres = dict(centres)
     else:
         res, centres = _build_resources(trial)
@@ -183,6 +189,50 @@ def _build_resources(trial) -> tuple[Resources, dict]:
                 except Exception as exc:  # noqa: BLE001 - ACS fitting is best-effort for display
                     res.messages.append(f"{b} ACS: {exc}")
     return res, centres
+
+
+def knee_model_reason(state: SessionState, res: Resources) -> str | None:
+    """None if a knee model can be built for this trial, else why not."""
+    r = feature_reason("kneemodel") or feature_reason("anatomy")
+    if r:
+        return r
+    if not {"femur", "tibia"} <= set(res.meshes) or not {"femur", "tibia"} <= set(res.acs):
+        return "the knee model needs femur and tibia meshes with anatomical frames"
+    return None
+
+
+def reference_pose(res: Resources, side: str, poses: dict | None) -> np.ndarray:
+    """Reference (CT) relative pose ``T_femur_from_tibia`` for strains, chosen as
+    ``core.io.exports`` (and so ligaments.csv) chooses it; identity if unavailable."""
+    if poses is None or feature_reason("exports"):
+        return np.eye(4)
+    from core.io.exports import reference_pose_for
+    from core.transforms import invert
+    Tf, Tt = np.asarray(poses["femur"], float), np.asarray(poses["tibia"], float)
+    T_ft = np.array([invert(a) @ b if np.all(np.isfinite(a)) and np.all(np.isfinite(b)) else np.full((4, 4), np.nan)
+                     for a, b in zip(Tf, Tt)])
+    try:
+        return np.asarray(reference_pose_for(T_ft, res.acs["femur"], res.acs["tibia"], side)[0], float)
+    except Exception:  # noqa: BLE001 - no usable instant: fall back to the CT frame
+        return np.eye(4)
+
+
+def build_knee_model_for(trial, res: Resources, poses: dict | None = None):
+    """The trial's knee model (slow: template transfer, seconds; run it in a worker).
+
+    The CT (reference) relative pose is chosen as the ligaments.csv export
+    chooses it (:func:`reference_pose`), so the 3D strain colours and the
+    exported strains agree.
+    """
+    import core.kneemodel as km
+    T_ref = reference_pose(res, trial.side, poses)
+    return km.build_knee_model(res.meshes["femur"], res.meshes["tibia"], trial.side, T_ref,
+                               T_femur_from_facs=res.acs["femur"], T_tibia_from_tacs=res.acs["tibia"])
+
+
+def knee_model_job(trial, res: Resources, poses: dict | None = None):
+    """Generator for app.workers: yields the knee model once."""
+    yield build_knee_model_for(trial, res, poses)
 
 
 def load_init_dir(state: SessionState, init_dir) -> list[str]:

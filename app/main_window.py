@@ -14,7 +14,7 @@ from importlib import resources as ir
 from pathlib import Path
 
 import numpy as np
-from qtpy.QtCore import QEvent, QObject, QSettings, Qt, QTimer
+from qtpy.QtCore import QEvent, QObject, QSettings, Qt, QTimer, Signal
 from qtpy.QtGui import QAction, QKeySequence
 from qtpy.QtWidgets import (QAbstractSpinBox, QApplication, QDockWidget, QFileDialog, QGridLayout, QLabel,
                             QLineEdit, QMainWindow, QMessageBox, QTextEdit, QWidget)
@@ -98,6 +98,8 @@ class _KeyFilter(QObject):
 class MainWindow(QMainWindow):
     """The review and correction window.
 
+    Signals: ``export_finished(list files, str error)`` after a background export.
+
     Parameters
     ----------
     enable_3d : build the pyvistaqt 3D view (needs a real display/Xvfb).
@@ -106,9 +108,14 @@ class MainWindow(QMainWindow):
         (their text goes to ``messages``) and questions get ``auto_answer``.
     """
 
+    export_finished = Signal(list, str)
+
     def __init__(self, *, enable_3d: bool = True, journal_dir=None, interactive: bool = True,
-                 auto_answer: bool = True, keybindings: dict | None = None):
+                 auto_answer: bool = True, keybindings: dict | None = None, build_knee_model: bool = True):
         super().__init__()
+        self.build_knee_model = build_knee_model
+        self.knee_worker = None
+        self._export_worker = None
         self.setWindowTitle("kneetrack")
         self.resize(1500, 950)
         self.enable_3d = enable_3d
@@ -533,6 +540,15 @@ class MainWindow(QMainWindow):
         return self.ask("Unsaved changes", "Discard the unsaved changes of the current session?")
 
     def _teardown(self):
+        if self.knee_worker is not None:
+            if self.knee_worker.running:  # a template transfer cannot be interrupted: let it finish
+                self.statusBar().showMessage("finishing the knee model…")
+            self.knee_worker.cancel()
+            self.knee_worker.wait(120000)
+            self.knee_worker = None
+        if self._export_worker is not None:
+            self._export_worker.wait(120000)
+            self._export_worker = None
         if self.runner is not None:
             self.runner.shutdown()
             self.runner = None
@@ -622,6 +638,42 @@ class MainWindow(QMainWindow):
         self._update_enabled()
         for v in self.views:
             v.schedule()
+        self._start_knee_model()
+
+    # ================================================================= knee model (background)
+    def _start_knee_model(self):
+        """Build the knee model (ligaments) in a worker; plots and 3D update when ready."""
+        from app.loading import knee_model_job, knee_model_reason
+        st, res = self.state, self.resources
+        if not self.build_knee_model or res.knee_model is not None or knee_model_reason(st, res):
+            return
+        from app.workers import GeneratorWorker
+        res.shared["knee_model_status"] = "building the knee model in the background…"
+        trial = st.trial
+        poses = {b: st.poses_array(b) for b in ("femur", "tibia")}
+        self.knee_worker = GeneratorWorker(lambda: knee_model_job(trial, res, poses))
+        self.knee_worker.yielded.connect(self.set_knee_model)
+        self.knee_worker.failed.connect(self._knee_model_failed)
+        self.knee_worker.start()
+        self.statusBar().showMessage("building the knee model (ligaments) in the background…", 5000)
+
+    def _knee_model_failed(self, msg: str):
+        if self.resources is not None:
+            self.resources.shared["knee_model_status"] = f"the knee model could not be built: {msg}"
+            if self.plots is not None:
+                self.plots.recompute()
+        self.info(f"knee model: {msg}")
+
+    def set_knee_model(self, model):
+        """Use a knee model (from the background job, or given by a script)."""
+        if self.resources is None:
+            return
+        self.resources.shared["knee_model"] = model
+        if self.plots is not None:
+            self.plots.set_knee_model_ready()
+        if self.scene_view is not None:
+            self.scene_view.set_knee_model_ready()
+        self.info("knee model ready: ligament lengths shown")
 
     # ================================================================= registration
     def _tracking_config(self):
@@ -715,22 +767,56 @@ class MainWindow(QMainWindow):
         d = QFileDialog.getExistingDirectory(self, "Export folder", str(Path(st.trial_path).parent))
         if not d:
             return
-        self.export(kind, d)
+        self.export(kind, d, background=kind != "tra")
 
-    def export(self, kind: str, out_dir, *, force: bool | None = None) -> list[Path]:
-        """Export 'tra' | 'kinematics' | 'ligaments' into ``out_dir`` (asks before overwriting)."""
+    def export(self, kind: str, out_dir, *, force: bool | None = None, background: bool = False):
+        """Export 'tra' | 'kinematics' | 'ligaments' into ``out_dir``.
+
+        Existing files are replaced only with ``force`` or after asking.
+        ``background``: run in a worker (the ligament export builds the knee
+        model, seconds); the result arrives via ``export_finished(list, str)``.
+        """
         from app import exports
         fn = {"tra": exports.export_tra, "kinematics": exports.export_kinematics,
               "ligaments": exports.export_ligaments}[kind]
-        try:
-            files = fn(self.state, self.resources, out_dir, force=bool(force))
-        except OutputExistsError as exc:
-            if force is None and self.ask("Overwrite?", f"{exc}. Replace the existing files?"):
-                files = fn(self.state, self.resources, out_dir, force=True)
+        out = Path(out_dir)
+        if force is None:
+            names = {"tra": [f"{b}.tra" for b in self.state.bone_names],
+                     "kinematics": ["kinematics.csv", "kinematics.mot"],
+                     "ligaments": ["kinematics.csv", "kinematics.mot", "ligaments.csv"]}[kind]
+            clash = [n for n in names if (out / n).exists()]
+            force = bool(clash) and self.ask("Overwrite?", f"{out} already holds {', '.join(clash)}. Replace?")
+            if clash and not force:
+                raise OutputExistsError(f"{out}: would overwrite {', '.join(clash)}")
+        state, res = self.state, self.resources
+        if not background:
+            files = fn(state, res, out, force=bool(force))
+            self.info(f"exported {', '.join(Path(f).name for f in files)} to {out}")
+            return files
+        from app.workers import GeneratorWorker
+
+        def job():
+            yield fn(state, res, out, force=bool(force))
+
+        w = GeneratorWorker(job, self)
+        self._export_worker = w
+        result = {}
+        w.yielded.connect(lambda files: result.setdefault("files", files))
+        w.failed.connect(lambda msg: result.setdefault("error", msg))
+
+        def done(_cancelled):
+            files, err = result.get("files", []), result.get("error", "")
+            if err:
+                self.error(err)
             else:
-                raise
-        self.info(f"exported {', '.join(Path(f).name for f in files)} to {out_dir}")
-        return files
+                self.info(f"exported {', '.join(Path(f).name for f in files)} to {out}")
+            self._export_worker = None
+            self.export_finished.emit(files, err)
+
+        w.finished.connect(done)
+        self.statusBar().showMessage(f"exporting {kind} to {out}…")
+        w.start()
+        return None
 
     # ================================================================= close
     def closeEvent(self, ev):

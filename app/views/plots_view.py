@@ -44,8 +44,13 @@ def compute_kinematics(state: SessionState, res: Resources) -> np.ndarray | None
 
 
 def ligaments_reason(state, res) -> str | None:
-    return feature_reason("kneemodel") or kinematics_reason(state, res) or \
-        (None if getattr(res, "knee_model", None) is not None else "the knee model could not be built for this trial")
+    from app.loading import knee_model_reason
+    r = knee_model_reason(state, res)
+    if r:
+        return r
+    if res.knee_model is None:
+        return res.shared.get("knee_model_status", "the knee model is being built…")
+    return None
 
 
 def compute_ligaments(state, res) -> dict | None:
@@ -54,13 +59,13 @@ def compute_ligaments(state, res) -> dict | None:
         return None
     from core.kneemodel import ligament_lengths_mm
     from core.transforms import invert
-    out = {}
+    out = {n: np.full(state.n_instants, np.nan) for n in res.knee_model.names}
     for i in range(state.n_instants):
         if not (state.has_pose("femur", i) and state.has_pose("tibia", i)):
             continue
         T = invert(state.poses["femur"][i]) @ state.poses["tibia"][i]
         for k, v in ligament_lengths_mm(res.knee_model, T).items():
-            out.setdefault(k, np.full(state.n_instants, np.nan))[i] = float(v)
+            out[k][i] = float(v)
     return out
 
 
@@ -76,6 +81,9 @@ class PlotsView(QWidget):
         self.canvas = FigureCanvasQTAgg(self.fig)
         self.canvas.setMinimumHeight(180)
         lay.addWidget(self.canvas)
+        self.current = QLabel()
+        self.current.setStyleSheet("font-family: monospace;")
+        lay.addWidget(self.current)
         self.note = QLabel()
         self.note.setWordWrap(True)
         lay.addWidget(self.note)
@@ -131,6 +139,7 @@ class PlotsView(QWidget):
         rl = ligaments_reason(st, self.res)
         if rl:
             notes.append(f"ligament lengths not available yet: {rl}")
+            self.ligaments = None
             self.ax_lig.text(0.5, 0.5, "not available yet", ha="center", va="center",
                              transform=self.ax_lig.transAxes, fontsize=8)
         else:
@@ -149,10 +158,31 @@ class PlotsView(QWidget):
                          for ax in (self.ax_ang, self.ax_tr, self.ax_lig)]
         self.note.setText("\n".join(notes))
         self.note.setVisible(bool(notes))
+        self._current_values(st.current_index)
         self.canvas.draw_idle()
+
+    def _current_values(self, i):
+        parts = []
+        if self.kinematics is not None and np.all(np.isfinite(self.kinematics[i])):
+            parts.append("  ".join(f"{lab} {self.kinematics[i, k]:+.1f}{'°' if k < 3 else ' mm'}"
+                                   for k, (_, lab) in enumerate(JC_LABELS)))
+        if self.ligaments:
+            ref = getattr(self.res.knee_model, "ref_lengths_mm", {}) or {}
+            vals = []
+            for n, v in self.ligaments.items():
+                if np.isfinite(v[i]):
+                    strain = f" ({(v[i] / ref[n] - 1) * 100:+.0f}%)" if ref.get(n) else ""
+                    vals.append(f"{n} {v[i]:.1f} mm{strain}")
+            if vals:
+                parts.append("  ".join(vals))
+        self.current.setText(f"instant {i}: " + (" | ".join(parts) if parts else "no femur+tibia pose here"))
+
+    def set_knee_model_ready(self):
+        self.recompute()
 
     def _move_marker(self, i):
         x = self.state.times_s[i]
         for m in self._markers:
             m.set_xdata([x, x])
+        self._current_values(i)
         self.canvas.draw_idle()

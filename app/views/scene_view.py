@@ -52,6 +52,8 @@ class SceneView(QWidget):
         self._plane_actors = {}
         self._textures = {}
         self._plane_depth_mm = {}
+        self._lig_actors = {}
+        self._tex_frame = {c: int(state.camera_frames[c][state.current_index]) for c in state.camera_names}
         self._build()
         self._pending = False
         for sig in (state.poses_changed, state.current_changed):
@@ -95,12 +97,54 @@ class SceneView(QWidget):
         pl.camera.zoom(1.6)
 
     def _note_text(self) -> str:
-        from app.loading import feature_reason
-        r = feature_reason("kneemodel")
+        from app.loading import knee_model_reason
+        r = knee_model_reason(self.state, self.res)
         parts = ["bones at the current instant; yellow spheres: X-ray sources; textured quads: image planes"]
         if r:
             parts.append(f"ligament strain colours not available yet: {r}")
+        elif self.res.knee_model is None:
+            parts.append("ligaments: " + self.res.shared.get("knee_model_status", "building the knee model…"))
+        else:
+            parts.append("ligaments coloured by strain vs the CT pose: blue slack (≤ −10 %), green 0, red ≥ +10 %")
         return "\n".join(parts)
+
+    @staticmethod
+    def strain_colour(strain: float) -> tuple[float, float, float]:
+        """Blue (<= -10 %) -> green (0) -> red (>= +10 %)."""
+        x = float(np.clip(strain / 0.10, -1.0, 1.0))
+        return (max(x, 0.0), 1.0 - abs(x), max(-x, 0.0))
+
+    def ligament_strains(self) -> dict:
+        """name -> (length_mm, strain) at the current (displayed) poses."""
+        m = self.res.knee_model
+        if m is None:
+            return {}
+        from core.kneemodel import ligament_lengths_mm
+        T = np.linalg.inv(self.state.display_pose("femur")) @ self.state.display_pose("tibia")
+        out = {}
+        for n, L in ligament_lengths_mm(m, T).items():
+            ref = (m.ref_lengths_mm or {}).get(n)
+            out[n] = (float(L), float(L / ref - 1.0) if ref else 0.0)
+        return out
+
+    def _update_ligaments(self):
+        m = self.res.knee_model
+        if m is None or self.plotter is None:
+            return
+        Tf, Tt = self.state.display_pose("femur"), self.state.display_pose("tibia")
+        strains = self.ligament_strains()
+        for n, (pf, pt) in m.ligaments.items():
+            a = Tf[:3, :3] @ pf + Tf[:3, 3]
+            b = Tt[:3, :3] @ pt + Tt[:3, 3]
+            col = self.strain_colour(strains.get(n, (0, 0))[1])
+            self._lig_actors[n] = self.plotter.add_mesh(pv.Tube(pointa=a, pointb=b, radius=1.5), color=col,
+                                                       name=f"lig_{n}")
+
+    def set_knee_model_ready(self):
+        self.note.setText(self._note_text())
+        self._update_ligaments()
+        if self.plotter is not None:
+            self.plotter.render()
 
     @staticmethod
     def _plane_corners(cam, depth_mm: float) -> np.ndarray:
@@ -136,10 +180,14 @@ class SceneView(QWidget):
         st = self.state
         for b, a in self._bone_actors.items():
             a.user_matrix = st.display_pose(b)
+        self._update_ligaments()
         for cam_name, a in self._plane_actors.items():
-            tex = self._texture(cam_name)
-            if tex is not None:
-                a.texture = tex
+            f = int(st.camera_frames[cam_name][st.current_index])
+            if self._tex_frame.get(cam_name) != f:
+                self._tex_frame[cam_name] = f
+                tex = self._texture(cam_name)
+                if tex is not None:
+                    a.texture = tex
         self.plotter.render()
 
     def render_now(self):

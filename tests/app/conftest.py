@@ -69,9 +69,9 @@ def make_window(qtbot, tmp_path):
     from app.main_window import MainWindow
     made = []
 
-    def factory(trial_out=None, *, enable_3d: bool = False, init: bool = True, **kw):
+    def factory(trial_out=None, *, enable_3d: bool = False, init: bool = True, build_knee_model: bool = False, **kw):
         w = MainWindow(enable_3d=enable_3d and has_display(), journal_dir=tmp_path / "journals",
-                       interactive=False, **kw)
+                       interactive=False, build_knee_model=build_knee_model, **kw)
         qtbot.addWidget(w)
         made.append(w)
         if trial_out is not None:

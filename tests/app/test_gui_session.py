@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -124,31 +125,30 @@ def test_export_overlay_png_and_mp4(make_window, small_trial, tmp_path):
 
 @pytest.mark.skipif(feature_reason("exports") is not None,
                     reason=f"core.io.exports not available: {feature_reason('exports')}")
-def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path):
-    """The GUI's kinematics.csv equals what the CLI writes for the same poses."""
+def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, qtbot):
+    """The GUI's kinematics.csv equals `kneetrack kinematics` on the same poses."""
     import subprocess
     import sys
-    from app.loading import load_init_dir
+    from core.io.tra import read_tra
     w = make_window(small_trial)
     st = w.state
-    # give every instant the true poses (as if tracked), then export from the GUI
-    from core.io.tra import read_tra
-    for b in st.bone_names:
+    for b in st.bone_names:  # the true poses at every instant, as if tracked
         P = read_tra(small_trial / "truth" / f"{b}.tra")
         for i in range(st.n_instants):
             st.set_pose(b, i, P[i], status=1)
     gui_dir = tmp_path / "gui"
-    w.export("kinematics", gui_dir, force=False)
-    cli_dir = tmp_path / "cli"
-    cmd = [sys.executable, "-m", "app.cli", "kinematics", str(small_trial / "trial" / "trial.toml"),
-           "--poses", str(small_trial / "truth"), "--out", str(cli_dir)]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0 and ("invalid choice" in r.stderr or "unrecognized" in r.stderr):
-        # no `kneetrack kinematics` subcommand: use the exporter the CLI's track command calls
-        from core.io.exports import export_kinematics_for_trial
-        export_kinematics_for_trial(st.trial, {b: read_tra(small_trial / "truth" / f"{b}.tra")
-                                               for b in ("femur", "tibia")}, cli_dir, force=False)
-    else:
-        assert r.returncode == 0, r.stderr
-    assert (gui_dir / "kinematics.csv").read_text() == (cli_dir / "kinematics.csv").read_text()
-    del load_init_dir
+    with qtbot.waitSignal(w.export_finished, timeout=60000) as blocker:
+        assert w.export("kinematics", gui_dir, background=True) is None  # the window stays responsive
+    files, err = blocker.args
+    assert err == "" and {Path(f).name for f in files} == {"kinematics.csv", "kinematics.mot"}
+    cli = tmp_path / "cli" / "kinematics.csv"
+    r = subprocess.run([sys.executable, "-m", "app.cli", "kinematics", str(small_trial / "trial" / "trial.toml"),
+                        "--poses", str(small_trial / "truth"), "--out", str(cli)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (gui_dir / "kinematics.csv").read_text() == cli.read_text()
+    assert "knee_flexion_r" in (gui_dir / "kinematics.mot").read_text()
+    # asking before replacing: "no" keeps the files
+    w.auto_answer = False
+    with pytest.raises(OutputExistsError):
+        w.export("kinematics", gui_dir)

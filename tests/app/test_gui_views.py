@@ -87,3 +87,35 @@ def test_gui_command_bad_trial_is_one_line(tmp_path):
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("kneetrack")]
     assert len(lines) == 1 and "Traceback" not in r.stderr
+
+
+def test_knee_model_in_background_feeds_ligament_plot_and_3d(make_window, small_trial, qtbot, monkeypatch):
+    """The knee model is built in a worker; then lengths are plotted and the 3D
+    ligaments coloured. (The phantom's own ligament endpoints are used instead
+    of the template transfer, which takes ~10 s.)"""
+    from app import loading
+    if loading.knee_model_reason is None or loading.feature_reason("kneemodel"):
+        pytest.skip(f"knee model not available: {loading.feature_reason('kneemodel')}")
+    import core.kneemodel as km
+
+    def quick_build(trial, res, poses=None):
+        lig = km.load_ligament_endpoints(small_trial / "truth" / "ligaments.csv")
+        return km.build_knee_model(res.meshes["femur"], res.meshes["tibia"], trial.side, np.eye(4),
+                                   T_femur_from_facs=res.acs["femur"], T_tibia_from_tacs=res.acs["tibia"],
+                                   ligaments=lig)
+
+    monkeypatch.setattr(loading, "build_knee_model_for", quick_build)
+    w = make_window(small_trial, enable_3d=True, build_knee_model=True)
+    w.resources.shared.pop("knee_model", None)  # resources are cached per trial across tests
+    if w.knee_worker is None:
+        w._start_knee_model()
+    assert w.plots.ligaments is None
+    qtbot.waitUntil(lambda: w.resources.knee_model is not None, timeout=60000)
+    lig = w.plots.ligaments
+    assert set(lig) == {"ACL", "PCL", "MCL"}
+    assert np.isfinite(lig["ACL"][0]) and np.isnan(lig["ACL"][1])
+    assert "ACL" in w.plots.current.text()
+    if w.scene_view is not None:
+        assert set(w.scene_view._lig_actors) == {"ACL", "PCL", "MCL"}
+        assert w.scene_view.strain_colour(0.2) == (1.0, 0.0, 0.0)
+    w.resources.shared.pop("knee_model", None)
