@@ -34,7 +34,7 @@ _FEATURES = {
     "drr": ("core.drr", "DrrBone", "render_drr", "projected_bbox"),
     "similarity": ("core.similarity", "prepare_fixed"),
     "tracking": ("core.tracking", "Tracker", "TrackingConfig"),
-    "mbmbt": ("core.mbmbt", "MultibodyTracker"),
+    "mbmbt": ("core.mbmbt", "MultibodyTracker"),  # a per-instant generator API; run_mbmbt is whole-trial
     "kinematics": ("core.kinematics", "grood_suntay", "relative_pose_from_joint"),
     "anatomy": ("core.anatomy", "femur_acs", "tibia_acs"),
     "kneemodel": ("core.kneemodel", "build_knee_model", "ligament_lengths_mm"),

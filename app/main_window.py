@@ -498,6 +498,10 @@ class MainWindow(QMainWindow):
         state, res = loading.open_trial(path, init_dir=init_dir if init_dir and Path(init_dir).is_dir() else None)
         self._teardown()
         self.state, self.resources = state, res
+        steps = self.kb.get("steps", {})
+        for k in ("translation_mm", "rotation_deg", "coarse_factor"):
+            if k in steps:
+                setattr(state.steps, k, float(steps[k]))
         if session_doc is not None:
             apply_session(state, session_doc)
         self.session_path = Path(session_path) if session_path else None

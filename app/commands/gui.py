@@ -86,7 +86,18 @@ def run(args: argparse.Namespace) -> int:
             win.close()
             app.quit()
 
-        QTimer.singleShot(1500, grab)
+        waited = {"ms": 0}
+
+        def when_ready():
+            # let background work that changes the picture (the knee model) finish first
+            busy = win.knee_worker is not None and win.knee_worker.running
+            if busy and waited["ms"] < 120000:
+                waited["ms"] += 250
+                QTimer.singleShot(250, when_ready)
+                return
+            QTimer.singleShot(300, grab)
+
+        QTimer.singleShot(1200, when_ready)
         app.exec()
         return 0 if getattr(win, "_screenshot_ok", False) else 3
     rc = app.exec()

@@ -153,7 +153,8 @@ class PlotsView(QWidget):
         for ax in (self.ax_ang, self.ax_tr, self.ax_lig):
             ax.set_xlabel("time (s)", fontsize=7)
             if st.n_instants > 1:
-                ax.set_xlim(float(t[0]), float(t[-1]))
+                pad = 0.02 * float(t[-1] - t[0])
+                ax.set_xlim(float(t[0]) - pad, float(t[-1]) + pad)
         self._markers = [ax.axvline(t[st.current_index] if st.n_instants else 0, color="k", lw=1, alpha=0.6)
                          for ax in (self.ax_ang, self.ax_tr, self.ax_lig)]
         self.note.setText("\n".join(notes))

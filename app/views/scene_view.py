@@ -68,7 +68,7 @@ class SceneView(QWidget):
                 continue
             pd = _mesh_polydata(self.res.meshes[b])
             col = tuple(c / 255.0 for c in st.colours_rgb[b])
-            a = pl.add_mesh(pd, color=col, smooth_shading=True, name=f"bone_{b}")
+            a = pl.add_mesh(pd, color=col, smooth_shading=True, name=f"bone_{b}", opacity=0.8)
             a.user_matrix = st.display_pose(b)
             self._bone_actors[b] = a
         centre = np.mean([st.centre_world_mm(b) for b in st.bone_names], axis=0) if st.bone_names else np.zeros(3)
