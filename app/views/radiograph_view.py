@@ -164,7 +164,7 @@ class RadiographView(QGraphicsView):
         if ev.button() in (Qt.MiddleButton, Qt.RightButton):
             self._pan = ev.position() if hasattr(ev, "position") else QPointF(ev.pos())
             return
-        if ev.button() == Qt.LeftButton and self.state.bone_names:
+        if ev.button() == Qt.LeftButton and self.state.bone_names and self.state.run_status.value == "idle":
             p = self.mapToScene(ev.pos())
             self.begin_drag(p.x(), p.y(), rotate=bool(ev.modifiers() & Qt.ControlModifier))
             return

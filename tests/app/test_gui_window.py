@@ -209,3 +209,21 @@ def test_assemble_trial_dialog_writes_a_loadable_trial(qtbot, small_trial, tmp_p
     with pytest.raises(InputError):
         dlg2.write()
     assert not (tmp_path / "new" / "bad.toml").exists()
+
+
+def test_similarity_filter_shows_the_scored_image(make_window, small_trial):
+    from app.loading import feature_reason
+    if feature_reason("similarity"):
+        pytest.skip(feature_reason("similarity"))
+    w = make_window(small_trial)
+    st, v = w.state, w.views[0]
+    assert w.display_panel.filter.isEnabled()
+    st.update_view(overlay_mode="off")
+    v.render_now()
+    raw = v.last_image[:, :, 0].astype(float)
+    st.update_view(image_filter="similarity")
+    v.render_now()
+    filt = v.last_image[:, :, 0].astype(float)
+    # the similarity's fixed image is bone-bright: the radiograph (bone dark) is inverted
+    c = np.corrcoef(raw.ravel(), filt.ravel())[0, 1]
+    assert c < 0
