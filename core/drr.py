@@ -45,7 +45,7 @@ DRR_METHODS = ("raymarch", "splat")
 #: Fixed number of voxel chunks (per-chunk image buffers) used by splatting.
 _N_SPLAT_CHUNKS = 4
 #: Splatting picks the coarsest point level whose voxels project to <= this many pixels.
-_SPLAT_MAX_FOOTPRINT_PX = 0.75
+_SPLAT_MAX_FOOTPRINT_PX = 1.0
 
 
 @dataclass
