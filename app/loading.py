@@ -34,7 +34,8 @@ _FEATURES = {
     "drr": ("core.drr", "DrrBone", "render_drr", "projected_bbox"),
     "similarity": ("core.similarity", "prepare_fixed"),
     "tracking": ("core.tracking", "Tracker", "TrackingConfig"),
-    "mbmbt": ("core.mbmbt", "MultibodyTracker"),  # a per-instant generator API; run_mbmbt is whole-trial
+    "mbmbt": ("core.mbmbt", "run_mbmbt"),
+    "mbmbt_model": ("core.kneemodel", "knee_model_for_trial", "default_ratio_model"),
     "kinematics": ("core.kinematics", "grood_suntay", "relative_pose_from_joint"),
     "anatomy": ("core.anatomy", "femur_acs", "tibia_acs"),
     "kneemodel": ("core.kneemodel", "build_knee_model", "ligament_lengths_mm"),

@@ -607,7 +607,7 @@ class MainWindow(QMainWindow):
         self._panels.append(self.display_panel)
         self._dock("Display", self.display_panel, Qt.RightDockWidgetArea, "display")
         self.reg_panel = RegistrationPanel(st, tracking_reason=feature_reason("tracking"),
-                                           mbmbt_reason=feature_reason("mbmbt"))
+                                           mbmbt_reason=self.mbmbt_reason())
         self._panels.append(self.reg_panel)
         self._dock("Registration", self.reg_panel, Qt.RightDockWidgetArea, "registration")
         self.reg_panel.optimise_btn.clicked.connect(lambda: self._guard(self.optimise_instant))
@@ -707,13 +707,32 @@ class MainWindow(QMainWindow):
         self._config_for_run()
         self.runner.optimise_instant()
 
+    def mbmbt_reason(self) -> str | None:
+        r = feature_reason("tracking") or feature_reason("mbmbt") or feature_reason("mbmbt_model")
+        if r:
+            return r
+        if self.state is not None and (len(self.state.camera_names) != 1
+                                       or not {"femur", "tibia"} <= set(self.state.bone_names)):
+            return "MbMBT needs a single-plane trial with a femur and a tibia"
+        return None
+
     def track(self, direction: str):
+        """Track forward/backward from the current instant with the panel's method.
+
+        MbMBT runs over the whole trial (its third step fits curves over all
+        instants), whatever the direction."""
         r = feature_reason("tracking")
         if r:
             raise InputError(f"registration not available: {r}")
         if self.runner.running:
             return
         self._config_for_run()
+        if self.reg_panel.method.currentData() == "mbmbt":
+            r = self.mbmbt_reason()
+            if r:
+                raise InputError(f"MbMBT not available: {r}")
+            self.runner.track_mbmbt()
+            return
         self.runner.track(direction)
 
     def cancel_run(self):

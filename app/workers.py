@@ -198,6 +198,65 @@ class RegistrationRunner(QObject):
 
         self._start(gen, len(instants), f"tracking {direction} from instant {s}")
 
+    def track_mbmbt(self) -> None:
+        """Multibody MbMBT over the whole timeline (its step 3 needs every instant).
+
+        Progress arrives per step and instant; the poses are applied when the
+        run ends. Cancel interrupts it between instants; what was finished by
+        then is applied (core.mbmbt returns it), the rest stays untouched.
+        """
+        st = self.state
+        init = {}
+        for b in ("femur", "tibia"):
+            P = np.full((st.n_instants, 4, 4), np.nan)
+            P[st.current_index] = st.display_pose(b, st.current_index)
+            for k in st.keyframes:
+                if st.has_pose(b, k):
+                    P[k] = st.poses[b][k]
+            init[b] = P
+        instants = list(range(st.n_instants))
+        keyframes = set(st.keyframes)
+        runner = self
+
+        class _Bar:
+            def __init__(self, total, label):
+                self.done = 0
+                runner._total = total
+
+            def update(self, text=""):
+                self.done += 1
+                runner.progress.emit(self.done, runner._total, text)  # queued to the GUI thread
+                if runner.worker is not None and runner.worker._cancel.is_set():
+                    raise KeyboardInterrupt  # core.mbmbt stops and returns what it finished
+
+            def close(self):
+                pass
+
+        def gen():
+            from core.io.trial import load_trial
+            from core.mbmbt import run_mbmbt
+            from core.tracking import TrackingConfig
+            trial = load_trial(st.trial_path)
+            poses, scores, _secs, _steps, interrupted = run_mbmbt(
+                trial, init, instants, self.config or TrackingConfig(), progress=_Bar)
+            yield ("trial", poses, scores, keyframes, interrupted)
+
+        self._start(gen, 3 * len(instants), "MbMBT over the whole trial")
+
+    def _apply_trial(self, poses, scores, keyframes) -> None:
+        st = self.state
+        st.begin_group("registration (MbMBT)")
+        for i in range(st.n_instants):
+            if not all(np.all(np.isfinite(poses[b][i])) for b in poses):
+                continue
+            for b in poses:
+                sc = float(scores[b][i]) if np.isfinite(scores[b][i]) else None
+                if i in keyframes and st.status[b][i] == InstantStatus.EDITED and st.has_pose(b, i):
+                    st.set_pose(b, i, st.poses[b][i], status=InstantStatus.EDITED, score=sc)
+                else:
+                    st.set_pose(b, i, poses[b][i], status=InstantStatus.AUTOMATIC, score=sc)
+        st.end_group()
+
     def _start(self, factory, total: int, message: str) -> None:
         if self.running:
             raise RuntimeError("a registration is already running")
@@ -216,6 +275,12 @@ class RegistrationRunner(QObject):
             self.worker.cancel()
 
     def _on_item(self, item) -> None:
+        if item[0] == "trial":
+            _, poses, scores, keyframes, interrupted = item
+            self._apply_trial(poses, scores, keyframes)
+            if interrupted:
+                self._cancelled_inside = True
+            return
         kind, i, poses, scores, *rest = item
         keep_hand = bool(rest and rest[0])
         st = self.state
@@ -237,6 +302,8 @@ class RegistrationRunner(QObject):
         self._error = msg
 
     def _on_finished(self, cancelled: bool) -> None:
+        cancelled = cancelled or getattr(self, "_cancelled_inside", False)
+        self._cancelled_inside = False
         self.worker = None
         self.state.set_run_status(RunStatus.IDLE, "cancelled" if cancelled else (self._error or "done"))
         self.finished.emit(cancelled, self._error)

@@ -1,4 +1,4 @@
-"""``kneetrack demo``: generate the built-in phantom trial (the registration issue adds tracking)."""
+"""``kneetrack demo``: generate the built-in phantom, track it and report accuracy against the truth."""
 from __future__ import annotations
 
 import argparse
@@ -10,28 +10,53 @@ from core.phantom import PhantomResult, write_phantom
 DEFAULT_OUT = "kneetrack_demo"
 
 
-def generate_demo(out_dir=DEFAULT_OUT, force: bool = False, progress=None) -> PhantomResult:
+def generate_demo(out_dir=DEFAULT_OUT, force: bool = False, progress=None, *, n_frames: int = 30,
+                  image_size_px: int = 512) -> PhantomResult:
     """Write the default demo phantom (ml view, 512 px, 30 frames, seed 0) into ``out_dir``."""
-    return write_phantom(Path(out_dir), views="ml", n_frames=30, seed=0, image_size_px=512,
+    return write_phantom(Path(out_dir), views="ml", n_frames=n_frames, seed=0, image_size_px=image_size_px,
                          motion="flexion", overwrite=force, progress=progress)
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "demo", help="run the demo on the built-in phantom",
-        description="Generate the built-in knee phantom (single-plane mediolateral view, 30 frames) "
-                    "into DIR and print what was written.")
+        description="Generate the built-in knee phantom (single-plane mediolateral view) into DIR, track "
+                    "femur and tibia (DIR/out_<method>), and print the accuracy against the planted truth.")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default ./{DEFAULT_OUT})")
+    p.add_argument("--method", default="single", choices=["single", "mbmbt", "none"],
+                   help="tracking method (default single; none = only generate the phantom)")
+    p.add_argument("--frames", type=int, default=30, metavar="N", help="frames (default 30)")
+    p.add_argument("--size", type=int, default=512, metavar="PX", help="image size (default 512)")
     p.add_argument("--force", action="store_true", help="write into a non-empty DIR, replacing files")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    prog = None
-    if sys.stderr.isatty():
-        prog = lambda msg: print(f"\r  {msg:<40s}", end="", file=sys.stderr, flush=True)  # noqa: E731
-    res = generate_demo(args.out, args.force, progress=prog)
-    if prog:
-        print("\r" + " " * 44 + "\r", end="", file=sys.stderr)
-    print(res.summary())
+    from app.commands.track import Progress
+    from core.evaluation import evaluate_output, format_evaluation
+    from core.io.trial import load_trial
+    from core.pipeline import run_tracking
+
+    tty = sys.stderr.isatty()
+    prog = (lambda msg: print(f"\r  {msg:<40s}", end="", file=sys.stderr, flush=True)) if tty else None  # noqa: E731
+    out = Path(args.out)
+    trial_toml = out / "trial" / "trial.toml"
+    if trial_toml.exists() and not args.force:
+        print(f"using the phantom already in {out} (--force regenerates it)")
+    else:
+        res = generate_demo(out, args.force, progress=prog, n_frames=args.frames, image_size_px=args.size)
+        if prog:
+            print("\r" + " " * 44 + "\r", end="", file=sys.stderr)
+        print(res.summary())
+    if args.method == "none":
+        return 0
+    trial = load_trial(trial_toml)
+    run_dir = out / f"out_{args.method}"
+    summary = run_tracking(trial, out / "init", run_dir, method=args.method, force=True,
+                           progress=Progress if tty else None)
+    print()
+    for line in summary.lines():
+        print(line)
+    print()
+    print(format_evaluation(evaluate_output(run_dir, out / "truth", trial)))
     return 0

@@ -70,3 +70,20 @@ def test_cancel_mid_run_leaves_consistent_state(make_window, small_trial, qtbot)
     assert st.status["femur"][0] == InstantStatus.EDITED and np.isfinite(st.scores["femur"][0])
     # the window is usable again
     assert w.reg_panel.fwd_btn.isEnabled() and not w.reg_panel.cancel_btn.isEnabled()
+
+
+def test_mbmbt_runs_in_background_when_available(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    r = w.mbmbt_reason()
+    if r:
+        assert not w.reg_panel.method.model().item(1).isEnabled()
+        assert "not available yet" in w.reg_panel.method.model().item(1).toolTip().lower()
+        pytest.skip(f"MbMBT not available: {r}")
+    _quick(w)
+    w.reg_panel.method.setCurrentIndex(1)
+    with qtbot.waitSignal(w.runner.finished, timeout=180000) as blocker:
+        w.track("forward")
+    cancelled, error = blocker.args
+    assert error == ""
+    st = w.state
+    assert all(st.status["femur"][i] != InstantStatus.UNTRACKED for i in range(st.n_instants))
