@@ -160,13 +160,20 @@ def _long_axis(c, a, knee_end: str, hint=None):
             break
         wts = np.array([cw for _, cw in cents])
         cents = np.array([cc for cc, _ in cents])
-        cents = cents[wts > 0.5 * np.median(wts)]       # slices cut off by the bone's end
+        # a shaft slice has about the median surface area; drop flaring metaphysis
+        # slices, slices cut off by the bone's end and slices where the fibula won
+        okw = np.abs(wts - np.median(wts)) < 0.3 * np.median(wts)
+        if okw.sum() >= 3:
+            cents = cents[okw]
         cpt, Vc, _ = _pca(cents)
-        dd = cents - cpt
-        dist = np.linalg.norm(dd - (dd @ Vc[0])[:, None] * Vc[0], axis=1)
-        ok = dist < max(2.0, 3.0 * np.median(dist))     # e.g. a slice where the fibula won
-        if 3 <= ok.sum() < len(cents):
-            cpt, Vc, _ = _pca(cents[ok])
+        for _ in range(3):  # trimmed line fit
+            dd = cents - cpt
+            dist = np.linalg.norm(dd - (dd @ Vc[0])[:, None] * Vc[0], axis=1)
+            ok = dist < max(1.5, 2.5 * np.median(dist))
+            if ok.sum() < 3 or ok.all():
+                break
+            cents = cents[ok]
+            cpt, Vc, _ = _pca(cents)
         new = Vc[0] if Vc[0] @ ax > 0 else -Vc[0]
         ax, pt = new, cpt
     s = (c - pt) @ ax
