@@ -465,6 +465,8 @@ class MainWindow(QMainWindow):
             d = cfg_to_trial_dict(read_autoscoper_cfg(cfg_path), Path(out_toml).parent)
         try:
             p = write_trial_toml(out_toml, d["name"], d["side"], d["cameras"], d["bones"], overwrite=overwrite)
+        except InputError:
+            raise
         except ValueError as exc:
             raise InputError(f"{cfg_path}: {exc}") from None
         for w_ in warned:

@@ -138,6 +138,8 @@ class AssembleTrialDialog(QDialog):
         d = self.spec()
         try:
             p = write_trial_toml(d["path"], d["name"], d["side"], d["cameras"], d["bones"], overwrite=self.overwrite)
+        except InputError:
+            raise
         except ValueError as exc:
             raise InputError(str(exc)) from None
         try:

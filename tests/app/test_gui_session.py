@@ -152,3 +152,27 @@ def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, q
     w.auto_answer = False
     with pytest.raises(OutputExistsError):
         w.export("kinematics", gui_dir)
+
+
+def test_import_autoscoper_cfg_opens_the_trial(make_window, small_trial, tmp_path):
+    if feature_reason("autoscoper_cfg"):
+        pytest.skip(feature_reason("autoscoper_cfg"))
+    t = small_trial / "trial"
+    cfg = tmp_path / "study.cfg"
+    cfg.write_text(f"""Version 1.2
+mayaCam_csv {t}/calibration/cam1.txt
+CameraRootDir {t}/radiographs/cam1/
+VolumeFile {t}/volumes/femur.nii.gz
+VolumeFlip 0 0 0
+VoxelSize 1 1 1
+MeshFile {t}/models/femur.stl
+""")
+    w = make_window()
+    out = tmp_path / "kt" / "trial.toml"
+    out.parent.mkdir()
+    w.import_cfg(cfg, out)
+    assert out.is_file() and w.state is not None and w.state.n_instants == 4
+    assert len(w.state.bone_names) == 1 and len(w.views) == 1
+    assert any("frame rate" in m for m in w.messages)  # the cfg has none: the user is told
+    with pytest.raises(OutputExistsError):  # never silently replaced
+        w.import_cfg(cfg, out)
