@@ -53,19 +53,19 @@ def _norm_key(s: str) -> str:
 def keybindings_markdown(kb: dict | None = None) -> str:
     """Markdown table of the bindings (Help > Keys and the README)."""
     kb = kb or load_keybindings()
-    desc = {
-        "tx": "translate along camera x (image right) / joint mode: medial",
-        "ty": "translate along camera y (image down) / joint mode: proximal (W = +)",
-        "tz": "translate along camera z (away from source) / joint mode: anterior",
-        "rx": "rotate about camera x / joint mode: flexion",
-        "ry": "rotate about camera y / joint mode: adduction",
-        "rz": "rotate about camera z (in-plane) / joint mode: internal rotation",
-    }
-    rows = ["| Key | Action |", "|---|---|"]
+    cam = {"tx": "translate along camera x (image right)", "ty": "translate along camera y (image down)",
+           "tz": "translate along camera z (away from the source)", "rx": "rotate about camera x",
+           "ry": "rotate about camera y", "rz": "rotate about camera z (in-plane)"}
+    jc_names = ["flexion", "adduction", "internal rotation", "anterior", "proximal", "medial"]
+    rows = ["| Keys (− / +) | Camera frame (active bone) | Joint mode G (tibia, Grood–Suntay) |", "|---|---|---|"]
     nd = kb.get("nudge", {})
-    for d, text in desc.items():
-        rows.append(f"| {nd.get(d + '_minus', '?')} / {nd.get(d + '_plus', '?')} | {text} (− / +) |")
-    rows.append("| Shift + nudge key | coarse step (× coarse_factor) |")
+    for d, text in cam.items():
+        k, sgn = JOINT_DOFS[d]
+        minus, plus = nd.get(d + "_minus", "?"), nd.get(d + "_plus", "?")
+        up, down = (plus, minus) if sgn > 0 else (minus, plus)
+        rows.append(f"| {minus} / {plus} | {text} | {jc_names[k]} + with {up}, − with {down} |")
+    rows.append("| Shift + nudge key | coarse step (× coarse_factor) | same |")
+    rows += ["", "| Key | Action |", "|---|---|"]
     for a, k in kb.get("actions", {}).items():
         rows.append(f"| {k} | {a.replace('_', ' ')} |")
     for a, k in kb.get("mouse", {}).items():

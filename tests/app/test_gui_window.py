@@ -167,7 +167,7 @@ def test_help_keys_table_lists_every_binding():
     md = keybindings_markdown(kb)
     for k in list(kb["nudge"].values()) + list(kb["actions"].values()):
         assert k in md
-    assert md.startswith("| Key | Action |")
+    assert md.startswith("| Keys (− / +) |") and "| Key | Action |" in md
 
 
 def test_unavailable_features_are_disabled_with_tooltip(make_window, small_trial):
