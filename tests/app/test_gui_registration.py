@@ -56,8 +56,15 @@ def test_cancel_mid_run_leaves_consistent_state(make_window, small_trial, qtbot)
     seen = []
     w.runner.progress.connect(lambda d, t, m: seen.append(d))
     w.runner.progress.connect(lambda d, t, m: d >= 2 and w.cancel_run())
+    from qtpy.QtCore import QTimer
+    ticks = []
+    timer = QTimer()
+    timer.timeout.connect(lambda: ticks.append(1))
+    timer.start(20)
     with qtbot.waitSignal(w.runner.finished, timeout=120000) as blocker:
         w.track("forward")
+    timer.stop()
+    assert len(ticks) >= 5  # the GUI thread kept running its event loop during the run
     cancelled, error = blocker.args
     assert cancelled and error == ""
     assert st.run_status == RunStatus.IDLE
