@@ -1,0 +1,83 @@
+"""Exports: kinematics.csv round trip with NaN, ligaments.csv strains, OpenSim .mot, trial export + CLI."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.errors import InputError, OutputExistsError
+from core.io.exports import (KINEMATICS_COLUMNS, read_kinematics_csv, write_kinematics_csv,
+                             write_ligaments_csv, write_mot)
+from core.kinematics import JointCoordinates
+
+
+def _jc(n=5):
+    a = np.column_stack([np.linspace(0, 60, n), np.linspace(0, 2, n), np.linspace(0, 10, n),
+                         np.linspace(0, 3, n), np.full(n, -24.0), np.linspace(-1, 1, n)])
+    a[2] = np.nan
+    return JointCoordinates.from_array(a)
+
+
+def test_kinematics_csv_round_trip(tmp_path):
+    p = tmp_path / "kinematics.csv"
+    t = np.arange(5) / 30.0
+    jc = _jc()
+    write_kinematics_csv(p, t, jc)
+    head = p.read_text().splitlines()[0].split(",")
+    assert tuple(head) == KINEMATICS_COLUMNS
+    assert p.read_text().splitlines()[3].endswith(",,,,,")     # NaN row -> empty fields
+    t2, jc2 = read_kinematics_csv(p)
+    np.testing.assert_allclose(t2, t, atol=1e-6)
+    np.testing.assert_allclose(jc2.as_array(), jc.as_array(), atol=1e-6)
+    with pytest.raises(OutputExistsError):
+        write_kinematics_csv(p, t, jc)
+    write_kinematics_csv(p, t, jc, overwrite=True)
+    (tmp_path / "bad.csv").write_text("index,time_s,flexion_deg\n0,0,1\n")
+    with pytest.raises(InputError, match="missing"):
+        read_kinematics_csv(tmp_path / "bad.csv")
+
+
+def test_ligaments_csv_strain(tmp_path):
+    p = tmp_path / "ligaments.csv"
+    L = {"ACL": np.array([30.0, 31.5, np.nan]), "MCL": np.array([40.0, 38.0, 40.0])}
+    write_ligaments_csv(p, np.arange(3) / 30.0, L, {"ACL": 30.0, "MCL": 40.0})
+    rows = [r.split(",") for r in p.read_text().splitlines()]
+    assert rows[0] == ["index", "time_s", "ACL_length_mm", "ACL_strain", "MCL_length_mm", "MCL_strain"]
+    assert float(rows[2][3]) == pytest.approx(0.05) and float(rows[2][5]) == pytest.approx(-0.05)
+    assert rows[3][2] == "" and rows[3][3] == ""
+
+
+def test_mot_header_and_units(tmp_path):
+    p = tmp_path / "knee.mot"
+    jc = _jc()
+    write_mot(p, np.arange(5) / 30.0, jc, side="left")
+    lines = p.read_text().splitlines()
+    assert lines[1:6] == ["version=1", "nRows=5", "nColumns=7", "inDegrees=yes", "endheader"]
+    assert lines[6].split("\t") == ["time", "knee_flexion_l", "knee_adduction_l", "knee_rotation_l",
+                                    "knee_tx_l", "knee_ty_l", "knee_tz_l"]
+    last = [float(x) for x in lines[-1].split("\t")]
+    assert last[1] == pytest.approx(60.0) and last[5] == pytest.approx(-0.024)   # mm -> m
+
+
+def test_trial_export_and_cli(tmp_path):
+    writer = pytest.importorskip("core.phantom.writer", reason="core.phantom not available")
+    from app.cli import main
+    r = writer.write_phantom(tmp_path / "ph", n_frames=3, image_size_px=64, voxel_size_mm=1.5)
+    out = tmp_path / "out"
+    rc = main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "ph" / "truth"),
+               "--out", str(out / "kin.csv"), "--ligaments", str(out / "lig.csv"), "--mot", str(out / "k.mot"),
+               "--endpoints", str(tmp_path / "ph" / "truth" / "ligaments.csv")])
+    assert rc == 0
+    _, jc = read_kinematics_csv(out / "kin.csv")
+    _, truth = read_kinematics_csv(tmp_path / "ph" / "truth" / "kinematics.csv")
+    # automatic frames vs the phantom's anatomical frames: flexion and translations close
+    np.testing.assert_allclose(jc.flexion_deg, truth.flexion_deg, atol=2.0)
+    np.testing.assert_allclose(jc.anterior_mm, truth.anterior_mm, atol=2.0)
+    np.testing.assert_allclose(jc.proximal_mm, truth.proximal_mm, atol=2.0)
+    lig = (out / "lig.csv").read_text().splitlines()
+    assert lig[0].startswith("index,time_s,ACL_length_mm,ACL_strain")
+    # the trial's meshes share the CT frame: strain 0 at the CT pose = first (extended) instant
+    assert abs(float(lig[1].split(",")[3])) < 0.01
+    assert main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "ph" / "truth"),
+                 "--out", str(out / "kin.csv")]) == 2          # exists, no --force
+    assert main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "nowhere"),
+                 "--out", str(out / "kin2.csv")]) == 2

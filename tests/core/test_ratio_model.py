@@ -1,0 +1,63 @@
+"""Ratio model: features, forest fit/predict, leave-one-subject-out, flexion polynomials."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.kinematics import JointCoordinates
+from core.kneemodel.ratio_model import (FEATURES, RatioModel, fit_flexion_polynomial, ratio_features,
+                                        train_leave_one_subject_out)
+
+
+def test_features_are_deviations_from_ct():
+    jc = JointCoordinates.from_array(np.array([[30.0, 1.0, 5.0, 2.0, -24.0, 0.5],
+                                               [60.0, 2.0, 9.0, 4.0, -25.0, 1.0]]))
+    jc_ct = JointCoordinates(0.0, 0.5, 1.0, 0.0, -23.0, 0.0)
+    X = ratio_features(1.07, jc, jc_ct)
+    assert X.shape == (2, len(FEATURES))
+    np.testing.assert_allclose(X[1], [1.07, 60.0, 1.5, 8.0, 4.0, -2.0])
+
+
+def _population(rng, n_subjects=5, n=60):
+    """phi = phi_ct + a smooth function of the kinematics (same for every subject)."""
+    X, y, sid = [], [], []
+    for s in range(n_subjects):
+        phi_ct = 1.0 + 0.02 * s
+        fe = rng.uniform(0, 100, n)
+        ier = 0.15 * fe + rng.normal(0, 2, n)
+        ap = 0.05 * fe + rng.normal(0, 0.5, n)
+        f = np.column_stack([np.full(n, phi_ct), fe, rng.normal(0, 1, n), ier, ap, rng.normal(0, 0.3, n)])
+        X.append(f)
+        y.append(phi_ct + 0.002 * fe + 0.003 * ier)
+        sid.append(np.full(n, s))
+    return np.vstack(X), np.concatenate(y), np.concatenate(sid)
+
+
+def test_forest_fit_predict_and_loso():
+    rng = np.random.default_rng(0)
+    X, y, sid = _population(rng)
+    m = RatioModel("ACL", n_estimators=30).fit(X, y)
+    assert np.sqrt(np.mean((m.predict(X) - y) ** 2)) < 0.01
+    assert np.isnan(m.predict(np.full((1, 6), np.nan))[0])
+    pred, models = train_leave_one_subject_out(X, y, sid, n_estimators=30)
+    assert set(models) == set(range(5))
+    rms_rf = np.sqrt(np.mean((pred - y) ** 2))
+    rms_const = np.sqrt(np.mean((X[:, 0] - y) ** 2))          # constant phi_ct
+    assert rms_rf < 0.5 * rms_const
+    # a subject's rows are predicted by a forest that never saw them
+    test = sid == 3
+    np.testing.assert_allclose(pred[test], models[3].predict(X[test]))
+    with pytest.raises(RuntimeError):
+        RatioModel().predict(X)
+
+
+def test_flexion_polynomial_known_cubic():
+    fl = np.linspace(0, 100, 40)
+    v = 30.0 - 0.05 * fl + 4e-4 * fl ** 2 - 2e-6 * fl ** 3
+    v[5] = np.nan
+    p = fit_flexion_polynomial(fl, v, order=3)
+    np.testing.assert_allclose(p.coeffs, [-2e-6, 4e-4, -0.05, 30.0], rtol=1e-6, atol=1e-9)
+    assert p(50.0) == pytest.approx(30.0 - 2.5 + 1.0 - 0.25)
+    assert p.rms < 1e-9 and p.flexion_range_deg == (0.0, 100.0)
+    with pytest.raises(ValueError):
+        fit_flexion_polynomial([1.0, 2.0], [1.0, 2.0])
