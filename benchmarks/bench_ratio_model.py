@@ -30,65 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.kinematics import JointCoordinates, grood_suntay  # noqa: E402
-from core.kneemodel import (build_knee_model, ligament_lengths_2d_mm, ligament_lengths_mm,  # noqa: E402
-                            load_template)
-from core.kneemodel.ratio_model import ratio_features, train_leave_one_subject_out  # noqa: E402
-from core.phantom.motion import _profile, relative_pose  # noqa: E402
-from core.phantom.shapes import KneeShape, make_knee, neutral_proximal_mm  # noqa: E402
-
-
-def varied_joint(profile: str, n: int, neutral_mm: float, rng) -> np.ndarray:
-    """(n, 6) planted Grood–Suntay values: the phantom profile with per-trial variation."""
-    s = np.linspace(0.0, 1.0, n)
-    j = _profile(profile, s, neutral_mm)
-    base = j.copy()
-    base[:, 4] -= neutral_mm
-    k = np.array([rng.uniform(0.8, 1.15), rng.uniform(0.5, 1.5), rng.uniform(0.5, 1.5),
-                  rng.uniform(0.5, 1.5), rng.uniform(0.5, 2.0), rng.uniform(0.5, 2.0)])
-    out = base * k
-    # smooth noise (a few harmonics) on the secondary components
-    amp = np.array([1.5, 0.8, 2.0, 0.8, 0.4, 0.6])
-    for c in range(6):
-        ph = rng.uniform(0, 2 * np.pi, 3)
-        out[:, c] += amp[c] * sum(np.sin((h + 1) * np.pi * s + ph[h]) / (h + 1) for h in range(3)) * np.sin(np.pi * s)
-    out[:, 0] = np.maximum(out[:, 0], 0.0)
-    out[:, 4] += neutral_mm
-    return out
-
-
-def make_population(n_subjects: int, n_frames: int, seed: int = 0, *, voxel_size_mm: float = 1.5,
-                    progress=print):
-    """Subjects with knee models and planted motions.
-
-    Returns a list of dicts: subject, model, rows {features per ligament, L3D, L2D, phi}.
-    """
-    tpl = load_template("right")
-    rng = np.random.default_rng(seed)
-    subjects = []
-    for i in range(n_subjects):
-        t0 = time.perf_counter()
-        shape = KneeShape.random(seed + 101 + i)
-        knee = make_knee(shape, voxel_size_mm=voxel_size_mm)
-        neutral = neutral_proximal_mm(shape)
-        T_ct = relative_pose(0, 0, 0, 0, neutral, 0)
-        model = build_knee_model(knee.meshes["femur"], knee.meshes["tibia"], "right", T_ct, template=tpl)
-        jc_ct = grood_suntay(np.eye(4), T_ct, model.T_femur_from_facs, model.T_tibia_from_tacs, "right")
-        trials = []
-        for profile in ("flexion", "lunge"):
-            joint = varied_joint(profile, n_frames, neutral, rng)
-            T = np.stack([relative_pose(*row) for row in joint])
-            jc = grood_suntay(np.tile(np.eye(4), (len(T), 1, 1)), T, model.T_femur_from_facs,
-                              model.T_tibia_from_tacs, "right")
-            L3 = ligament_lengths_mm(model, T)
-            L2 = ligament_lengths_2d_mm(model, T)
-            feats = {n: ratio_features(model.phi_ct[n], jc, jc_ct) for n in model.names}
-            trials.append(dict(profile=profile, jc=jc, L3=L3, L2=L2, feats=feats))
-        subjects.append(dict(subject=i, model=model, trials=trials))
-        if progress:
-            progress(f"  subject {i}: model + 2 motions in {time.perf_counter() - t0:.1f} s "
-                     f"(phi_CT {', '.join(f'{n} {v:.3f}' for n, v in model.phi_ct.items())})")
-    return subjects
+from core.kneemodel.ratio_model import phantom_population, train_leave_one_subject_out  # noqa: E402
 
 
 def evaluate(subjects, **forest_kw):
@@ -125,7 +67,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     print(f"building {args.subjects} phantom subjects x 2 motions x {args.frames} instants ...")
-    subjects = make_population(args.subjects, args.frames, args.seed)
+    subjects = phantom_population(args.subjects, args.frames, args.seed, progress=print)
     t1 = time.perf_counter()
     res = evaluate(subjects, n_estimators=args.trees)
     t2 = time.perf_counter()

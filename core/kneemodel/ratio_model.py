@@ -7,6 +7,10 @@
   (:func:`ratio_features`). One :class:`RatioModel` (a scikit-learn random
   forest) per ligament, trained leave-one-subject-out on other subjects
   (:func:`train_leave_one_subject_out`). Then ``L3D* = phi_pred * L2D``.
+* :func:`phantom_population` builds a training population (phantom knees of
+  different shapes, varied flexion and lunge motions); :func:`train_ratio_models`
+  trains one forest per ligament; :func:`predict_ligament_lengths_mm` gives
+  ``L3D* = phi_pred * L2D`` at step-1 poses (MbMBT step 1).
 * :func:`fit_flexion_polynomial`: third-order polynomial of a value (ligament
   length, S_V) against flexion, used by the MbMBT step 3.
 """
@@ -17,7 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["FEATURES", "ratio_features", "RatioModel", "train_leave_one_subject_out",
-           "fit_flexion_polynomial", "FlexionPolynomial"]
+           "fit_flexion_polynomial", "FlexionPolynomial", "train_ratio_models",
+           "predict_ligament_lengths_mm", "phantom_population", "varied_joint"]
 
 #: Feature names (columns of :func:`ratio_features`).
 FEATURES = ("phi_ct", "dFE_deg", "dAA_deg", "dIER_deg", "dAP_mm", "dPD_mm")
@@ -129,3 +134,116 @@ def fit_flexion_polynomial(flexion_deg, values, order: int = 3) -> FlexionPolyno
     p.rms = float(np.sqrt(np.mean((p(x[ok]) - y[ok]) ** 2)))
     p.flexion_range_deg = (float(x[ok].min()), float(x[ok].max()))
     return p
+
+
+# ----------------------------------------------------------------------------- training data
+
+def train_ratio_models(features: dict, phi: dict, **model_kw) -> dict:
+    """One :class:`RatioModel` per ligament: ``{name: RatioModel}`` from ``{name: (N, 6)}``, ``{name: (N,)}``."""
+    return {n: RatioModel(n, **model_kw).fit(features[n], phi[n]) for n in features}
+
+
+def predict_ligament_lengths_mm(model, ratio_models: dict, T_femur_from_tibia) -> dict:
+    """Model-predicted 3-D lengths ``L3D* = phi_pred * L2D`` (MbMBT step 1).
+
+    Parameters
+    ----------
+    model : :class:`core.kneemodel.KneeModel` of the subject.
+    ratio_models : ``{name: RatioModel}`` trained on other subjects.
+    T_femur_from_tibia : (4, 4) or (N, 4, 4) relative poses (e.g. single-body tracking).
+
+    Returns
+    -------
+    ``{name: float or (N,)}`` (mm).
+    """
+    from core.kinematics import grood_suntay
+    from core.kneemodel import ligament_lengths_2d_mm
+
+    T = np.asarray(T_femur_from_tibia, float)
+    single = T.ndim == 2
+    T = T.reshape(-1, 4, 4)
+    eye = np.tile(np.eye(4), (len(T), 1, 1))
+    jc = grood_suntay(eye, T, model.T_femur_from_facs, model.T_tibia_from_tacs, model.side)
+    jc_ct = grood_suntay(np.eye(4), model.T_femur_from_tibia_ct, model.T_femur_from_facs,
+                         model.T_tibia_from_tacs, model.side)
+    L2 = ligament_lengths_2d_mm(model, T)
+    out = {}
+    for n, rm in ratio_models.items():
+        if n not in model.phi_ct:
+            continue
+        L = rm.predict(ratio_features(model.phi_ct[n], jc, jc_ct)) * L2[n]
+        out[n] = float(L[0]) if single else L
+    return out
+
+
+def varied_joint(profile: str, n: int, neutral_mm: float, rng) -> np.ndarray:
+    """(n, 6) Grood–Suntay values: the phantom's 'flexion'/'lunge' profile with per-trial variation.
+
+    Amplitudes (flexion x0.8–1.15, adduction, internal rotation, anterior x0.5–1.5,
+    proximal and medial x0.5–2) are scaled at random and smooth noise (three
+    harmonics, vanishing at both ends) is added to every component.
+    """
+    from core.phantom.motion import _profile
+
+    s = np.linspace(0.0, 1.0, n)
+    base = _profile(profile, s, neutral_mm)
+    base[:, 4] -= neutral_mm
+    k = np.array([rng.uniform(0.8, 1.15), rng.uniform(0.5, 1.5), rng.uniform(0.5, 1.5),
+                  rng.uniform(0.5, 1.5), rng.uniform(0.5, 2.0), rng.uniform(0.5, 2.0)])
+    out = base * k
+    amp = np.array([1.5, 0.8, 2.0, 0.8, 0.4, 0.6])
+    for c in range(6):
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        out[:, c] += amp[c] * sum(np.sin((h + 1) * np.pi * s + ph[h]) / (h + 1) for h in range(3)) * np.sin(np.pi * s)
+    out[:, 0] = np.maximum(out[:, 0], 0.0)
+    out[:, 4] += neutral_mm
+    return out
+
+
+def phantom_population(n_subjects: int = 6, n_frames: int = 60, seed: int = 0, *,
+                       voxel_size_mm: float = 1.5, side: str = "right", progress=None) -> list:
+    """Phantom subjects of different shapes with knee models and planted motions.
+
+    Subject i has shape ``KneeShape.random(seed + 101 + i)``, a knee model built
+    from its meshes (automatic ACS, endpoints transferred from the template) and
+    two trials ('flexion', 'lunge', :func:`varied_joint`) of ``n_frames`` instants.
+
+    Returns
+    -------
+    list of dicts ``{subject, model, trials: [{profile, T (N,4,4), jc, L3, L2, phi, feats}]}``
+    where L3/L2/phi/feats are ``{ligament: array}``.
+    """
+    import time
+
+    from core.kinematics import grood_suntay
+    from core.kneemodel import build_knee_model, ligament_lengths_2d_mm, ligament_lengths_mm, load_template
+    from core.phantom.motion import relative_pose
+    from core.phantom.shapes import KneeShape, make_knee, neutral_proximal_mm
+
+    tpl = load_template(side)
+    rng = np.random.default_rng(seed)
+    subjects = []
+    for i in range(n_subjects):
+        t0 = time.perf_counter()
+        shape = KneeShape.random(seed + 101 + i)
+        knee = make_knee(shape, voxel_size_mm=voxel_size_mm, side=side)
+        neutral = neutral_proximal_mm(shape)
+        T_ct = relative_pose(0, 0, 0, 0, neutral, 0, side=side)
+        model = build_knee_model(knee.meshes["femur"], knee.meshes["tibia"], side, T_ct, template=tpl)
+        jc_ct = grood_suntay(np.eye(4), T_ct, model.T_femur_from_facs, model.T_tibia_from_tacs, side)
+        trials = []
+        for profile in ("flexion", "lunge"):
+            joint = varied_joint(profile, n_frames, neutral, rng)
+            T = np.stack([relative_pose(*row, side=side) for row in joint])
+            eye = np.tile(np.eye(4), (len(T), 1, 1))
+            jc = grood_suntay(eye, T, model.T_femur_from_facs, model.T_tibia_from_tacs, side)
+            L3 = ligament_lengths_mm(model, T)
+            L2 = ligament_lengths_2d_mm(model, T)
+            trials.append(dict(profile=profile, T=T, jc=jc, L3=L3, L2=L2,
+                               phi={n: L3[n] / L2[n] for n in model.names},
+                               feats={n: ratio_features(model.phi_ct[n], jc, jc_ct) for n in model.names}))
+        subjects.append(dict(subject=i, shape=shape, model=model, trials=trials))
+        if progress:
+            progress(f"  subject {i}: model + 2 motions in {time.perf_counter() - t0:.1f} s "
+                     f"(phi_CT {', '.join(f'{n} {v:.3f}' for n, v in model.phi_ct.items())})")
+    return subjects

@@ -61,3 +61,33 @@ def test_flexion_polynomial_known_cubic():
     assert p.rms < 1e-9 and p.flexion_range_deg == (0.0, 100.0)
     with pytest.raises(ValueError):
         fit_flexion_polynomial([1.0, 2.0], [1.0, 2.0])
+
+
+def test_predict_lengths_wiring():
+    """Forest trained on one knee's own (pose, phi) pairs predicts its L3D at new poses."""
+    from core.kinematics import relative_pose_from_joint
+    from core.kneemodel import KneeModel, ligament_lengths_mm, ligament_ratios
+    from core.kneemodel.ratio_model import predict_ligament_lengths_mm, train_ratio_models
+    from core.transforms import make_pose
+
+    lig = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
+           "MCL": (np.array([2.0, 7.0, -38.0]), np.array([0.0, -10.0, -38.0]))}
+    m = KneeModel("right", np.eye(4), np.eye(4), make_pose(np.eye(3), [0, -24.0, 0]), lig, {}, {})
+    rng = np.random.default_rng(5)
+
+    def poses(n):
+        fe = rng.uniform(0, 100, n)
+        a = np.column_stack([fe, rng.normal(0, 1, n), 0.15 * fe, 0.05 * fe, np.full(n, -24.0), np.zeros(n)])
+        return relative_pose_from_joint(JointCoordinates.from_array(a), np.eye(4), np.eye(4), "right"), a
+
+    T, a = poses(400)
+    jc_ct = np.array([0, 0, 0, 0, -24.0, 0])
+    feats = {n: ratio_features(m.phi_ct[n], a, jc_ct) for n in lig}
+    models = train_ratio_models(feats, ligament_ratios(m, T), n_estimators=30)
+    T2, _ = poses(20)
+    pred = predict_ligament_lengths_mm(m, models, T2)
+    truth = ligament_lengths_mm(m, T2)
+    for n in lig:
+        assert np.sqrt(np.mean((pred[n] - truth[n]) ** 2)) < 0.3
+    one = predict_ligament_lengths_mm(m, models, T2[0])
+    assert one["ACL"] == pytest.approx(pred["ACL"][0])
