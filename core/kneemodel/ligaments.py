@@ -134,9 +134,25 @@ def cpd_rigid(X, Y, *, w: float = 0.1, max_iter: int = 60, tol: float = 1e-6, sc
     return s, R, t
 
 
-def cpd_deformable(X, Y, *, beta_mm: float = 25.0, lam: float = 2.0, w: float = 0.1,
-                   max_iter: int = 60, tol: float = 1e-5, sigma2_mm2: float | None = None,
-                   n_eig: int = 80):
+def _one_blas_thread():
+    """Context limiting BLAS to one thread (small dense problems; much faster on a busy machine)."""
+    try:
+        from threadpoolctl import threadpool_limits
+        return threadpool_limits(1)
+    except ImportError:  # pragma: no cover
+        import contextlib
+        return contextlib.nullcontext()
+
+
+def cpd_deformable(X, Y, **kw):
+    """Non-rigid CPD (see :func:`_cpd_deformable`), run with one BLAS thread."""
+    with _one_blas_thread():
+        return _cpd_deformable(X, Y, **kw)
+
+
+def _cpd_deformable(X, Y, *, beta_mm: float = 25.0, lam: float = 2.0, w: float = 0.1,
+                    max_iter: int = 60, tol: float = 1e-5, sigma2_mm2: float | None = None,
+                    n_eig: int = 80):
     """Non-rigid coherent point drift (Gaussian motion coherence) of Y (M, 3) onto X (N, 3).
 
     Returns a function ``displace(pts) -> (K, 3)`` giving the displacement field
