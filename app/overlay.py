@@ -19,9 +19,19 @@ from app.state import SessionState
 __all__ = ["OverlayRenderer", "composite"]
 
 
+def grey_rgb(base01: np.ndarray, *, contrast: float = 1.0, brightness: float = 0.0) -> np.ndarray:
+    """(H, W) float [0, 1] -> (H, W, 3) uint8 grey with the display mapping
+    ``(x - 0.5) * contrast + 0.5 + brightness``."""
+    g = base01.astype(np.float32, copy=False)
+    if contrast != 1.0 or brightness != 0.0:
+        g = (g - 0.5) * np.float32(contrast) + np.float32(0.5 + brightness)
+    g8 = np.clip(g * 255.0, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(np.repeat(g8[:, :, None], 3, axis=2))
+
+
 def composite(base01: np.ndarray, layers: list[tuple[np.ndarray, tuple[int, int, int]]], *,
               mode: str = "blend", opacity: float = 0.5, contrast: float = 1.0,
-              brightness: float = 0.0) -> np.ndarray:
+              brightness: float = 0.0, base_rgb: np.ndarray | None = None) -> np.ndarray:
     """Blend weight layers over a grey image.
 
     Parameters
@@ -31,36 +41,43 @@ def composite(base01: np.ndarray, layers: list[tuple[np.ndarray, tuple[int, int,
     mode : 'blend' | 'edges' | 'off'.
     opacity : 0..1 overlay strength.
     contrast, brightness : display mapping ``(x - 0.5) * contrast + 0.5 + brightness``.
+    base_rgb : optional precomputed :func:`grey_rgb` of ``base01`` (copied, not modified).
 
     Returns
     -------
     (H, W, 3) uint8 RGB, C-contiguous.
     """
-    g = base01.astype(np.float32, copy=False)
-    if contrast != 1.0 or brightness != 0.0:
-        g = (g - 0.5) * np.float32(contrast) + np.float32(0.5 + brightness)
-    g8 = np.clip(g * 255.0, 0, 255).astype(np.uint8)
-    rgb = np.repeat(g8[:, :, None], 3, axis=2)
+    rgb = grey_rgb(base01, contrast=contrast, brightness=brightness) if base_rgb is None else base_rgb.copy()
     if mode == "off" or not layers:
-        return np.ascontiguousarray(rgb)
+        return rgb
     a = float(np.clip(opacity, 0.0, 1.0))
     for w, colour in layers:
+        box = _support(w)
+        if box is None:
+            continue
+        y0, y1, x0, x1 = box
+        ww = w[y0:y1, x0:x1]
+        sub = rgb[y0:y1, x0:x1]
+        col = np.array(colour, np.float32)
         if mode == "edges":
-            m = _edges(w)
-            if not m.any():
-                continue
-            col = np.array(colour, np.float32)
-            rgb[m] = (rgb[m] * (1.0 - max(a, 0.6)) + col * max(a, 0.6)).astype(np.uint8)
+            m = _edges(ww)
+            if m.any():
+                ae = max(a, 0.6)
+                sub[m] = (sub[m] * (1.0 - ae) + col * ae).astype(np.uint8)
         else:
-            ys, xs = np.nonzero(w > 0.01)
-            if len(ys) == 0:
-                continue
-            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-            ww = (w[y0:y1, x0:x1] * a)[:, :, None]
-            sub = rgb[y0:y1, x0:x1].astype(np.float32)
-            col = np.array(colour, np.float32)[None, None, :]
-            rgb[y0:y1, x0:x1] = (sub * (1.0 - ww) + col * ww).astype(np.uint8)
-    return np.ascontiguousarray(rgb)
+            wa = (ww * np.float32(a))[:, :, None]
+            sub[...] = (sub * (1.0 - wa) + col[None, None, :] * wa).astype(np.uint8)
+    return rgb
+
+
+def _support(w: np.ndarray):
+    """(y0, y1, x0, x1) of the pixels with weight > 0.01 (plus a 2 px margin), or None."""
+    rows = np.flatnonzero((w > 0.01).any(axis=1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero((w[rows[0]:rows[-1] + 1] > 0.01).any(axis=0))
+    H, W = w.shape
+    return (max(rows[0] - 2, 0), min(rows[-1] + 3, H), max(cols[0] - 2, 0), min(cols[-1] + 3, W))
 
 
 def _edges(w: np.ndarray) -> np.ndarray:
@@ -93,6 +110,9 @@ class OverlayRenderer:
         self.has_filter = feature_reason("similarity") is None
         #: resolution factor of the fast ('splat') preview DRR, upsampled to the view
         self.preview_scale = 0.5
+        self._weights: dict = {}
+        self._rgb_key = None
+        self._rgb = None
         if self.has_drr:
             self.fallback_label = ""
         elif resources.meshes:
@@ -137,7 +157,20 @@ class OverlayRenderer:
         return c
 
     def bone_weight(self, cam: str, bone: str, T: np.ndarray, shape_hw, *, method: str = "splat") -> np.ndarray:
-        """(H, W) float32 in [0, 1]: the bone's DRR normalised for display (or the fallback)."""
+        """(H, W) float32 in [0, 1]: the bone's DRR normalised for display (or the fallback).
+
+        The last image per (camera, bone, method) is kept: a nudge of one bone
+        re-renders that bone only."""
+        T = np.asarray(T, float)
+        key = (cam, bone, method, tuple(shape_hw), self.preview_scale)
+        hit = self._weights.get(key)
+        if hit is not None and np.array_equal(hit[0], T):
+            return hit[1]
+        w = self._bone_weight(cam, bone, T, shape_hw, method=method)
+        self._weights[key] = (T.copy(), w)
+        return w
+
+    def _bone_weight(self, cam: str, bone: str, T: np.ndarray, shape_hw, *, method: str = "splat") -> np.ndarray:
         camera = self.camera_for(cam, shape_hw)
         if self.has_drr and bone in self.res.drr_bones:
             from core.drr import render_drr
@@ -190,5 +223,8 @@ class OverlayRenderer:
             for b in st.bone_names:
                 layers.append((self.bone_weight(cam, b, poses[b], base.shape, method=method),
                                st.colours_rgb[b]))
+        key = (cam, self.frame_index(cam, i), v.image_filter, v.contrast, v.brightness)
+        if self._rgb_key != key:
+            self._rgb_key, self._rgb = key, grey_rgb(base, contrast=v.contrast, brightness=v.brightness)
         return composite(base, layers, mode=v.overlay_mode, opacity=v.overlay_opacity,
-                         contrast=v.contrast, brightness=v.brightness)
+                         contrast=v.contrast, brightness=v.brightness, base_rgb=self._rgb)

@@ -1,10 +1,11 @@
 """Nudge -> overlay redraw latency of the GUI at 512 x 512.
 
-Opens the main window on a 512 px phantom trial (the demo if it is cached,
-else a 2-frame phantom written to a temporary folder), then repeats: a
-keyboard nudge of the active bone (through the same key path as a real key
-press), the coalesced redraw it schedules (DRR of both bones by splatting,
-blend, QPixmap), and a synchronous repaint of the view. Prints the median
+Opens the main window on a 512 px, 0.8 mm-voxel phantom trial (as the demo;
+2 frames, written to a temporary folder), then repeats: a keyboard nudge of
+the active bone (through the same key path as a real key press, including
+the fsync'd journal record), the coalesced redraw it schedules (DRR of the
+moved bone by splatting at half resolution, upsampled, blended over the
+cached grey image, QPixmap), and a synchronous repaint of the view. Prints the median
 and 90th percentile, and the accurate ray-marched re-render done after the
 user stops.
 
@@ -37,7 +38,8 @@ def main(n: int = 60) -> int:
     tmp = tempfile.TemporaryDirectory()
     from small_trial import make_small_trial
     out = make_small_trial(Path(tmp.name) / "p", n_frames=2, image_size_px=512, voxel_size_mm=0.8)  # as the demo
-    w = MainWindow(enable_3d=False, interactive=False, journal_dir=Path(tmp.name) / "j")
+    # the knee model (built in the background after opening, ~10 s) is left out: steady-state latency
+    w = MainWindow(enable_3d=False, interactive=False, journal_dir=Path(tmp.name) / "j", build_knee_model=False)
     w.open_trial(out / "trial" / "trial.toml", init_dir=out / "init")
     w.resize(1400, 900)
     w.show()
@@ -62,15 +64,21 @@ def main(n: int = 60) -> int:
         loop.exec()                 # returns when the view has rendered the new overlay
         v.viewport().repaint()      # and painted it
         lat.append((time.perf_counter() - t0) * 1000.0)
-    ms_ray = [v.render_now("raymarch") for _ in range(5)]
-    ms_splat = [v.render_now("splat") for _ in range(10)]
+    def uncached(method):
+        v.renderer._weights.clear()  # force both bones to be re-rendered
+        return v.render_now(method)
+
+    ms_ray = [uncached("raymarch") for _ in range(5)]
+    ms_splat = [uncached("splat") for _ in range(10)]
     print(f"image 512x512, {len(w.state.bone_names)} bones, DRR renderer: "
           f"{'core.drr' if v.renderer.has_drr else 'fallback'}; {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f}")
     print(f"nudge -> overlay redrawn and painted: median {np.median(lat):.1f} ms, "
           f"p90 {np.percentile(lat, 90):.1f} ms, max {np.max(lat):.1f} ms over {n} nudges")
-    print(f"render only (splat, both bones + blend): median {np.median(ms_splat):.1f} ms")
-    print(f"accurate re-render after the user stops (raymarch): median {np.median(ms_ray):.1f} ms")
+    print(f"(a nudge re-renders the moved bone only; the other bone's DRR is reused)")
+    print(f"render of both bones from scratch (splat preview + blend): median {np.median(ms_splat):.1f} ms")
+    print(f"accurate re-render of both bones after the user stops (raymarch, full res): "
+          f"median {np.median(ms_ray):.1f} ms")
     w.shutdown()
     w.close()
     tmp.cleanup()
