@@ -227,3 +227,26 @@ def test_similarity_filter_shows_the_scored_image(make_window, small_trial):
     # the similarity's fixed image is bone-bright: the radiograph (bone dark) is inverted
     c = np.corrcoef(raw.ravel(), filt.ravel())[0, 1]
     assert c < 0
+
+
+def test_playback_zoom_pan_and_recent_files(make_window, small_trial, qtbot):
+    from qtpy.QtCore import QPoint, QPointF
+    from qtpy.QtGui import QWheelEvent
+    w = make_window(small_trial)
+    st, v = w.state, w.views[0]
+    qtbot.keyClick(v, Qt.Key_Space)  # play
+    qtbot.waitUntil(lambda: st.current_index >= 2, timeout=5000)
+    qtbot.keyClick(v, Qt.Key_Space)  # pause
+    i = st.current_index
+    qtbot.wait(300)
+    assert st.current_index == i
+    s0 = v.transform().m11()
+    pos = QPointF(v.viewport().rect().center())
+    ev = QWheelEvent(pos, v.viewport().mapToGlobal(pos), QPoint(0, 0), QPoint(0, 240), Qt.NoButton,
+                     Qt.NoModifier, Qt.NoScrollPhase, False)
+    v.wheelEvent(ev)
+    assert v.transform().m11() == pytest.approx(s0 * 1.15 ** 2)
+    v.fit()
+    assert v.transform().m11() == pytest.approx(s0, rel=1e-3)
+    recent = [a.text() for a in w.recent_menu.actions()]
+    assert st.trial_path in recent
