@@ -28,8 +28,8 @@ Automatic method, in the spirit of Miranda et al. (2010):
   upward-facing faces of the top slab; a first medial–lateral direction is
   their principal direction in the transverse plane; anterior = the side of
   the tuberosity (the long tail of the proximal-shaft cross-section). The
-  compartment centres are the area centroids of the largest connected patch of
-  plateau faces on each side of the spines; the ML axis runs through them
+  compartment centres are the middles of the extents of the largest connected
+  patch of plateau faces on each side of the spines; the ML axis runs through them
   (orthogonalised to y), x = y × z-ish pointing anterior, z = x × y. Origin =
   midpoint of the two compartment centres, at the median plateau height.
 
@@ -416,7 +416,7 @@ def tibia_acs(mesh, side: str, *, proximal_hint=None, anterior_hint=None):
     h = np.median(c[up] @ y) if up.sum() > 5 else (ct @ y).max()
     # compartment centres: the largest connected patch of upward faces on each side
     # of the spines (drops e.g. the top of a fused fibular head); ML axis through them
-    centres = _compartment_centres(m, c, a, up, m0, W)
+    centres = _compartment_centres(m, c, a, up, m0, y, W)
     if centres is not None:
         z_ml = centres[1] - centres[0]
         z_ml = _unit(z_ml - (z_ml @ y) * y)
@@ -433,11 +433,17 @@ def tibia_acs(mesh, side: str, *, proximal_hint=None, anterior_hint=None):
     return _pose(x, y, z, origin)
 
 
-def _compartment_centres(mesh, c, a, sel, m0, W):
-    """Area-weighted centroids (2 x (3,)) of the largest connected selected-face patch on
-    each side of the plateau's ML midline (±0.08 W excluded), or None."""
+def _compartment_centres(mesh, c, a, sel, m0, y, W):
+    """Centres (2 x (3,)) of the largest connected selected-face patch on each side of
+    the plateau's ML midline (±0.08 W excluded), or None.
+
+    Centre = middle of the patch's 2–98 % extent along ``m0`` and along the AP
+    direction ``y × m0`` (robust to a patch that is not a full disc), at the
+    patch's area-weighted mean height along ``y``.
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+    ap = np.cross(y, m0)
     ml = c @ m0
     mid = 0.5 * (ml[sel].min() + ml[sel].max())
     out = []
@@ -451,9 +457,12 @@ def _compartment_centres(mesh, c, a, sel, m0, W):
         G = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(c), len(c)))
         _, lab = connected_components(G, directed=False)
         lab_s = lab[idx]
-        areas = np.bincount(lab_s, weights=a[idx])
-        big = idx[lab_s == np.argmax(areas)]
-        out.append((a[big, None] * c[big]).sum(0) / a[big].sum())
+        big = idx[lab_s == np.argmax(np.bincount(lab_s, weights=a[idx]))]
+        P = c[big]
+        u0, u1 = np.percentile(P @ m0, [2, 98])
+        v0, v1 = np.percentile(P @ ap, [2, 98])
+        h = (a[big] * (P @ y)).sum() / a[big].sum()
+        out.append(0.5 * (u0 + u1) * m0 + 0.5 * (v0 + v1) * ap + h * y)
     return out
 
 
