@@ -129,3 +129,30 @@ def test_template_transfer_to_another_phantom_shape():
     moved["ACL"] = (moved["ACL"][0] + [0, 1.0, 0], moved["ACL"][1])
     m2 = model.with_ligaments(moved)
     assert m2.ref_lengths_mm["ACL"] != pytest.approx(model.ref_lengths_mm["ACL"])
+
+
+@pytest.mark.shared_data
+def test_template_transfer_to_real_femur_dm_knee():
+    """Phantom template -> the real DM femur: PCL and deep-MCL femoral attachments land
+    within 8 mm of the OpenSim model's fibre-attachment centroids (ligaments.csv)."""
+    import csv
+
+    import trimesh
+
+    from core.anatomy import femur_acs
+    from core.kneemodel import load_template
+    from core.kneemodel.ligaments import transfer_endpoints
+    from tests.conftest import shared_data_dir
+
+    d = shared_data_dir("dm_knee")
+    f = trimesh.load(d / "femur.stl")
+    f.apply_scale(1000.0)
+    tpl = load_template("right")
+    names = ["PCL", "MCL"]
+    out = transfer_endpoints(tpl.femur_mesh, np.array([tpl.ligaments[n][0] for n in names]),
+                             tpl.T_femur_from_facs, f, femur_acs(f, "right"))
+    rows = list(csv.DictReader(open(d / "ligaments.csv")))
+    for k, prefix in enumerate(("PCL", "MCLd")):
+        Q = np.array([[float(r[c]) * 1000.0 for c in ("x_m", "y_m", "z_m")] for r in rows
+                      if r["ligament"].startswith(prefix) and "femur" in r["frame"]])
+        assert np.linalg.norm(out[k] - Q.mean(0)) < 8.0
