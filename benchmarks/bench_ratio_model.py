@@ -64,16 +64,19 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=60, help="instants per motion")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--trees", type=int, default=200)
+    ap.add_argument("--absolute", action="store_true",
+                    help="forest learns phi itself instead of phi - phi_CT (RatioModel.residual=False)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     print(f"building {args.subjects} phantom subjects x 2 motions x {args.frames} instants ...")
     subjects = phantom_population(args.subjects, args.frames, args.seed, progress=print)
     t1 = time.perf_counter()
-    res = evaluate(subjects, n_estimators=args.trees)
+    res = evaluate(subjects, n_estimators=args.trees, residual=not args.absolute)
     t2 = time.perf_counter()
     from scipy.stats import wilcoxon
     print()
-    print("RMS error of L3D (mm), mean ± sd over subjects (leave-one-subject-out)")
+    print("RMS error of L3D (mm), mean ± sd over subjects (leave-one-subject-out; forest target: "
+          f"{'phi' if args.absolute else 'phi - phi_CT'})")
     print(f"{'ligament':<9} {'forest':>14} {'const phi_CT':>14} {'Wilcoxon p':>11}   paper (forest)")
     paper = {"ACL": 0.55, "PCL": 0.21, "MCL": 0.14}
     for n, (rf, ct) in res.items():

@@ -52,6 +52,11 @@ class RatioModel:
     ----------
     ligament : name (informative).
     n_estimators, max_depth, min_samples_leaf, random_state : forest settings.
+    residual : the forest learns ``phi - phi_ct`` (feature column 0) and
+        :meth:`predict` adds ``phi_ct`` back (default). Trees are piecewise
+        constant and cannot extrapolate in phi_ct, so a new subject whose phi_ct
+        lies outside the training subjects' would otherwise get their ratios;
+        ``False`` learns phi itself (the paper's literal formulation).
     """
 
     ligament: str = ""
@@ -59,6 +64,7 @@ class RatioModel:
     max_depth: int | None = None
     min_samples_leaf: int = 2
     random_state: int = 0
+    residual: bool = True
     forest: object = field(default=None, repr=False)
 
     def fit(self, features, phi) -> "RatioModel":
@@ -71,7 +77,7 @@ class RatioModel:
         self.forest = RandomForestRegressor(n_estimators=self.n_estimators, max_depth=self.max_depth,
                                             min_samples_leaf=self.min_samples_leaf,
                                             random_state=self.random_state, n_jobs=1)
-        self.forest.fit(X[ok], y[ok])
+        self.forest.fit(X[ok], y[ok] - (X[ok, 0] if self.residual else 0.0))
         return self
 
     def predict(self, features) -> np.ndarray:
@@ -82,7 +88,7 @@ class RatioModel:
         out = np.full(len(X), np.nan)
         ok = np.all(np.isfinite(X), axis=1)
         if ok.any():
-            out[ok] = self.forest.predict(X[ok])
+            out[ok] = self.forest.predict(X[ok]) + (X[ok, 0] if self.residual else 0.0)
         return out
 
 
