@@ -12,8 +12,10 @@ Two renderers with one signature (:func:`render_drr`):
 * ``'splat'`` (fast, for coarse levels): every bone voxel centre is projected and
   its ``mu * voxel_volume`` deposited bilinearly, divided by the pixel footprint
   area at its depth, so the image approximates the same line integral. A coarser
-  copy of the point list (2x, 4x blocks) is used when voxels project much smaller
-  than a pixel, and voxels are supersampled when they project larger than one.
+  copy of the point list (2x, 4x blocks) is used when its blocks still project
+  to <= 1 px; at full resolution voxel pairs merged along the grid axis nearest
+  to the rays halve the work when the pair projects < 0.5 px apart; voxels
+  projecting larger than 1 px are supersampled (2-4 per in-plane axis).
 
 Frames: the bone's volume is in its model frame (``Volume.T_model_from_voxel``);
 a pose is ``T_world_from_model``; the camera maps world to pixels
@@ -27,7 +29,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Sequence
 
-import numba
 import numpy as np
 from numba import njit, prange
 
