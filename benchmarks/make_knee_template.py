@@ -3,9 +3,12 @@
     python benchmarks/make_knee_template.py [--force]
 
 Writes ``template.toml`` (the phantom shape and voxel size the template bones are
-rebuilt from at run time) and ``ligament_endpoints.csv`` (ACL, PCL, deep MCL
+rebuilt from at run time), ``ligament_endpoints.csv`` (ACL, PCL, deep MCL
 attachment points of the default phantom knee, right side, model frames = ACS,
-mm). The phantom places them from published anatomy (core.phantom.shapes).
+mm; the phantom places them from published anatomy, core.phantom.shapes) and
+``ratio_training.csv`` (features and phi of 6 phantom subjects x 2 motions x 40
+instants, seed 1000, disjoint from the benchmark's subjects: the training set
+of ``core.kneemodel.default_ratio_model``).
 """
 from __future__ import annotations
 
@@ -39,7 +42,11 @@ def main(argv=None) -> int:
     lines += [f"{k} = {float(v)!r}" for k, v in dataclasses.asdict(shape).items()]
     atomic_write_text(TEMPLATE_DIR / "template.toml", "\n".join(lines) + "\n", overwrite=args.force)
     save_ligament_endpoints(TEMPLATE_DIR / "ligament_endpoints.csv", lig, overwrite=args.force)
-    print(f"wrote {TEMPLATE_DIR}/template.toml and ligament_endpoints.csv")
+    # training set of the default ratio model (core.kneemodel.default_ratio_model)
+    from core.kneemodel.ratio_model import TRAINING_FILE, phantom_population, save_training_set
+    subjects = phantom_population(6, 40, seed=1000, progress=print)
+    save_training_set(TEMPLATE_DIR / TRAINING_FILE, subjects, overwrite=args.force)
+    print(f"wrote {TEMPLATE_DIR}/template.toml, ligament_endpoints.csv and {TRAINING_FILE}")
     return 0
 
 

@@ -34,11 +34,19 @@ from core.kneemodel.contact import (COMPARTMENTS, Torus, Tube, compartment_sign,
                                     tube_offsets)
 from core.kneemodel.ligaments import (LIGAMENTS, lengths_2d_mm, lengths_3d_mm, load_ligament_endpoints,
                                       save_ligament_endpoints, transfer_endpoints)
+from core.kneemodel.ratio_model import (RatioModel, RatioModelSet, default_ratio_model, fit_flexion_polynomial,
+                                        predict_ligament_lengths_mm, train_leave_one_subject_out)
 
 __all__ = ["KneeModel", "KneeTemplate", "build_knee_model", "load_template", "ligament_lengths_mm",
            "ligament_lengths_2d_mm", "ligament_ratios", "contact_shifts", "contact_spheres_tibia",
            "LIGAMENTS", "COMPARTMENTS", "Torus", "Tube", "save_ligament_endpoints",
-           "load_ligament_endpoints", "TEMPLATE_DIR"]
+           "load_ligament_endpoints", "TEMPLATE_DIR", "knee_model_for_trial", "ENDPOINTS_FILE",
+           "RatioModel", "RatioModelSet", "default_ratio_model", "fit_flexion_polynomial",
+           "predict_ligament_lengths_mm", "train_leave_one_subject_out"]
+
+#: Per-subject endpoint file looked for beside a trial's trial.toml (editable; see
+#: :func:`knee_model_for_trial`).
+ENDPOINTS_FILE = "ligament_endpoints.csv"
 
 #: Folder of the generic template (``template.toml`` + ``ligament_endpoints.csv``).
 TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "resources" / "knee_template"
@@ -71,6 +79,16 @@ class KneeModel:
             L2 = lengths_2d_mm(self._pf, self._pt, self.T_femur_from_tibia_ct, self.T_femur_from_facs)
             self.ref_lengths_mm = {n: float(L3[i]) for i, n in enumerate(self.names)}
             self.phi_ct = {n: float(L3[i] / L2[i]) for i, n in enumerate(self.names)}
+
+    @property
+    def T_femur_from_acs(self) -> np.ndarray:
+        """Alias of ``T_femur_from_facs``."""
+        return self.T_femur_from_facs
+
+    @property
+    def T_tibia_from_acs(self) -> np.ndarray:
+        """Alias of ``T_tibia_from_tacs``."""
+        return self.T_tibia_from_tacs
 
     def with_ligaments(self, ligaments: dict) -> "KneeModel":
         """A copy with new endpoints (phi_ct and reference lengths recomputed)."""
@@ -247,3 +265,46 @@ def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *
     ligaments = {n: (np.asarray(a, float).reshape(3), np.asarray(b, float).reshape(3))
                  for n, (a, b) in ligaments.items()}
     return KneeModel(side, Tfa, Tta, T_ct, ligaments, tori, tubes)
+
+
+def knee_model_for_trial(trial, *, T_femur_from_tibia_ct=None, endpoints=None, acs: dict | None = None,
+                         template=None) -> KneeModel:
+    """The knee model of a trial's femur and tibia (meshes from :mod:`core.io.trial`).
+
+    Parameters
+    ----------
+    trial : core.io.trial.Trial with bones 'femur' and 'tibia'.
+    T_femur_from_tibia_ct : CT relative pose; default identity (both meshes in the
+        CT scanner frame, as the trial format's model frames are), checked for
+        plausibility (tibial origin 5–60 mm below the femoral one, |flexion| < 60°).
+    endpoints : ligament endpoints ``{name: (pf, pt)}``, or a CSV path; default the
+        per-subject file ``ligament_endpoints.csv`` beside trial.toml when it
+        exists, else the template transfer.
+    acs : optional ``{'femur': T_model_from_acs, 'tibia': ...}`` overriding the automatic frames.
+    template : :class:`KneeTemplate` (default :func:`load_template` of the trial's side).
+    """
+    from core.anatomy import femur_acs, tibia_acs
+    from core.kinematics import grood_suntay
+
+    side = trial.side
+    fm, tm = trial.load_mesh("femur"), trial.load_mesh("tibia")
+    acs = dict(acs or {})
+    Tfa = acs.get("femur")
+    Tta = acs.get("tibia")
+    Tfa = femur_acs(fm, side) if Tfa is None else np.asarray(Tfa, float)
+    Tta = tibia_acs(tm, side) if Tta is None else np.asarray(Tta, float)
+    if T_femur_from_tibia_ct is None:
+        T_femur_from_tibia_ct = np.eye(4)
+        jc = grood_suntay(np.eye(4), np.eye(4), Tfa, Tta, side)
+        if not (-60.0 < jc.proximal_mm < -5.0 and abs(jc.flexion_deg) < 60.0):
+            raise InputError(f"{trial.path}: the femur and tibia meshes do not look like one CT scan "
+                             f"(tibial origin {jc.proximal_mm:.1f} mm along the tibial axis, flexion "
+                             f"{jc.flexion_deg:.1f} deg at the identity pose); give T_femur_from_tibia_ct")
+    if endpoints is None:
+        per_subject = Path(trial.root) / ENDPOINTS_FILE
+        if per_subject.is_file():
+            endpoints = per_subject
+    if endpoints is not None and not isinstance(endpoints, dict):
+        endpoints = load_ligament_endpoints(endpoints)
+    return build_knee_model(fm, tm, side, T_femur_from_tibia_ct, template=template,
+                            T_femur_from_facs=Tfa, T_tibia_from_tacs=Tta, ligaments=endpoints)

@@ -79,5 +79,15 @@ def test_trial_export_and_cli(tmp_path):
     assert abs(float(lig[1].split(",")[3])) < 0.01
     assert main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "ph" / "truth"),
                  "--out", str(out / "kin.csv")]) == 2          # exists, no --force
+    # the knee model of the trial uses a per-subject endpoint file beside trial.toml
+    import shutil
+
+    from core.io.trial import load_trial
+    from core.kneemodel import knee_model_for_trial, load_ligament_endpoints
+    shutil.copy(tmp_path / "ph" / "truth" / "ligaments.csv", r.trial_toml.parent / "ligament_endpoints.csv")
+    model = knee_model_for_trial(load_trial(r.trial_toml))
+    truth_lig = load_ligament_endpoints(tmp_path / "ph" / "truth" / "ligaments.csv")
+    np.testing.assert_allclose(model.ligaments["ACL"][0], truth_lig["ACL"][0])
+    assert model.T_femur_from_acs.shape == (4, 4)
     assert main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "nowhere"),
                  "--out", str(out / "kin2.csv")]) == 2

@@ -91,3 +91,14 @@ def test_predict_lengths_wiring():
         assert np.sqrt(np.mean((pred[n] - truth[n]) ** 2)) < 0.3
     one = predict_ligament_lengths_mm(m, models, T2[0])
     assert one["ACL"] == pytest.approx(pred["ACL"][0])
+
+
+def test_default_ratio_model_shipped_training_set():
+    from core.kneemodel import default_ratio_model
+    rm = default_ratio_model()
+    assert set(rm) == {"ACL", "PCL", "MCL"}
+    phi = rm.predict_phi("ACL", 1.08, np.array([[0, 0, 0, 0, 0], [60.0, 1.0, 10.0, 4.0, -0.5]]))
+    assert phi.shape == (2,)
+    assert abs(phi[0] - 1.08) < 0.02          # at the CT pose phi ~ phi_CT
+    assert np.all((phi > 1.0) & (phi < 1.5))
+    assert default_ratio_model() is rm        # cached
