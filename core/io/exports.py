@@ -172,7 +172,8 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     force : replace existing files.
     ligaments : also build the knee model and write ligament lengths/strains.
     acs : optional ``{'femur': T_model_from_acs, 'tibia': ...}`` overriding the automatic frames.
-    endpoints : optional ligament endpoints ``{name: (pf, pt)}`` (else the template transfer).
+    endpoints : optional ligament endpoints ``{name: (pf, pt)}``; default the per-subject
+        ``ligament_endpoints.csv`` beside trial.toml when present, else the template transfer.
     kinematics_name, ligaments_name : file names in ``out_dir`` (absolute paths used as given).
 
     Returns
@@ -211,8 +212,10 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     write_kinematics_csv(p, times, jc, overwrite=force)
     written.append(p)
     if ligaments:
-        from core.kneemodel import build_knee_model, ligament_lengths_mm
         from core.kinematics import _inv_stack
+        from core.kneemodel import ENDPOINTS_FILE, build_knee_model, ligament_lengths_mm, load_ligament_endpoints
+        if endpoints is None and (Path(trial.root) / ENDPOINTS_FILE).is_file():
+            endpoints = load_ligament_endpoints(Path(trial.root) / ENDPOINTS_FILE)
         T_ft = _inv_stack(Twf) @ Twt
         T_ref, _how = reference_pose_for(T_ft, Tfa, Tta, side)
         model = build_knee_model(fm, tm, side, T_ref, T_femur_from_facs=Tfa, T_tibia_from_tacs=Tta,
