@@ -124,3 +124,23 @@ def test_phantom_model_contact():
     for comp in ("medial", "lateral"):
         assert sh[comp][1] == pytest.approx(2.0, abs=0.05)
         assert sh[comp][0] == pytest.approx(2.0, abs=0.1)
+
+
+def test_left_knee_compartments_mirror():
+    """A left knee (mirror image in z): the medial condyle is at +z, S = 0 at the CT pose."""
+    from core.kneemodel import build_knee_model, contact_shifts
+    from core.phantom.motion import relative_pose
+    knee, model_r, _ = _model()
+    M = np.diag([1.0, 1.0, -1.0, 1.0])
+    f, t = knee.meshes["femur"].copy(), knee.meshes["tibia"].copy()
+    f.apply_transform(M)
+    t.apply_transform(M)
+    T_ct = relative_pose(0, 0, 0, 0, phantom.neutral_proximal_mm(knee.shape), 0, side="left")
+    lig = {n: (pf * [1, 1, -1], pt * [1, 1, -1]) for n, (pf, pt) in model_r.ligaments.items()}
+    model_l = build_knee_model(f, t, "left", T_ct, ligaments=lig)
+    assert model_l.tori["medial"].centre_mm[2] > 15 and model_l.tori["lateral"].centre_mm[2] < -15
+    for comp in ("medial", "lateral"):
+        assert model_l.tori[comp].centre_mm[2] == pytest.approx(-model_r.tori[comp].centre_mm[2], abs=0.5)
+        assert contact_shifts(model_l, T_ct)[comp][0] == pytest.approx(0.0, abs=1e-9)
+    for n in model_r.names:
+        assert model_l.ref_lengths_mm[n] == pytest.approx(model_r.ref_lengths_mm[n], abs=0.5)
