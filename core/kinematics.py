@@ -20,16 +20,16 @@ the tibial ACS origin, decomposed on the (non-orthogonal) JCS axes:
 
 Sign convention (identical anatomical meaning for right and left knees)
 -----------------------------------------------------------------------
-===========================  =====================  ======================
-output                       right knee             left knee
-===========================  =====================  ======================
-``flexion_deg``  (+flexion)   -a                     -a
-``adduction_deg`` (+varus)     +b                     -b
-``internal_rotation_deg``      +c                     -c
-``anterior_mm`` (tibia ant.)   +q2                    +q2
-``proximal_mm`` (tibia prox.)  +q3                    +q3
-``medial_mm`` (tibia medial)   -q1                    +q1
-===========================  =====================  ======================
+=================================  ==========  =========
+output (positive meaning)          right knee  left knee
+=================================  ==========  =========
+``flexion_deg`` (flexion)          -a          -a
+``adduction_deg`` (varus)          +b          -b
+``internal_rotation_deg``          +c          -c
+``anterior_mm`` (tibia anterior)   +q2         +q2
+``proximal_mm`` (tibia proximal)   +q3         +q3
+``medial_mm`` (tibia medial)       -q1         +q1
+=================================  ==========  =========
 
 i.e. positive values are knee flexion, tibial adduction (varus), tibial
 internal rotation, and anterior, proximal and medial translation of the tibial
