@@ -13,7 +13,7 @@ Two renderers with one signature (:func:`render_drr`):
   its ``mu * voxel_volume`` deposited bilinearly, divided by the pixel footprint
   area at its depth, so the image approximates the same line integral. A coarser
   copy of the point list (2x, 4x blocks) is used when its blocks still project
-  to <= 1 px; at full resolution voxel pairs merged along the grid axis nearest
+  to <= 0.75 px; at full resolution voxel pairs merged along the grid axis nearest
   to the rays halve the work when the pair projects < 0.5 px apart; voxels
   projecting larger than 1 px are supersampled (2-4 per in-plane axis).
 
@@ -45,8 +45,10 @@ DEFAULT_THRESHOLD_HU = 150.0
 DRR_METHODS = ("raymarch", "splat")
 #: Fixed number of voxel chunks (per-chunk image buffers) used by splatting.
 _N_SPLAT_CHUNKS = 4
-#: Splatting picks the coarsest point level whose voxels project to <= this many pixels.
+#: Splatting supersamples voxels that project to more than this many pixels.
 _SPLAT_MAX_FOOTPRINT_PX = 1.0
+#: Splatting picks the coarsest block level whose blocks project to <= this many pixels.
+_SPLAT_MAX_BLOCK_PX = 0.75
 
 
 @dataclass
@@ -429,14 +431,16 @@ def _render_raymarch(bone: DrrBone, T_world_from_model, camera: Camera, box, out
 def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample):
     """Pick the splat point list and the sub-voxel offsets for this view.
 
-    * Voxels projecting to <= ``_SPLAT_MAX_FOOTPRINT_PX``: the coarsest cubic
-      block level that still does (plain splatting).
+    * The coarsest cubic block level whose blocks project to <=
+      ``_SPLAT_MAX_BLOCK_PX`` (0.75 px: coarser blocks bias the tracking at
+      coarse pyramid levels, measured on the phantom).
     * At full resolution, voxel pairs merged along the grid axis closest to the
       viewing direction are used when the two voxel centres of a pair project
       less than 0.5 px apart (merging along the ray barely changes line
       integrals): half the points.
-    * Voxels projecting larger than the limit are supersampled by ``ns x ns``
-      sub-points over the two grid axes most perpendicular to the view.
+    * Voxels projecting larger than ``_SPLAT_MAX_FOOTPRINT_PX`` (1 px) are
+      supersampled by ``ns x ns`` sub-points over the two grid axes most
+      perpendicular to the view.
 
     Returns (level, offsets (S, 3) model mm).
     """
@@ -453,7 +457,7 @@ def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample):
     levels = bone.splat_levels
     lev = levels[0]
     for cand in levels[1:]:
-        if cand.voxel_size_mm * px_per_mm <= _SPLAT_MAX_FOOTPRINT_PX:
+        if cand.voxel_size_mm * px_per_mm <= _SPLAT_MAX_BLOCK_PX:
             lev = cand
     full_res = lev is levels[0]
     if full_res and bone.splat_pairs and sp[a] * sin * px_per_mm <= 0.5:

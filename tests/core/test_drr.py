@@ -124,7 +124,7 @@ def test_coarse_splat_level_agrees_with_full_resolution(bone, monkeypatch):
     lev, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
     assert lev is bone.splat_levels[1] and len(lev.weight_mm3) < bone.n_voxels / 5
     coarse = render_drr([bone], [T], cam, method="splat")
-    monkeypatch.setattr(drr_mod, "_SPLAT_MAX_FOOTPRINT_PX", 0.01)
+    monkeypatch.setattr(drr_mod, "_SPLAT_MAX_BLOCK_PX", 0.01)
     fine = render_drr([bone], [T], cam, method="splat", supersample=1)
     ray = render_drr([bone], [T], cam, method="raymarch")
     m = ray > 0.1 * ray.max()
