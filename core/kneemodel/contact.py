@@ -79,7 +79,8 @@ def torus_distance_mm(torus: Torus, pts_mm) -> np.ndarray:
     return np.hypot(rho - torus.major_radius_mm, h) - torus.minor_radius_mm
 
 
-def fit_torus(pts_mm, *, axis0, centre0, major0: float | None = None, minor0: float | None = None) -> Torus:
+def fit_torus(pts_mm, *, axis0, centre0, major0: float | None = None, minor0: float | None = None,
+              max_tilt_deg: float = 30.0) -> Torus:
     """Least-squares torus through (N, 3) points (robust soft-L1 loss, one trim pass).
 
     Parameters
@@ -87,7 +88,20 @@ def fit_torus(pts_mm, *, axis0, centre0, major0: float | None = None, minor0: fl
     pts_mm : (N, 3) surface points (mm), e.g. a posterior condyle.
     axis0 : (3,) initial axis direction (kept in sense). centre0 : (3,) initial centre.
     major0, minor0 : initial radii (mm); default from the points' spread.
+    max_tilt_deg : if the free fit tilts the axis more than this from ``axis0`` or
+        gives a major radius over 2.5x the initial outer radius (noisy or
+        fragmentary surfaces), the fit is redone with the axis fixed to ``axis0``.
     """
+    t = _fit_torus(pts_mm, axis0, centre0, major0, minor0, free_axis=True)
+    a0 = _unit(axis0)
+    r_out0 = t._outer0
+    if abs(t.axis @ a0) < np.cos(np.radians(max_tilt_deg)) or t.major_radius_mm > 2.5 * r_out0:
+        t = _fit_torus(pts_mm, axis0, centre0, major0, minor0, free_axis=False)
+    del t._outer0
+    return t
+
+
+def _fit_torus(pts_mm, axis0, centre0, major0, minor0, *, free_axis: bool) -> Torus:
     P = np.asarray(pts_mm, float)
     a0 = _unit(axis0)
     c0 = np.asarray(centre0, float)
@@ -101,7 +115,7 @@ def fit_torus(pts_mm, *, axis0, centre0, major0: float | None = None, minor0: fl
         major0 = max(np.median(rho) - minor0, 1.0)
 
     def unpack(x):
-        a = _unit(a0 + x[0] * u + x[1] * v)
+        a = _unit(a0 + x[0] * u + x[1] * v) if free_axis else a0
         return a, c0 + x[2] * u + x[3] * v + x[4] * a0, x[5], x[6]
 
     def res(x, Q):
@@ -111,16 +125,23 @@ def fit_torus(pts_mm, *, axis0, centre0, major0: float | None = None, minor0: fl
         rr = np.linalg.norm(dd - hh[:, None] * a, axis=1)
         return np.hypot(rr - R, hh) - r
 
-    x0 = np.array([0, 0, 0, 0, 0, major0, minor0], float)
-    sol = least_squares(res, x0, args=(P,), loss="soft_l1", f_scale=0.5, x_scale="jac")
+    out0 = float(major0 + minor0)
+    # bounded: axis tilt, centre shift (<= one outer radius), 0 <= R <= 3 outer, 0.5 <= r <= 2 outer
+    lo = np.array([-1.0, -1.0, -out0, -out0, -out0, 0.0, 0.5])
+    hi = np.array([1.0, 1.0, out0, out0, out0, 3.0 * out0, 2.0 * out0])
+    x0 = np.clip(np.array([0, 0, 0, 0, 0, major0, minor0], float), lo + 1e-9, hi - 1e-9)
+    sol = least_squares(res, x0, args=(P,), loss="soft_l1", f_scale=0.5, x_scale="jac", bounds=(lo, hi))
     r0 = np.abs(res(sol.x, P))
     keep = r0 < max(3.0 * 1.4826 * np.median(r0), 0.3)
     if 20 < keep.sum() < len(P):
-        sol = least_squares(res, sol.x, args=(P[keep],), loss="soft_l1", f_scale=0.5, x_scale="jac")
+        sol = least_squares(res, sol.x, args=(P[keep],), loss="soft_l1", f_scale=0.5, x_scale="jac",
+                            bounds=(lo, hi))
         P = P[keep]
     a, c, R, r = unpack(sol.x)
     rms = float(np.sqrt(np.mean(res(sol.x, P) ** 2)))
-    return Torus(c, a, float(R), float(abs(r)), rms)
+    t = Torus(c, a, float(R), float(abs(r)), rms)
+    t._outer0 = out0
+    return t
 
 
 def fit_tube(pts_mm, *, axis0, point0, radius0: float) -> Tube:
