@@ -91,3 +91,25 @@ def test_trial_export_and_cli(tmp_path):
     assert model.T_femur_from_acs.shape == (4, 4)
     assert main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "nowhere"),
                  "--out", str(out / "kin2.csv")]) == 2
+
+
+def test_export_for_trial_with_missing_pose(tmp_path):
+    writer = pytest.importorskip("core.phantom.writer", reason="core.phantom not available")
+    from core.io.exports import export_kinematics_for_trial
+    from core.io.tra import read_tra
+    from core.io.trial import load_trial
+    from core.kneemodel import load_ligament_endpoints
+    r = writer.write_phantom(tmp_path / "ph", n_frames=3, image_size_px=64, voxel_size_mm=1.5)
+    trial = load_trial(r.trial_toml)
+    truth = tmp_path / "ph" / "truth"
+    poses = {b: read_tra(truth / f"{b}.tra") for b in ("femur", "tibia")}
+    poses["tibia"][1] = np.nan                                   # instant 1: tibia not tracked
+    files = export_kinematics_for_trial(trial, poses, tmp_path / "out", force=False,
+                                        endpoints=load_ligament_endpoints(truth / "ligaments.csv"))
+    assert [p.name for p in files] == ["kinematics.csv", "ligaments.csv"]
+    kin = (tmp_path / "out" / "kinematics.csv").read_text().splitlines()
+    lig = (tmp_path / "out" / "ligaments.csv").read_text().splitlines()
+    assert kin[2].endswith(",,,,,,") and lig[2].endswith(",,,,,,")
+    assert all(v != "" for v in kin[1].split(","))
+    with pytest.raises(OutputExistsError):
+        export_kinematics_for_trial(trial, poses, tmp_path / "out")
