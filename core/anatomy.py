@@ -101,7 +101,8 @@ def _main_cluster_centroid(pts, w, ax):
     """Area-weighted centroid of the largest connected cluster of a slice's points.
 
     Keeps the tibial shaft and drops the fibula (or stray fragments) in a slice
-    ⟂ ``ax``; clusters by single linkage at 5 mm in the slice plane.
+    ⟂ ``ax``; clusters by single linkage at 5 mm in the slice plane. Returns
+    ``(centroid (3,), cluster area)``.
     """
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -119,8 +120,9 @@ def _main_cluster_centroid(pts, w, ax):
 def _long_axis(c, a, knee_end: str, hint=None):
     """Shaft axis of a long bone.
 
-    Returns (point on axis (3,), unit direction pointing proximally (3,), knee-end
-    tip position along the axis (float, in the direction's coordinate), knee-end width).
+    Returns ``(pt, prox, tip, W, ax)``: a point on the axis (3,), the unit direction
+    pointing proximally (3,), the knee-end tip coordinate along ``ax`` (measured from
+    ``pt``), the knee-end width (mm) and the unit axis pointing away from the knee end.
     """
     _, V, _ = _pca(c, a)
 

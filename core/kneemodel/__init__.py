@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import InputError
-from core.kneemodel.contact import (COMPARTMENTS, Torus, Tube, compartment_sign, condyle_points,
+from core.kneemodel.contact import (COMPARTMENTS, Torus, Tube, condyle_points,
                                     contact_sphere_centres, fit_torus, fit_tube, plateau_points,
                                     tube_offsets)
 from core.kneemodel.ligaments import (LIGAMENTS, lengths_2d_mm, lengths_3d_mm, load_ligament_endpoints,
