@@ -339,7 +339,8 @@ def ncc(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:
         return 0.0
     u0, v0, u1, v1 = box
     a = fixed.image[v0:v1, u0:u1]
-    return float(_ncc2_kernel(a, d[v0:v1, u0:u1], a, a, _DUMMY_MASK if w is None else w.view(np.uint8), w is not None, False))
+    return float(_ncc2_kernel(a, d[v0:v1, u0:u1], a, a, _DUMMY_MASK if w is None else w.view(np.uint8),
+                              w is not None, False))
 
 
 def footprint_mask(drr: np.ndarray, *, dilate_px: int = 3) -> np.ndarray:
