@@ -86,9 +86,9 @@ class TrackingConfig:
     out_of_plane_factor: float = 2.0
     keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
     levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 100, 0.4, "splat"),
-        LevelConfig(0.5, "powell", 60, 0.15, "splat"),
-        LevelConfig(1.0, "powell", 30, 0.05, "raymarch"),
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(1.0, "powell", 40, 0.06, "splat"),
     )
     similarity: str = "gc"
     polarity: str = "auto"
@@ -130,7 +130,8 @@ class InstantResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str = "velocity") -> np.ndarray | None:
+def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str = "velocity",
+                         hold_axis_world: np.ndarray | None = None, centre_model_mm=None) -> np.ndarray | None:
     """Initial guess at ``index`` from already tracked neighbours.
 
     Parameters
@@ -140,6 +141,10 @@ def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str 
     step : +1 when tracking forward, -1 backward (neighbours at index - step, index - 2*step).
     mode : 'velocity' extrapolates the relative motion of the last two instants
         (constant velocity); 'previous' copies the last pose.
+    hold_axis_world : optional (3,) unit direction (a single view's optical
+        axis) along which the bone centre is *not* extrapolated: single-plane
+        images fix it poorly, and extrapolating its noise makes it run away.
+    centre_model_mm : (3,) the bone centre used with ``hold_axis_world``.
     """
     prev = index - step
     if not (0 <= prev < len(poses)) or not np.all(np.isfinite(poses[prev])):
@@ -149,7 +154,13 @@ def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str 
     if mode == "velocity" and 0 <= prev2 < len(poses) and np.all(np.isfinite(poses[prev2])):
         T0 = poses[prev2]
         D = T1 @ tf.invert(T0)  # world-frame increment from prev2 to prev
-        return D @ T1
+        T2 = D @ T1
+        if hold_axis_world is not None:
+            a = np.asarray(hold_axis_world, float)
+            c = np.zeros(3) if centre_model_mm is None else np.asarray(centre_model_mm, float)
+            shift = (tf.apply(T2, c) - tf.apply(T1, c)) @ a
+            T2[:3, 3] -= shift * a
+        return T2
     return T1.copy()
 
 
@@ -294,6 +305,11 @@ class Tracker:
         final = self.similarity(bone, T, index, scale=cfg.levels[-1].scale, method=cfg.levels[-1].drr_method)
         return T, float(final)
 
+    def _hold_axis(self, index: int) -> np.ndarray | None:
+        """Optical axis of a single-view instant (not extrapolated), None with several views."""
+        views = self.views_at(index)
+        return self.trial.camera(views[0]).optical_axis_world if len(views) == 1 else None
+
     def _pad_px(self, box_frac: float) -> float:
         """Rough ROI growth (full-res px) for the in-plane search range."""
         cam = self.trial.cameras[0].camera
@@ -354,7 +370,9 @@ class Tracker:
                 if index in keyset:
                     guess = work[b][index]
                 else:
-                    guess = predict_initial_pose(est[b], index, step, mode=self.config.prediction)
+                    guess = predict_initial_pose(est[b], index, step, mode=self.config.prediction,
+                                                 hold_axis_world=self._hold_axis(index),
+                                                 centre_model_mm=self.drr_bones[b].centre_model_mm)
                     if guess is None:  # first instant of a run: use a keyframe neighbour or the given pose
                         guess = work[b][index] if np.all(np.isfinite(work[b][index])) else \
                             predict_initial_pose(work[b], index, step, mode="previous")

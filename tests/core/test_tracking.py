@@ -83,6 +83,11 @@ def test_constant_velocity_prediction():
     assert np.allclose(T2, T1 @ T1, atol=1e-12)  # same increment again
     assert np.allclose(predict_initial_pose(P, 2, +1, mode="previous"), T1)
     assert predict_initial_pose(P, 3, +1) is None  # no neighbour tracked
+    # single view: the motion along the optical axis is held, the rest extrapolated
+    T1b = tf.pose_from_params([1.0, 0, 0.5, 0, 0, 0])
+    P[1] = T1b
+    T2 = predict_initial_pose(P, 2, +1, hold_axis_world=np.array([0, 0, 1.0]), centre_model_mm=np.zeros(3))
+    assert np.allclose(T2[:3, 3], [2.0, 0.0, 0.5], atol=1e-12)
 
 
 def test_tracking_order_forward_then_backward():
