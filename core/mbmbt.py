@@ -54,9 +54,9 @@ class MbmbtParams:
 
     delta_mm: float = 1.0
     step2_optimizer: str = "cmaes"
-    step2_max_evals: int = 300
-    step3_optimizer: str = "cmaes"
-    step3_max_evals: int = 300
+    step2_max_evals: int = 150
+    step3_optimizer: str = "powell"
+    step3_max_evals: int = 150
     search_translation_mm: float = 3.0
     search_rotation_deg: float = 3.0
     brent_range_mm: float = 15.0

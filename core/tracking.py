@@ -154,7 +154,7 @@ def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str 
     if mode == "velocity" and 0 <= prev2 < len(poses) and np.all(np.isfinite(poses[prev2])):
         T0 = poses[prev2]
         D = T1 @ tf.invert(T0)  # world-frame increment from prev2 to prev
-        T2 = D @ T1
+        T2 = tf.orthonormalize(D @ T1)
         if hold_axis_world is not None:
             a = np.asarray(hold_axis_world, float)
             c = np.zeros(3) if centre_model_mm is None else np.asarray(centre_model_mm, float)
@@ -302,6 +302,7 @@ class Tracker:
                            seed=cfg.seed + 7919 * index + k, max_evals=lv.max_evals)
             if res.fun <= cost(np.zeros(6)):
                 T = pose(res.x)
+        T = tf.orthonormalize(T)
         final = self.similarity(bone, T, index, scale=cfg.levels[-1].scale, method=cfg.levels[-1].drr_method)
         return T, float(final)
 

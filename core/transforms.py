@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 __all__ = [
     "identity", "make_pose", "invert", "compose", "apply", "apply_vectors",
     "pose_from_params", "params_from_pose", "perturb_about",
-    "rotation_angle_deg", "is_rigid", "translation_pose",
+    "rotation_angle_deg", "is_rigid", "translation_pose", "orthonormalize",
 ]
 
 
@@ -110,6 +110,19 @@ def perturb_about(T_world_from_model: np.ndarray, delta_params, center_world_mm,
     t_world = A @ d[:3]
     D = make_pose(R_world, c + t_world - R_world @ c)
     return D @ np.asarray(T_world_from_model, dtype=float)
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Nearest rigid pose (SVD of the rotation part): stops rounding drift of long pose chains."""
+    T = np.array(T, dtype=float)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    T[:3, :3] = R
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
 
 
 def rotation_angle_deg(T: np.ndarray) -> float:

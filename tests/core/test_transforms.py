@@ -44,3 +44,13 @@ def test_perturb_about_centre_keeps_centre_fixed():
     # a translation along the axes' z moves the centre by that amount along A[:, 2]
     T3 = tf.perturb_about(T, [0, 0, 4.0, 0, 0, 0], c_world, A)
     assert np.allclose(tf.apply(T3, c_model) - c_world, 4.0 * A[:, 2], atol=1e-9)
+
+
+def test_orthonormalize_stops_drift():
+    rng = np.random.default_rng(3)
+    T = random_pose(rng)
+    T[:3, :3] += rng.normal(0, 1e-5, (3, 3))  # a slightly non-rigid pose
+    assert not tf.is_rigid(T, tol=1e-7)
+    T2 = tf.orthonormalize(T)
+    assert tf.is_rigid(T2, tol=1e-12)
+    assert np.allclose(T2, T, atol=1e-4) and np.allclose(T2[:3, 3], T[:3, 3])
