@@ -1,0 +1,119 @@
+"""SbMBT vs MbMBT on single-plane phantoms: the papers' Tables 1-3 layout.
+
+For each knee shape (default shape + ``KneeShape.random(seed)``) and motion
+('flexion' = isolated flexion, 'lunge' = more rotation and translation), a
+mediolateral single-plane phantom is generated and tracked with MbMBT; step 1
+is SbMBT. Tibiofemoral Grood–Suntay kinematics of both methods are compared
+with the planted truth, using the phantom's true anatomical frames so that
+only tracking error is measured. Printed per motion: mean ± SD over trials of
+MAD, bias, precision (SD of differences) and R² for the six components, the
+Wilcoxon signed-rank p-value of SbMBT vs MbMBT precision across all trials,
+the medial/lateral precision improvement, and seconds per instant (median).
+The ratio model is the shipped one, trained on phantom subjects of other
+shapes (seeds 1101-1106), so every benchmark subject is left out.
+
+    python benchmarks/bench_mbmbt.py [--shapes 3] [--frames 30] [--size 512] [--keep DIR]
+
+Targets (issue 5): MbMBT precision <= 0.5 mm / 0.5 deg in all six components;
+medial/lateral MAD <= 1.0 mm and precision >= 65 % better than SbMBT;
+<= 0.5 s per instant for the whole three-step method.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from core.config import load_tracking_config  # noqa: E402
+from core.evaluation import agreement_table, aggregate_tables, compare_methods, format_table  # noqa: E402
+from core.io.tra import read_tra  # noqa: E402
+from core.io.trial import load_trial  # noqa: E402
+from core.kinematics import JC_NAMES, grood_suntay  # noqa: E402
+from core.mbmbt import run_mbmbt  # noqa: E402
+from core.phantom import write_phantom  # noqa: E402
+from core.phantom.shapes import KneeShape  # noqa: E402
+from core.pipeline import read_init_poses  # noqa: E402
+
+
+def joint(Tf, Tt, A, side):
+    J = grood_suntay(Tf, Tt, A["femur"], A["tibia"], side)
+    return {n: np.asarray(getattr(J, n), float) for n in JC_NAMES}
+
+
+def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg) -> dict:
+    shape = KneeShape() if k == 0 else KneeShape.random(k)
+    d = root / f"shape{k}_{motion}_{frames}_{size}"
+    if not (d / "trial" / "trial.toml").exists():
+        write_phantom(d, views="ml", n_frames=frames, seed=k, image_size_px=size, shape=shape,
+                      motion=motion, overwrite=True)
+    trial = load_trial(d / "trial")
+    n = trial.timeline().n_instants
+    init = read_init_poses(d / "init", ["femur", "tibia"], n)
+    t0 = time.perf_counter()
+    poses, _scores, secs, steps, _ = run_mbmbt(trial, init, range(n), cfg)
+    wall = time.perf_counter() - t0
+    sh = tomllib.loads((d / "truth" / "shape.toml").read_text())
+    A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
+    ref = joint(read_tra(d / "truth" / "femur.tra"), read_tra(d / "truth" / "tibia.tra"), A, trial.side)
+    sb = joint(steps["step1"]["femur"], steps["step1"]["tibia"], A, trial.side)
+    mb = joint(poses["femur"], poses["tibia"], A, trial.side)
+    per_instant = secs["femur"] + secs["tibia"]
+    return {"sb": agreement_table(sb, ref), "mb": agreement_table(mb, ref),
+            "s_per_instant": float(np.median(per_instant)), "wall_per_instant": wall / n}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shapes", type=int, default=3)
+    ap.add_argument("--motions", default="flexion,lunge")
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--keep", default=None, help="folder to cache generated phantoms")
+    a = ap.parse_args(argv)
+    cfg = load_tracking_config(a.config)
+    root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_mbmbt_"))
+    root.mkdir(parents=True, exist_ok=True)
+    print(f"phantoms in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
+    all_sb, all_mb, secs = [], [], []
+    for motion in a.motions.split(","):
+        sb, mb = [], []
+        for k in range(a.shapes):
+            r = run_trial(root, k, motion, a.frames, a.size, cfg)
+            sb.append(r["sb"])
+            mb.append(r["mb"])
+            secs.append(r["wall_per_instant"])
+            print(f"  {motion} shape {k}: {r['wall_per_instant']:.2f} s per instant (3 steps, wall); "
+                  f"medial precision SbMBT {r['sb']['medial_mm']['precision']:.2f} -> "
+                  f"MbMBT {r['mb']['medial_mm']['precision']:.2f} mm", flush=True)
+        all_sb += sb
+        all_mb += mb
+        for name, tabs in (("SbMBT", sb), ("MbMBT", mb)):
+            print()
+            print(format_table(aggregate_tables(tabs), title=f"{motion}: {name} (mean ± SD over {len(tabs)} trials)"))
+    print()
+    cmp_ = compare_methods(all_sb, all_mb, metric="precision")
+    print(f"Wilcoxon signed-rank, precision SbMBT vs MbMBT over {len(all_sb)} trials:")
+    for c in JC_NAMES:
+        p = cmp_[c]["p_value"] if isinstance(cmp_[c], dict) else cmp_[c]
+        print(f"  {c:24s} p = {p:.4f}")
+    ps = np.array([t["medial_mm"]["precision"] for t in all_sb])
+    pm = np.array([t["medial_mm"]["precision"] for t in all_mb])
+    print(f"medial/lateral precision: SbMBT {ps.mean():.2f} mm -> MbMBT {pm.mean():.2f} mm "
+          f"({100 * (1 - pm.mean() / ps.mean()):.0f} % better); MAD MbMBT "
+          f"{np.mean([t['medial_mm']['MAD'] for t in all_mb]):.2f} mm")
+    print(f"seconds per instant, three steps: median {np.median(secs):.2f} (over trials)")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""MbMBT: hybrid objective by hand, the inner Brent step, and the multibody gain on a phantom."""
+from __future__ import annotations
+
+import tomllib
+
+import numpy as np
+import pytest
+
+from core import transforms as tf
+from core.config import load_tracking_config
+from core.io.tra import read_tra
+from core.io.trial import load_trial
+from core.kinematics import grood_suntay
+from core.mbmbt import KneeTerms, MbmbtParams, MultibodyRegistrar, hybrid_objective, run_mbmbt
+from core.phantom import write_phantom
+from core.pipeline import read_init_poses
+from core.tracking import Tracker
+
+
+@pytest.fixture(scope="module")
+def phantom(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mbmbt") / "ph"
+    write_phantom(d, views="ml", n_frames=8, seed=7, image_size_px=192)
+    return d
+
+
+@pytest.fixture(scope="module")
+def terms(phantom):
+    from core.kneemodel import knee_model_for_trial
+    return KneeTerms(knee_model_for_trial(load_trial(phantom / "trial")))
+
+
+def test_hybrid_objective_by_hand():
+    # (2 - GC) + E / (E + (|l| + |c|) delta^2) with GC = 1.5, E = 2 mm^2, 3 ligaments + 2 compartments
+    assert hybrid_objective(1.5, 2.0, 5, 1.0) == pytest.approx(0.5 + 2.0 / 7.0, abs=1e-12)
+    assert hybrid_objective(2.0, 0.0, 5, 1.0) == 0.0  # perfect image match, model satisfied
+    assert hybrid_objective(1.0, 5.0, 5, 2.0) == pytest.approx(1.0 + 5.0 / 25.0, abs=1e-12)
+
+
+def test_model_deviation_by_hand(phantom, terms):
+    trial = load_trial(phantom / "trial")
+    reg = MultibodyRegistrar.__new__(MultibodyRegistrar)
+    reg.terms = terms
+    T = terms.model.T_femur_from_tibia_ct
+    L, _, SV = terms.terms(T)
+    const = lambda v: (lambda th: v)  # noqa: E731
+    # polynomials equal to the pose's own values: E = 0; shifted by 1 mm each: E = |l| + |c|
+    assert reg.model_deviation(T, [const(x) for x in L], [const(x) for x in SV]) == pytest.approx(0.0, abs=1e-12)
+    E = reg.model_deviation(T, [const(x + 1.0) for x in L], [const(x - 1.0) for x in SV])
+    assert E == pytest.approx(len(L) + len(SV), abs=1e-9)
+    assert trial.side == "right"
+
+
+def test_inner_brent_recovers_planted_offset(phantom, terms):
+    """At the CT pose S = 0 and L = L_ref; a planted shift along the optical axis is undone."""
+    trial = load_trial(phantom / "trial")
+    tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
+    reg = MultibodyRegistrar(tracker, terms, MbmbtParams())
+    cam = trial.camera("cam1")
+    axis = cam.optical_axis_world
+    Tf = read_tra(phantom / "truth" / "femur.tra")[0]
+    Tt_ct = Tf @ terms.model.T_femur_from_tibia_ct  # tibia at the CT (extended) pose
+    L_ref = terms.lengths(terms.model.T_femur_from_tibia_ct)
+    for planted in (-4.0, 2.5):
+        Tt = Tt_ct.copy()
+        Tt[:3, 3] += planted * axis
+        z, cost = reg.inner_tibial_z(Tf, Tt, axis, L_ref)
+        assert z == pytest.approx(-planted, abs=0.1)
+        assert cost < 0.05
+
+
+def test_mbmbt_reduces_out_of_plane_error(phantom):
+    trial = load_trial(phantom / "trial")
+    n = trial.timeline().n_instants
+    init = read_init_poses(phantom / "init", ["femur", "tibia"], n)
+    poses, scores, secs, steps, interrupted = run_mbmbt(trial, init, range(n), load_tracking_config())
+    assert not interrupted
+    sh = tomllib.loads((phantom / "truth" / "shape.toml").read_text())
+    A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
+
+    def medial(Tf, Tt):
+        return np.asarray(grood_suntay(Tf, Tt, A["femur"], A["tibia"], "right").medial_mm)
+
+    ref = medial(read_tra(phantom / "truth" / "femur.tra"), read_tra(phantom / "truth" / "tibia.tra"))
+    e_sb = np.mean(np.abs(medial(steps["step1"]["femur"], steps["step1"]["tibia"]) - ref))
+    e_mb = np.mean(np.abs(medial(poses["femur"], poses["tibia"]) - ref))
+    # the medial/lateral (out-of-plane in a mediolateral view) error drops by at least 40 %
+    assert e_mb < 0.6 * e_sb, (e_sb, e_mb)
+    assert e_mb < 3.0  # 192 px images, 8 frames of a fast flexion
+    assert all(np.all(np.isfinite(poses[b])) for b in poses)
+    assert np.all(np.isfinite(scores["tibia"]))
