@@ -568,3 +568,16 @@ def load_landmark_frames(path, side: str | None = None) -> dict:
         except InputError as exc:
             raise InputError(f"{p}: {exc}") from None
     return out
+
+
+def trial_acs(trial, acs: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(T_femur_from_facs, T_tibia_from_tacs)`` of a trial's femur and tibia meshes.
+
+    ``acs`` may give either frame (``{'femur': T, 'tibia': T}``, e.g. from
+    :func:`load_landmark_frames`); the others are computed automatically.
+    """
+    acs = dict(acs or {})
+    Tfa, Tta = acs.get("femur"), acs.get("tibia")
+    Tfa = femur_acs(trial.load_mesh("femur"), trial.side) if Tfa is None else np.asarray(Tfa, float)
+    Tta = tibia_acs(trial.load_mesh("tibia"), trial.side) if Tta is None else np.asarray(Tta, float)
+    return Tfa, Tta

@@ -180,7 +180,7 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     -------
     list of written paths.
     """
-    from core.anatomy import femur_acs, tibia_acs
+    from core.anatomy import trial_acs
     from core.kinematics import grood_suntay
 
     n = trial.timeline().n_instants
@@ -193,12 +193,7 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     if len(Twf) != n or len(Twt) != n:
         raise InputError(f"{trial.path}: {len(Twf)} femur / {len(Twt)} tibia poses for {n} instants")
     side = trial.side
-    fm, tm = trial.load_mesh("femur"), trial.load_mesh("tibia")
-    acs = dict(acs or {})
-    Tfa = acs.get("femur")
-    Tta = acs.get("tibia")
-    Tfa = femur_acs(fm, side) if Tfa is None else np.asarray(Tfa, float)
-    Tta = tibia_acs(tm, side) if Tta is None else np.asarray(Tta, float)
+    Tfa, Tta = trial_acs(trial, acs)
     jc = grood_suntay(Twf, Twt, Tfa, Tta, side)
     out = Path(out_dir)
     if not force:
@@ -218,7 +213,8 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
             endpoints = load_ligament_endpoints(Path(trial.root) / ENDPOINTS_FILE)
         T_ft = _inv_stack(Twf) @ Twt
         T_ref, _how = reference_pose_for(T_ft, Tfa, Tta, side)
-        model = build_knee_model(fm, tm, side, T_ref, T_femur_from_facs=Tfa, T_tibia_from_tacs=Tta,
+        model = build_knee_model(trial.load_mesh("femur"), trial.load_mesh("tibia"), side, T_ref,
+                                 T_femur_from_facs=Tfa, T_tibia_from_tacs=Tta,
                                  ligaments=endpoints)
         L = ligament_lengths_mm(model, T_ft)
         p = out / ligaments_name

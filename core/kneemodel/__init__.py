@@ -163,7 +163,7 @@ class KneeTemplate:
 
 @functools.lru_cache(maxsize=4)
 def _template_cached(folder: str, side: str) -> KneeTemplate:
-    from core.anatomy import femur_acs, tibia_acs
+    from core.anatomy import trial_acs
     from core.phantom.shapes import KneeShape, make_knee
 
     d = Path(folder)
@@ -236,7 +236,7 @@ def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *
     -------
     KneeModel
     """
-    from core.anatomy import femur_acs, tibia_acs
+    from core.anatomy import trial_acs
 
     side = "right" if str(side).lower().startswith("r") else "left"
     Tfa = femur_acs(femur_mesh, side) if T_femur_from_facs is None else np.asarray(T_femur_from_facs, float)
@@ -283,16 +283,12 @@ def knee_model_for_trial(trial, *, T_femur_from_tibia_ct=None, endpoints=None, a
     acs : optional ``{'femur': T_model_from_acs, 'tibia': ...}`` overriding the automatic frames.
     template : :class:`KneeTemplate` (default :func:`load_template` of the trial's side).
     """
-    from core.anatomy import femur_acs, tibia_acs
+    from core.anatomy import trial_acs
     from core.kinematics import grood_suntay
 
     side = trial.side
     fm, tm = trial.load_mesh("femur"), trial.load_mesh("tibia")
-    acs = dict(acs or {})
-    Tfa = acs.get("femur")
-    Tta = acs.get("tibia")
-    Tfa = femur_acs(fm, side) if Tfa is None else np.asarray(Tfa, float)
-    Tta = tibia_acs(tm, side) if Tta is None else np.asarray(Tta, float)
+    Tfa, Tta = trial_acs(trial, acs)
     if T_femur_from_tibia_ct is None:
         T_femur_from_tibia_ct = np.eye(4)
         jc = grood_suntay(np.eye(4), np.eye(4), Tfa, Tta, side)
