@@ -163,7 +163,7 @@ class KneeTemplate:
 
 @functools.lru_cache(maxsize=4)
 def _template_cached(folder: str, side: str) -> KneeTemplate:
-    from core.anatomy import trial_acs
+    from core.anatomy import femur_acs, tibia_acs
     from core.phantom.shapes import KneeShape, make_knee
 
     d = Path(folder)
@@ -236,7 +236,7 @@ def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *
     -------
     KneeModel
     """
-    from core.anatomy import trial_acs
+    from core.anatomy import femur_acs, tibia_acs
 
     side = "right" if str(side).lower().startswith("r") else "left"
     Tfa = femur_acs(femur_mesh, side) if T_femur_from_facs is None else np.asarray(T_femur_from_facs, float)
