@@ -52,7 +52,7 @@ def test_planted_pose_recovered(phantoms, views):
     assert abs(e["x_mm"][0]) < 0.5 and abs(e["y_mm"][0]) < 0.5
     assert abs(e["rz_deg"][0]) < 0.5
     if views == "biplane":
-            assert m < 0.8, (m0, m)  # both views fix all six DOF (160 px: ~1.4 mm pixels)
+        assert m < 0.8, (m0, m)  # both views fix all six DOF (160 px: ~1.4 mm pixels)
         assert e["rotation_deg"][0] < 1.2  # 160 px images: ~1.4 mm pixels at the knee
     else:
         # out-of-plane translation is poorly fixed by one view (what MbMBT corrects);
