@@ -428,7 +428,8 @@ def _render_raymarch(bone: DrrBone, T_world_from_model, camera: Camera, box, out
                      u0, v0, u1, v1, float(step_mm), out)
 
 
-def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample):
+def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample,
+                  max_block_px: float = _SPLAT_MAX_BLOCK_PX):
     """Pick the splat point list and the sub-voxel offsets for this view.
 
     * The coarsest cubic block level whose blocks project to <=
@@ -457,7 +458,7 @@ def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample):
     levels = bone.splat_levels
     lev = levels[0]
     for cand in levels[1:]:
-        if cand.voxel_size_mm * px_per_mm <= _SPLAT_MAX_BLOCK_PX:
+        if cand.voxel_size_mm * px_per_mm <= max_block_px:
             lev = cand
     full_res = lev is levels[0]
     if full_res and bone.splat_pairs and sp[a] * sin * px_per_mm <= 0.5:
@@ -488,9 +489,10 @@ def _sub_offsets(A_model_from_voxel: np.ndarray, ns: int, axes) -> np.ndarray:
     return ga.reshape(-1, 1) * A_model_from_voxel[:, a] + gb.reshape(-1, 1) * A_model_from_voxel[:, b]
 
 
-def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, supersample):
+def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, supersample,
+                  max_block_px: float = _SPLAT_MAX_BLOCK_PX):
     T_cm = _T_cam_from_model(T_world_from_model, camera)
-    lev, offs = _choose_splat(bone, T_cm, camera, supersample)
+    lev, offs = _choose_splat(bone, T_cm, camera, supersample, max_block_px)
     u0, v0, u1, v1 = box
     bufs = np.zeros((_N_SPLAT_CHUNKS, v1 - v0, u1 - u0), np.float32)
     _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
@@ -501,7 +503,7 @@ def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, s
 def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Camera, *,
                method: str = "raymarch", roi: tuple[int, int, int, int] | None = None,
                out: np.ndarray | None = None, step_mm: float | None = None,
-               supersample: int | None = None) -> np.ndarray:
+               supersample: int | None = None, max_block_px: float = _SPLAT_MAX_BLOCK_PX) -> np.ndarray:
     """Render the combined DRR of several bones.
 
     Parameters
@@ -514,6 +516,9 @@ def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Ca
         it stay 0.
     out : optional (H, W) float32 C-contiguous buffer to fill (it is zeroed first).
     step_mm : ray-marching step (default: each bone's ``step_mm``).
+    max_block_px : splatting uses pooled voxel blocks while they project to at
+        most this many pixels (default 0.75; up to ~1.5 trades a small bias
+        for speed at coarse pyramid levels).
     supersample : splatting sub-points per in-plane voxel axis (default:
         automatic, 1-4, from the projected voxel size).
 
@@ -544,5 +549,5 @@ def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Ca
         if method == "raymarch":
             _render_raymarch(bone, T, camera, box, out, bone.step_mm if step_mm is None else step_mm)
         else:
-            _render_splat(bone, T, camera, box, out, supersample)
+            _render_splat(bone, T, camera, box, out, supersample, max_block_px)
     return out

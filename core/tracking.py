@@ -48,6 +48,8 @@ class LevelConfig:
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
+    max_block_px : splatting's voxel-block limit (see :func:`core.drr.render_drr`);
+        larger is faster and coarser (use at coarse levels only).
     """
 
     scale: float
@@ -55,6 +57,7 @@ class LevelConfig:
     max_evals: int | None = 200
     box_frac: float = 1.0
     drr_method: str = "splat"
+    max_block_px: float = 0.75
 
 
 @dataclass(frozen=True)
@@ -84,9 +87,9 @@ class TrackingConfig:
     search_translation_mm: float = 6.0
     search_rotation_deg: float = 6.0
     out_of_plane_factor: float = 2.0
-    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
+    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat", 1.0),)
     levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", 1.0),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
         LevelConfig(1.0, "powell", 40, 0.06, "splat"),
     )
@@ -247,7 +250,8 @@ class Tracker:
         score, _ = self._make_cost(bone, T_world_from_model, index, scale, method, roi_pad_px=0)
         return -score(np.zeros(6))
 
-    def _make_cost(self, bone: str, T0: np.ndarray, index: int, scale: float, method: str, *, roi_pad_px: int):
+    def _make_cost(self, bone: str, T0: np.ndarray, index: int, scale: float, method: str, *, roi_pad_px: int,
+                   max_block_px: float = 0.75):
         """Cost f(delta6) = -mean GC for one bone; ROI fixed from the pose T0."""
         db = self.drr_bones[bone]
         views = self.views_at(index)
@@ -272,7 +276,7 @@ class Tracker:
             T = tf.perturb_about(T0, delta, centre_world, R_axes)
             s = 0.0
             for cam, fixed, box in per_view:
-                drr = render_drr([db], [T], cam, method=method, roi=box)
+                drr = render_drr([db], [T], cam, method=method, roi=box, max_block_px=max_block_px)
                 s += score_fn(fixed, drr, roi=box)
             return -s / len(per_view)
 
@@ -297,7 +301,8 @@ class Tracker:
         for k, lv in enumerate(stages):
             lower, upper = cfg.box(lv.box_frac)
             pad = int(np.ceil(self._pad_px(lv.box_frac)))
-            cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad)
+            cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
+                                         max_block_px=lv.max_block_px)
             res = minimize(cost, np.zeros(6), lower, upper, method=lv.optimizer,
                            seed=cfg.seed + 7919 * index + k, max_evals=lv.max_evals)
             if res.fun <= cost(np.zeros(6)):
