@@ -87,9 +87,9 @@ class TrackingConfig:
     search_translation_mm: float = 6.0
     search_rotation_deg: float = 6.0
     out_of_plane_factor: float = 2.0
-    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat", 1.0),)
+    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
     levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", 1.0),
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
         LevelConfig(1.0, "powell", 40, 0.06, "splat"),
     )
