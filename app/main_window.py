@@ -13,8 +13,7 @@ import traceback
 from importlib import resources as ir
 from pathlib import Path
 
-import numpy as np
-from qtpy.QtCore import QEvent, QObject, QSettings, Qt, QTimer, Signal
+from qtpy.QtCore import QEvent, QObject, QSettings, Qt, Signal
 from qtpy.QtGui import QAction, QKeySequence
 from qtpy.QtWidgets import (QAbstractSpinBox, QApplication, QDockWidget, QFileDialog, QGridLayout, QLabel,
                             QLineEdit, QMainWindow, QMessageBox, QTextEdit, QWidget)

@@ -15,7 +15,7 @@ journal (``app/session.py``) appends to disk and can replay with
 from __future__ import annotations
 
 import enum
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 import numpy as np

@@ -283,7 +283,6 @@ class Tracker:
         def pose(delta: np.ndarray) -> np.ndarray:
             return tf.perturb_about(T0, delta, centre_world, R_axes)
 
-        cost.pose = pose  # type: ignore[attr-defined]
         return cost, pose
 
     # --- registration ---------------------------------------------------------

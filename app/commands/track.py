@@ -6,9 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-from core.errors import InputError, OutputExistsError
+from core.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -75,15 +73,6 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def check_outputs(out_dir: Path, names: list[str], force: bool) -> None:
-    """Refuse to replace any existing output file unless ``force``."""
-    if force:
-        return
-    clash = [n for n in names if (out_dir / n).exists()]
-    if clash:
-        raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
-
-
 def run(args: argparse.Namespace) -> int:
     from core.io.trial import load_trial
     from core.pipeline import run_tracking
@@ -99,8 +88,3 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     return 0
 
-
-def finite_mean(x) -> float:
-    x = np.asarray(x, dtype=float)
-    x = x[np.isfinite(x)]
-    return float(np.mean(x)) if len(x) else float("nan")
