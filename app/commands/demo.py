@@ -25,7 +25,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--method", default="single", choices=["single", "mbmbt", "none"],
                    help="tracking method (default single; none = only generate the phantom)")
-    p.add_argument("--frames", type=int, default=30, metavar="N", help="frames (default 30)")
+    p.add_argument("--frames", type=int, default=30, metavar="N", help="frames (default 30; the flexion 0-70-0 deg takes all of them, so "
+                        "fewer frames mean faster motion between frames and tracking may lose the bones "
+                        "below about 20)")
     p.add_argument("--size", type=int, default=512, metavar="PX", help="image size (default 512)")
     p.add_argument("--force", action="store_true", help="write into a non-empty DIR, replacing files")
     p.set_defaults(func=run)
