@@ -174,6 +174,17 @@ class _Problem:
 # CMA-ES
 # ----------------------------------------------------------------------------
 
+def _evaluate_start(P: "_Problem") -> "OptimResult | None":
+    """Evaluate x0 first (the result is never worse than the start); a result if nothing is left to do."""
+    try:
+        P.eval_x(P.x0)
+    except _Stop:
+        return P.result(0, P.stop_message("stopped"))
+    if P.n_free == 0:
+        return P.result(0, "no free dimension")
+    return None
+
+
 def cmaes(fun: Callable | None, x0, lower, upper, *, sigma0_frac: float = 0.3,
           popsize: int | None = None, max_evals: int | None = 2000, tol_fun: float = 1e-6,
           tol_x_frac: float = 1e-4, seed: int = 0, fun_batch: Callable | None = None,
@@ -207,12 +218,9 @@ def cmaes(fun: Callable | None, x0, lower, upper, *, sigma0_frac: float = 0.3,
     import cma
 
     P = _Problem(fun, x0, lower, upper, max_evals, fun_batch, callback)
-    try:
-        P.eval_x(P.x0)
-    except _Stop:
-        return P.result(0, P.stop_message("stopped"))
-    if P.n_free == 0:
-        return P.result(0, "no free dimension")
+    early = _evaluate_start(P)
+    if early is not None:
+        return early
     rng = np.random.default_rng(seed)
     z0 = P.z_of_x(P.x0)
     opts = {
@@ -397,12 +405,9 @@ def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals:
     if m not in ("powell", "nelder-mead", "bobyqa"):
         raise ValueError(f"local: unknown method {method!r} (powell, nelder-mead, bobyqa)")
     P = _Problem(fun, x0, lower, upper, max_evals, callback=callback)
-    try:
-        P.eval_x(P.x0)
-    except _Stop:
-        return P.result(0, P.stop_message("stopped"))
-    if P.n_free == 0:
-        return P.result(0, "no free dimension")
+    early = _evaluate_start(P)
+    if early is not None:
+        return early
     z0 = P.z_of_x(P.x0)
     n = P.n_free
     h = float(init_step_frac)
