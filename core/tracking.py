@@ -80,8 +80,6 @@ class TrackingConfig:
     prediction : initial guess between keyframes: 'velocity' (constant-velocity
         extrapolation) or 'previous'.
     roi_margin_px : margin (full-resolution px) added around the projected box.
-    rescue_ratio : when an instant's score falls below this fraction of the
-        previous instant's, it is registered again with the wide keyframe search.
     seed : random seed of the stochastic optimisers.
     """
 
@@ -99,7 +97,6 @@ class TrackingConfig:
     polarity: str = "auto"
     prediction: str = "velocity"
     roi_margin_px: int = 12
-    rescue_ratio: float = 0.85
     seed: int = 0
 
     def with_optimizer(self, name: str) -> "TrackingConfig":
@@ -371,7 +368,6 @@ class Tracker:
             raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
         keyset = set(keyframes)
         est = {b: np.full((n, 4, 4), np.nan) for b in self.bones}
-        last_score: dict[tuple[str, int], float] = {}
         for k, (index, step) in enumerate(order):
             first = k == 0 or order[k - 1][1] != step
             poses, scores, secs = {}, {}, {}
@@ -388,15 +384,7 @@ class Tracker:
                     if guess is None:
                         raise InputError(f"no initial pose for {b} at instant {index}: add a keyframe")
                 t0 = time.perf_counter()
-                wide = index in keyset or first
-                T, s = self.register_bone(b, index, guess, wide=wide)
-                prev = last_score.get((b, step))
-                if not wide and prev is not None and s < self.config.rescue_ratio * prev:
-                    # the score collapsed: probably lost track; retry with the wide search
-                    T2, s2 = self.register_bone(b, index, guess, wide=True)
-                    if s2 > s:
-                        T, s = T2, s2
-                last_score[(b, step)] = s
+                T, s = self.register_bone(b, index, guess, wide=index in keyset or first)
                 secs[b] = time.perf_counter() - t0
                 est[b][index] = T
                 poses[b], scores[b] = T, s

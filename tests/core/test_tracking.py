@@ -93,21 +93,3 @@ def test_constant_velocity_prediction():
 def test_tracking_order_forward_then_backward():
     order = tracking_order(6, [2], range(6))
     assert order == [(2, 1), (3, 1), (4, 1), (5, 1), (1, -1), (0, -1)]
-
-
-def test_collapsed_score_triggers_wide_retry(phantoms, monkeypatch):
-    """An instant whose score falls below rescue_ratio x the previous one is re-registered widely."""
-    d = phantoms["ml"]
-    tracker = Tracker(load_trial(d / "trial"), ["tibia"], load_tracking_config())
-    calls = []
-
-    def fake(bone, index, T, *, wide=True):
-        calls.append((index, wide))
-        score = 0.9 if (wide or index == 0) else (0.3 if index == 1 else 0.88)
-        return T, score
-
-    monkeypatch.setattr(tracker, "register_bone", fake)
-    init = {"tibia": read_tra(d / "init" / "tibia.tra", n_instants=3)}
-    res = list(tracker.track(init))
-    assert calls == [(0, True), (1, False), (1, True), (2, False)]
-    assert [r.scores["tibia"] for r in res] == [0.9, 0.9, 0.88]
