@@ -91,7 +91,7 @@ class TrackingConfig:
     levels: tuple[LevelConfig, ...] = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
-        LevelConfig(1.0, "powell", 40, 0.06, "splat"),
+        LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
     )
     similarity: str = "gc"
     polarity: str = "auto"
