@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from timing import median_ms  # noqa: E402
 from core import transforms as tf  # noqa: E402
 from core.camera import Camera  # noqa: E402
 from core.drr import DrrBone, projected_bbox, render_drr  # noqa: E402
@@ -62,18 +64,6 @@ def bench_pose(distance_mm: float = 1000.0) -> np.ndarray:
     R = tf.pose_from_params([0, 0, 0, 90.0, 0, 0])[:3, :3]
     R = tf.pose_from_params([0, 0, 0, 0, 0, 8.0])[:3, :3] @ tf.pose_from_params([0, 0, 0, 0, 15.0, 0])[:3, :3] @ R
     return tf.make_pose(R, [5.0, 10.0, distance_mm])
-
-
-def median_ms(fn, runs: int) -> tuple[float, float]:
-    """(median, min) wall-clock ms of ``runs`` calls after 3 warm-up calls."""
-    for _ in range(3):
-        fn()
-    ts = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(ts)), 1000.0 * float(np.min(ts))
 
 
 def _cases(source: str):

@@ -10,25 +10,15 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from timing import median_ms  # noqa: E402
 from core.similarity import footprint_mask, gradient_correlation, ncc, prepare_fixed  # noqa: E402
-
-
-def median_ms(fn, runs: int) -> float:
-    for _ in range(3):
-        fn()
-    ts = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(ts))
 
 
 def main(argv=None):
@@ -46,10 +36,10 @@ def main(argv=None):
         fixed = prepare_fixed(radio, fov_mask=None)
         roi = (S // 5, S // 10, 4 * S // 5, 9 * S // 10)
         mask = footprint_mask(drr, dilate_px=3)
-        gc_full = median_ms(lambda: gradient_correlation(fixed, drr), args.runs)
-        gc_roi = median_ms(lambda: gradient_correlation(fixed, drr, roi=roi, mask=mask), args.runs)
-        ncc_full = median_ms(lambda: ncc(fixed, drr), args.runs)
-        prep = median_ms(lambda: prepare_fixed(radio), max(5, args.runs // 5))
+        gc_full = median_ms(lambda: gradient_correlation(fixed, drr), args.runs)[0]
+        gc_roi = median_ms(lambda: gradient_correlation(fixed, drr, roi=roi, mask=mask), args.runs)[0]
+        ncc_full = median_ms(lambda: ncc(fixed, drr), args.runs)[0]
+        prep = median_ms(lambda: prepare_fixed(radio), max(5, args.runs // 5))[0]
         print(f"{S:>4}^2 {gc_full:>8.3f} {gc_roi:>12.3f} {ncc_full:>9.3f} {prep:>14.2f}")
 
 

@@ -200,6 +200,16 @@ def error_stats(d) -> dict:
             "n": n}
 
 
+def _finite_pairs(a, b, who: str) -> tuple[np.ndarray, np.ndarray]:
+    """Flatten two paired series and keep the pairs where both are finite."""
+    a = np.asarray(a, dtype=float).reshape(-1)
+    b = np.asarray(b, dtype=float).reshape(-1)
+    if len(a) != len(b):
+        raise ValueError(f"{who}: {len(a)} vs {len(b)} values (must be paired)")
+    ok = np.isfinite(a) & np.isfinite(b)
+    return a[ok], b[ok]
+
+
 def agreement(est, ref) -> dict:
     """Agreement of a 1-D series with its reference (pairs with a NaN ignored).
 
@@ -214,12 +224,7 @@ def agreement(est, ref) -> dict:
     ``R2_identity`` = 1 - Σd²/Σ(ref - mean)²; ``n`` pairs. R² values are NaN
     when fewer than 2 pairs or a series is constant.
     """
-    e = np.asarray(est, dtype=float).reshape(-1)
-    r = np.asarray(ref, dtype=float).reshape(-1)
-    if len(e) != len(r):
-        raise ValueError(f"agreement: {len(e)} estimates vs {len(r)} reference values")
-    ok = np.isfinite(e) & np.isfinite(r)
-    e, r = e[ok], r[ok]
+    e, r = _finite_pairs(est, ref, "agreement")
     out = error_stats(e - r)
     r2 = r2i = math.nan
     if len(e) >= 2:
@@ -317,12 +322,7 @@ def wilcoxon_compare(errors_a, errors_b) -> dict:
     """
     from scipy import stats
 
-    a = np.asarray(errors_a, dtype=float).reshape(-1)
-    b = np.asarray(errors_b, dtype=float).reshape(-1)
-    if len(a) != len(b):
-        raise ValueError(f"wilcoxon_compare: {len(a)} vs {len(b)} values (must be paired)")
-    ok = np.isfinite(a) & np.isfinite(b)
-    a, b = a[ok], b[ok]
+    a, b = _finite_pairs(errors_a, errors_b, "wilcoxon_compare")
     n = int(len(a))
     med = float(np.median(a - b)) if n else math.nan
     if n == 0:
