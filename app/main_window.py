@@ -699,14 +699,19 @@ class MainWindow(QMainWindow):
             self.runner.config = cfg
         return cfg
 
-    def optimise_instant(self):
+    def _prepare_run(self) -> bool:
+        """Check registration is available and idle, and apply the panel's settings."""
         r = feature_reason("tracking")
         if r:
             raise InputError(f"registration not available: {r}")
         if self.runner.running:
-            return
+            return False
         self._config_for_run()
-        self.runner.optimise_instant()
+        return True
+
+    def optimise_instant(self):
+        if self._prepare_run():
+            self.runner.optimise_instant()
 
     def mbmbt_reason(self) -> str | None:
         r = feature_reason("tracking") or feature_reason("mbmbt") or feature_reason("mbmbt_model")
@@ -722,12 +727,8 @@ class MainWindow(QMainWindow):
 
         MbMBT runs over the whole trial (its third step fits curves over all
         instants), whatever the direction."""
-        r = feature_reason("tracking")
-        if r:
-            raise InputError(f"registration not available: {r}")
-        if self.runner.running:
+        if not self._prepare_run():
             return
-        self._config_for_run()
         if self.reg_panel.method.currentData() == "mbmbt":
             r = self.mbmbt_reason()
             if r:
