@@ -12,6 +12,8 @@ from core.errors import InputError
 
 __all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from"]
 
+_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm")
+
 
 def default_config_path() -> Path:
     """Path of the packaged defaults."""
@@ -56,19 +58,29 @@ def tracking_config_from(section: dict, source: str = "config"):
     s = dict(section)
     levels = s.pop("levels", None)
     kf_levels = s.pop("keyframe_levels", None)
+    sv_levels = s.pop("single_view_levels", None)
     try:
         lv = tuple(LevelConfig(**d) for d in levels) if levels else TrackingConfig().levels
         kf = tuple(LevelConfig(**d) for d in kf_levels) if kf_levels is not None else TrackingConfig().keyframe_levels
-        cfg = TrackingConfig(levels=lv, keyframe_levels=kf, **s)
+        sv = tuple(LevelConfig(**d) for d in sv_levels) if sv_levels is not None \
+            else TrackingConfig().single_view_levels
+        cfg = TrackingConfig(levels=lv, keyframe_levels=kf, single_view_levels=sv, **s)
     except TypeError as exc:
         raise InputError(f"{source}: bad [tracking] table: {exc}") from None
     if cfg.optimizer not in ("cmaes", "ga"):
         raise InputError(f"{source}: tracking.optimizer must be cmaes or ga, not {cfg.optimizer!r}")
-    for v in lv + kf:
+    if cfg.similarity not in ("gc", "ncc"):
+        raise InputError(f"{source}: tracking.similarity must be gc or ncc, not {cfg.similarity!r}")
+    for v in lv + kf + sv:
         if not 0 < v.scale <= 1.0:
             raise InputError(f"{source}: tracking.levels scale must be in (0, 1], got {v.scale}")
         if v.drr_method not in ("splat", "raymarch"):
             raise InputError(f"{source}: tracking.levels drr_method must be splat or raymarch")
+        if v.optimizer not in _LEVEL_OPTIMIZERS:
+            raise InputError(f"{source}: tracking.levels optimizer must be one of "
+                             f"{', '.join(_LEVEL_OPTIMIZERS)}, not {v.optimizer!r}")
+        if v.optimizer == "lm" and cfg.similarity != "gc":
+            raise InputError(f"{source}: optimizer 'lm' needs similarity = 'gc'")
     return cfg
 
 

@@ -8,7 +8,10 @@ bone bright on a dark (0) background. Several bones are summed into one image
 Two renderers with one signature (:func:`render_drr`):
 
 * ``'raymarch'`` (accurate): trilinear interpolation of mu, rays clipped to the
-  bone's box, midpoint rule with a step of about half the smallest voxel size.
+  bone's box, midpoint rule with a step of about half the smallest voxel size;
+  empty-space skipping (a per-cell safe-distance field) jumps over whole steps
+  that cannot meet bone, so it changes speed only, not the samples. For coarse
+  pyramid levels, 2x2x2 / 4x4x4 block-mean volumes (``max_block_px``).
 * ``'splat'`` (fast, for coarse levels): every bone voxel centre is projected and
   its ``mu * voxel_volume`` deposited bilinearly, divided by the pixel footprint
   area at its depth, so the image approximates the same line integral. A coarser
@@ -47,8 +50,10 @@ DRR_METHODS = ("raymarch", "splat")
 _N_SPLAT_CHUNKS = 4
 #: Splatting supersamples voxels that project to more than this many pixels.
 _SPLAT_MAX_FOOTPRINT_PX = 1.0
-#: Splatting picks the coarsest block level whose blocks project to <= this many pixels.
+#: Splatting (and ray marching) pick the coarsest block level whose blocks project to <= this many pixels.
 _SPLAT_MAX_BLOCK_PX = 0.75
+#: Unit (mm) of the ray marcher's empty-space skip distances (uint16).
+_SKIP_UNIT_MM = 1.0 / 64.0
 
 
 @dataclass
@@ -57,6 +62,16 @@ class _SplatLevel:
     weight_mm3: np.ndarray        # (N,) float32, mu * voxel volume (1/mm * mm^3)
     A_model_from_voxel: np.ndarray  # (3, 3) voxel axes of this level, mm per (level) voxel
     voxel_size_mm: float          # largest edge of a voxel of this level
+
+
+@dataclass
+class _RayLevel:
+    mu_per_mm: np.ndarray          # (I, J, K) float32, zero-padded
+    T_model_from_voxel: np.ndarray  # (4, 4)
+    T_voxel_from_model: np.ndarray  # (4, 4)
+    step_mm: float                 # half the smallest voxel edge
+    voxel_size_mm: float           # largest voxel edge
+    skip: np.ndarray               # (I-1, J-1, K-1) uint16, safe jump per cell in _SKIP_UNIT_MM
 
 
 @dataclass
@@ -82,6 +97,9 @@ class DrrBone:
         mu * volume in mm^2).
     splat_pairs : point lists of voxel pairs merged along i, j and k (used when
         that axis is nearly along the rays).
+    ray_levels : ray-marching volumes: ``mu_per_mm`` itself, then 2x2x2 and
+        4x4x4 block means (for coarse pyramid levels), each with its
+        empty-space skip field.
     name : optional label.
     """
 
@@ -95,6 +113,7 @@ class DrrBone:
     n_voxels: int
     splat_levels: list = field(default_factory=list, repr=False)
     splat_pairs: list = field(default_factory=list, repr=False)
+    ray_levels: list = field(default_factory=list, repr=False)
     _offset_cache: dict = field(default_factory=dict, repr=False, compare=False)
     name: str = ""
 
@@ -144,7 +163,68 @@ class DrrBone:
         return cls(mu_per_mm=mu_pad, T_model_from_voxel=T, T_voxel_from_model=np.linalg.inv(T),
                    spacing_mm=spacing, centre_model_mm=centre, bbox_model_mm=bbox,
                    step_mm=0.5 * float(spacing.min()), n_voxels=int(len(nz[0])),
-                   splat_levels=levels, splat_pairs=pairs, name=name)
+                   splat_levels=levels, splat_pairs=pairs,
+                   ray_levels=_build_ray_levels(mu_pad, T, n_splat_levels), name=name)
+
+
+def _skip_field(mu_pad: np.ndarray, A_model_from_voxel: np.ndarray) -> np.ndarray:
+    """Per trilinear cell, how far (``_SKIP_UNIT_MM`` units) any point in it may move safely.
+
+    A cell is occupied if any of its 8 corner voxels is non-zero (only there is
+    the trilinear value non-zero). From any point of an empty cell, no occupied
+    cell is nearer than (centre distance to the nearest occupied cell) - (cell
+    diagonal). Zero everywhere when the voxel axes are not orthogonal (the
+    distance transform assumes they are).
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    cells = np.array(mu_pad.shape) - 1
+    A = np.asarray(A_model_from_voxel, float)[:3, :3]
+    sp = np.linalg.norm(A, axis=0)
+    G = (A / sp).T @ (A / sp)
+    if np.abs(G - np.eye(3)).max() > 1e-4:
+        return np.zeros(tuple(cells), np.uint16)
+    nzv = mu_pad > 0
+    occ = np.zeros(tuple(cells), bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            for dk in (0, 1):
+                occ |= nzv[di:di + cells[0], dj:dj + cells[1], dk:dk + cells[2]]
+    if occ.all():
+        return np.zeros(tuple(cells), np.uint16)
+    d_mm = distance_transform_edt(~occ, sampling=sp) - float(np.linalg.norm(sp))
+    q = np.floor(np.clip(d_mm, 0.0, 60000 * _SKIP_UNIT_MM) / _SKIP_UNIT_MM)
+    return np.ascontiguousarray(q.astype(np.uint16))
+
+
+def _ray_level(mu_pad: np.ndarray, T: np.ndarray) -> "_RayLevel":
+    sp = np.linalg.norm(T[:3, :3], axis=0)
+    return _RayLevel(mu_per_mm=mu_pad, T_model_from_voxel=T, T_voxel_from_model=np.linalg.inv(T),
+                     step_mm=0.5 * float(sp.min()), voxel_size_mm=float(sp.max()),
+                     skip=_skip_field(mu_pad, T))
+
+
+def _build_ray_levels(mu_pad: np.ndarray, T: np.ndarray, n_levels: int) -> list:
+    """Ray-marching volumes: the padded volume, then 2^l block means (re-padded with zeros)."""
+    out = [_ray_level(mu_pad, T)]
+    inner = mu_pad[1:-1, 1:-1, 1:-1]
+    T_inner = T.copy()
+    T_inner[:3, 3] = T[:3, :3] @ np.ones(3) + T[:3, 3]   # inner index 0 == padded index 1
+    for lev in range(1, max(1, n_levels)):
+        f = 2 ** lev
+        if min(inner.shape) < 2 * f:
+            break
+        shp = [int(np.ceil(n / f)) * f for n in inner.shape]
+        m = np.zeros(shp, np.float32)
+        m[:inner.shape[0], :inner.shape[1], :inner.shape[2]] = inner
+        b = m.reshape(shp[0] // f, f, shp[1] // f, f, shp[2] // f, f).mean(axis=(1, 3, 5), dtype=np.float64)
+        pad = np.zeros(tuple(np.array(b.shape) + 2), np.float32)
+        pad[1:-1, 1:-1, 1:-1] = b
+        # block index I covers inner voxels f*I .. f*I+f-1: centre at inner index f*I + (f-1)/2
+        S = np.diag([f, f, f, 1.0]).astype(float)
+        S[:3, 3] = (f - 1) / 2.0 - f      # padded block index 0 == block -1
+        out.append(_ray_level(pad, T_inner @ S))
+    return out
 
 
 def _block_points(mu_pad: np.ndarray, T_model_from_voxel: np.ndarray, f: tuple[int, int, int]) -> "_SplatLevel":
@@ -240,11 +320,15 @@ def _intersect(a, b):
 
 # --------------------------------------------------------------------------- kernels
 @njit(parallel=True, fastmath=True, cache=True)
-def _raymarch_kernel(mu, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, out):
+def _raymarch_kernel(mu, skip, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, skip_unit_mm, out):
     """Add the line integrals of ``mu`` for pixels [v0:v1, u0:u1] to ``out``.
 
     Ray of pixel (u, v): ``p_vox(t) = s_vox + t * A @ [u, v, 1]``; its length in
-    mm per unit t is ``|Kinv @ [u, v, 1]|``.
+    mm per unit t is ``|Kinv @ [u, v, 1]|``. ``skip`` (same shape as ``mu``,
+    uint16, units of ``skip_unit_mm``; shape of ``mu`` minus 1) holds, per
+    trilinear cell, how far a sample in it may jump without reaching any
+    non-zero trilinear support; jumps are whole steps,
+    so the samples taken are exactly those of the plain march.
     """
     ni, nj, nk = mu.shape
     bx = ni - 1.0
@@ -289,37 +373,51 @@ def _raymarch_kernel(mu, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, out):
             seg_mm = (tmax - tmin) * L
             n = int(seg_mm / step_mm) + 1
             dt = (tmax - tmin) / n
+            skip_steps = skip_unit_mm / (dt * L)   # steps per skip unit along this ray
             acc = 0.0
-            for k in range(n):
+            k = 0
+            while k < n:
+                # one skip lookup per run of _RUN samples; the run itself is a plain loop
                 t = tmin + (k + 0.5) * dt
-                x = s_vox[0] + t * dx
-                y = s_vox[1] + t * dy
-                z = s_vox[2] + t * dz
-                i0 = int(x)
-                j0 = int(y)
-                k0 = int(z)
-                if i0 < 0:
-                    i0 = 0
-                if j0 < 0:
-                    j0 = 0
-                if k0 < 0:
-                    k0 = 0
-                if i0 > ni - 2:
-                    i0 = ni - 2
-                if j0 > nj - 2:
-                    j0 = nj - 2
-                if k0 > nk - 2:
-                    k0 = nk - 2
-                wx = x - i0
-                wy = y - j0
-                wz = z - k0
-                c00 = mu[i0, j0, k0] * (1.0 - wz) + mu[i0, j0, k0 + 1] * wz
-                c01 = mu[i0, j0 + 1, k0] * (1.0 - wz) + mu[i0, j0 + 1, k0 + 1] * wz
-                c10 = mu[i0 + 1, j0, k0] * (1.0 - wz) + mu[i0 + 1, j0, k0 + 1] * wz
-                c11 = mu[i0 + 1, j0 + 1, k0] * (1.0 - wz) + mu[i0 + 1, j0 + 1, k0 + 1] * wz
-                c0 = c00 * (1.0 - wy) + c01 * wy
-                c1 = c10 * (1.0 - wy) + c11 * wy
-                acc += c0 * (1.0 - wx) + c1 * wx
+                i0 = min(max(int(s_vox[0] + t * dx), 0), ni - 2)
+                j0 = min(max(int(s_vox[1] + t * dy), 0), nj - 2)
+                k0 = min(max(int(s_vox[2] + t * dz), 0), nk - 2)
+                jump = int(skip[i0, j0, k0] * skip_steps)
+                if jump > 0:
+                    k += jump
+                    continue
+                kend = min(k + 16, n)
+                for kk in range(k, kend):
+                    t = tmin + (kk + 0.5) * dt
+                    x = s_vox[0] + t * dx
+                    y = s_vox[1] + t * dy
+                    z = s_vox[2] + t * dz
+                    i0 = int(x)
+                    j0 = int(y)
+                    k0 = int(z)
+                    if i0 < 0:
+                        i0 = 0
+                    if j0 < 0:
+                        j0 = 0
+                    if k0 < 0:
+                        k0 = 0
+                    if i0 > ni - 2:
+                        i0 = ni - 2
+                    if j0 > nj - 2:
+                        j0 = nj - 2
+                    if k0 > nk - 2:
+                        k0 = nk - 2
+                    wx = x - i0
+                    wy = y - j0
+                    wz = z - k0
+                    c00 = mu[i0, j0, k0] * (1.0 - wz) + mu[i0, j0, k0 + 1] * wz
+                    c01 = mu[i0, j0 + 1, k0] * (1.0 - wz) + mu[i0, j0 + 1, k0 + 1] * wz
+                    c10 = mu[i0 + 1, j0, k0] * (1.0 - wz) + mu[i0 + 1, j0, k0 + 1] * wz
+                    c11 = mu[i0 + 1, j0 + 1, k0] * (1.0 - wz) + mu[i0 + 1, j0 + 1, k0 + 1] * wz
+                    c0 = c00 * (1.0 - wy) + c01 * wy
+                    c1 = c10 * (1.0 - wy) + c11 * wy
+                    acc += c0 * (1.0 - wx) + c1 * wx
+                k = kend
             out[v, u] += acc * dt * L
 
 
@@ -417,15 +515,34 @@ def _T_cam_from_model(T_world_from_model, camera: Camera) -> np.ndarray:
     return camera.T_cam_from_world @ np.asarray(T_world_from_model, dtype=float)
 
 
-def _render_raymarch(bone: DrrBone, T_world_from_model, camera: Camera, box, out, step_mm):
+def _choose_ray_level(bone: DrrBone, T_cm: np.ndarray, camera: Camera, max_block_px: float):
+    """Coarsest ray-marching volume whose voxels project to <= ``max_block_px`` pixels."""
+    levels = bone.ray_levels
+    if not levels:
+        raise ValueError("DrrBone has no ray-marching volumes (build it with DrrBone.from_volume)")
+    if len(levels) == 1:
+        return levels[0]
+    c_cam = T_cm[:3, :3] @ bone.centre_model_mm + T_cm[:3, 3]
+    px_per_mm = max(camera.K[0, 0], camera.K[1, 1]) / max(float(c_cam[2]), 1e-6)
+    lev = levels[0]
+    for cand in levels[1:]:
+        if cand.voxel_size_mm * px_per_mm <= max_block_px:
+            lev = cand
+    return lev
+
+
+def _render_raymarch(bone: DrrBone, T_world_from_model, camera: Camera, box, out, step_mm,
+                     max_block_px: float = _SPLAT_MAX_BLOCK_PX):
     T_cm = _T_cam_from_model(T_world_from_model, camera)
-    T_vox_from_cam = bone.T_voxel_from_model @ np.linalg.inv(T_cm)
+    lev = _choose_ray_level(bone, T_cm, camera, max_block_px)
+    T_vox_from_cam = lev.T_voxel_from_model @ np.linalg.inv(T_cm)
     s_vox = T_vox_from_cam[:3, 3].copy()                  # source = camera origin
     Kinv = np.linalg.inv(camera.K)
     A = T_vox_from_cam[:3, :3] @ Kinv
     u0, v0, u1, v1 = box
-    _raymarch_kernel(bone.mu_per_mm, s_vox, np.ascontiguousarray(A), np.ascontiguousarray(Kinv),
-                     u0, v0, u1, v1, float(step_mm), out)
+    step = lev.step_mm if step_mm is None else float(step_mm)
+    _raymarch_kernel(lev.mu_per_mm, lev.skip, s_vox, np.ascontiguousarray(A), np.ascontiguousarray(Kinv),
+                     u0, v0, u1, v1, step, _SKIP_UNIT_MM, out)
 
 
 def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample,
@@ -515,10 +632,12 @@ def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Ca
     roi : optional pixel box ``(u0, v0, u1, v1)`` (exclusive ends); pixels outside
         it stay 0.
     out : optional (H, W) float32 C-contiguous buffer to fill (it is zeroed first).
-    step_mm : ray-marching step (default: each bone's ``step_mm``).
-    max_block_px : splatting uses pooled voxel blocks while they project to at
-        most this many pixels (default 0.75; up to ~1.5 trades a small bias
-        for speed at coarse pyramid levels).
+    step_mm : ray-marching step (default: half the voxel size of the volume used).
+    max_block_px : both methods use pooled voxel blocks (splatting: block
+        centroids; ray marching: 2x2x2 / 4x4x4 block-mean volumes) while a
+        block projects to at most this many pixels (default 0.75, i.e. full
+        resolution at 512 px; larger is faster and smoother, for coarse
+        pyramid levels).
     supersample : splatting sub-points per in-plane voxel axis (default:
         automatic, 1-4, from the projected voxel size).
 
@@ -547,7 +666,7 @@ def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Ca
         if box is None:
             continue
         if method == "raymarch":
-            _render_raymarch(bone, T, camera, box, out, bone.step_mm if step_mm is None else step_mm)
+            _render_raymarch(bone, T, camera, box, out, step_mm, max_block_px)
         else:
             _render_splat(bone, T, camera, box, out, supersample, max_block_px)
     return out

@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["OptimResult", "minimize", "cmaes", "genetic", "local", "brent_scalar", "METHODS"]
+__all__ = ["OptimResult", "minimize", "cmaes", "genetic", "local", "brent_scalar", "least_squares_fd", "METHODS"]
 
 #: Names accepted by :func:`minimize`.
 METHODS = ("cmaes", "ga", "genetic", "powell", "nelder-mead", "bobyqa", "local")
@@ -445,6 +445,85 @@ def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals:
             n_iters, message = int(getattr(res, "nit", 0)), f"nelder-mead: {res.message}"
     except _Stop:
         message = P.stop_message(f"max_evals={P.max_evals} reached")
+    return P.result(n_iters, message)
+
+
+# ----------------------------------------------------------------------------
+# Bounded Gauss-Newton / Levenberg-Marquardt on residual vectors
+# ----------------------------------------------------------------------------
+
+def least_squares_fd(residual: Callable[[np.ndarray], np.ndarray], x0, lower, upper, step, *,
+                     max_evals: int | None = 50, xtol: float = 1e-3, ftol: float = 1e-6) -> OptimResult:
+    """Minimise ``||residual(x)||^2`` in a box by trust-region Gauss-Newton.
+
+    ``scipy.optimize.least_squares`` (method 'trf', bounded) with a
+    forward-difference Jacobian at fixed absolute steps ``step`` (caller's
+    units; the trust region is scaled by them too). Near the optimum of a
+    smooth image-similarity residual it needs a handful of iterations, each
+    ``1 + n`` evaluations, where derivative-free searches need hundreds.
+
+    Parameters
+    ----------
+    residual : ``r(x (n,)) -> (m,)``; the same length m for every x.
+    x0, lower, upper : (n,) start and box (x0 is clipped into it).
+    step : (n,) finite-difference steps (> 0), caller's units.
+    max_evals : budget of residual evaluations, Jacobian columns included.
+    xtol, ftol : scipy's relative tolerances on the step and the cost.
+
+    Returns
+    -------
+    OptimResult with ``fun = ||r||^2`` at the best point seen.
+    """
+    from scipy.optimize import least_squares
+
+    h = np.asarray(step, dtype=float).reshape(-1)
+    P = _Problem(lambda x: 0.0, x0, lower, upper, max_evals)
+    if len(h) != len(P.x0) or np.any(h <= 0):
+        raise ValueError("least_squares_fd: step must be (n,) and > 0")
+    free = P.free
+    cache: dict = {}
+
+    def r_of(xf: np.ndarray) -> np.ndarray:
+        x = P.x0.copy()
+        x[free] = xf
+        x = np.clip(x, P.lower, P.upper)
+        key = x.tobytes()
+        if key in cache:
+            return cache[key]
+        if P.remaining <= 0:
+            raise _BudgetExhausted
+        r = np.asarray(residual(x), dtype=float).reshape(-1)
+        f = float(r @ r) if np.all(np.isfinite(r)) else math.inf
+        P._record(x, f)
+        if len(cache) > 64:
+            cache.clear()
+        cache[key] = r
+        return r
+
+    def jac(xf: np.ndarray) -> np.ndarray:
+        r0 = r_of(xf)
+        J = np.empty((len(r0), len(xf)))
+        for j, i in enumerate(np.flatnonzero(free)):
+            xj = xf.copy()
+            hj = h[i] if xf[j] + h[i] <= P.upper[i] else -h[i]   # step back at the upper bound
+            xj[j] += hj
+            J[:, j] = (r_of(xj) - r0) / hj
+        return J
+
+    n_iters, message = 0, ""
+    if P.n_free == 0:
+        r_of(P.x0[free])
+        return P.result(0, "no free dimension")
+    lo, hi = P.lower[free], P.upper[free]
+    x0f = P.x0[free]
+    # least_squares needs a strictly interior start
+    x0f = np.clip(x0f, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
+    try:
+        res = least_squares(r_of, x0f, jac=jac, bounds=(lo, hi), method="trf", x_scale=h[free],
+                            xtol=xtol, ftol=ftol, gtol=1e-12, max_nfev=10_000)
+        n_iters, message = int(res.nfev), f"least_squares: {res.message}"
+    except _Stop:
+        message = f"max_evals={P.max_evals} reached"
     return P.result(n_iters, message)
 
 

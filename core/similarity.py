@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["FixedImage", "prepare_fixed", "gradient_correlation", "ncc", "footprint_mask",
+           "gc_unit_vectors",
            "detect_fov_mask", "SIMILARITY", "POLARITIES"]
 
 POLARITIES = ("auto", "dark_bone", "bright_bone")
@@ -330,6 +331,37 @@ def gradient_correlation(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=N
     gx, gy = _roi_sobel(d, box)
     return float(_ncc2_kernel(fixed.gx[v0:v1, u0:u1], gx, fixed.gy[v0:v1, u0:u1], gy,
                               _DUMMY_MASK if w is None else w.view(np.uint8), w is not None, True))
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    a = a - a.mean()
+    n = float(np.sqrt(a @ a))
+    return a / n if n > 1e-12 else np.zeros_like(a)
+
+
+def gc_unit_vectors(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None,
+                    fixed_part: bool = True):
+    """Gradient correlation as a dot product, for Gauss-Newton optimisers.
+
+    Returns ``(d, f)``: the DRR's and the radiograph's Sobel gradients over roi
+    & fov & mask, each component (horizontal, vertical) made zero-mean and
+    unit-norm, concatenated: (2N,) float64 each. Then
+    ``gradient_correlation = (d @ f) / 2`` and ``||d - f||^2 = 4 - 4 GC``
+    (a constant DRR gradient gives a zero part). ``f`` is None unless
+    ``fixed_part`` (it depends only on the radiograph and the pixels: compute it once).
+    """
+    d, box, w = _prepare(fixed, drr, roi, mask)
+    if box is None:
+        raise ValueError("gc_unit_vectors: empty roi")
+    u0, v0, u1, v1 = box
+    gx, gy = _roi_sobel(d, box)
+    sel = (lambda a: a.reshape(-1)) if w is None else (lambda a: a[w])
+    dv = np.concatenate([_unit(sel(gx).astype(np.float64)), _unit(sel(gy).astype(np.float64))])
+    if not fixed_part:
+        return dv, None
+    fv = np.concatenate([_unit(sel(fixed.gx[v0:v1, u0:u1]).astype(np.float64)),
+                         _unit(sel(fixed.gy[v0:v1, u0:u1]).astype(np.float64))])
+    return dv, fv
 
 
 def ncc(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:

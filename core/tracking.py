@@ -25,8 +25,8 @@ import numpy as np
 from core import transforms as tf
 from core.drr import DrrBone, projected_bbox, render_drr
 from core.errors import InputError
-from core.optimize import minimize
-from core.similarity import FixedImage, gradient_correlation, ncc, prepare_fixed
+from core.optimize import least_squares_fd, minimize
+from core.similarity import FixedImage, gc_unit_vectors, gradient_correlation, ncc, prepare_fixed
 
 #: Image size (px) for which the configured pyramid scales hold.
 REFERENCE_SIZE_PX = 512
@@ -44,7 +44,10 @@ class LevelConfig:
     scale : image scale factor of this pyramid level for a 512-px image (1.0 =
         full resolution); other image sizes use ``scale * 512 / max(W, H)``
         clipped to 1, so a level always has about the same pixel count.
-    optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead'.
+    optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead' | 'lm' (trust-region
+        Gauss-Newton on the gradient-correlation residual, forward-difference
+        Jacobian with steps of about half a pixel of this level: few
+        evaluations, local; GC only).
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
@@ -73,8 +76,13 @@ class TrackingConfig:
     out_of_plane_factor : search half-width along the optical axis relative to
         ``search_translation_mm`` (out-of-plane is poorly determined).
     keyframe_levels : global stages run first when the initial guess is a
-        keyframe or the user's pose (wider search), before ``levels``.
-    levels : coarse-to-fine stages run at every instant (see :class:`LevelConfig`).
+        keyframe or the user's pose (wider search), before the instant's stages.
+    levels : coarse-to-fine stages run at every instant seen by several views
+        (synchronous biplane), and at single-view instants when
+        ``single_view_levels`` is empty (see :class:`LevelConfig`).
+    single_view_levels : stages run at instants seen by one view; empty (the
+        default) = ``levels``. The fast preset puts a Gauss-Newton ('lm')
+        schedule here.
     similarity : 'gc' (gradient correlation) or 'ncc'.
     polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
     prediction : initial guess between keyframes: 'velocity' (constant-velocity
@@ -93,6 +101,7 @@ class TrackingConfig:
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
         LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
     )
+    single_view_levels: tuple[LevelConfig, ...] = ()
     similarity: str = "gc"
     polarity: str = "auto"
     prediction: str = "velocity"
@@ -100,13 +109,23 @@ class TrackingConfig:
     seed: int = 0
 
     def with_optimizer(self, name: str) -> "TrackingConfig":
-        """Same config with the global optimiser of the coarse stages replaced."""
+        """Same config with the global optimiser of the coarse stages replaced.
+
+        'ga' (the papers' schedule) also drops ``single_view_levels``, so that
+        every instant runs the GA stages of ``levels``.
+        """
         if name not in ("cmaes", "ga"):
             raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")
         def swap(levels):
             return tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
                          if lv.optimizer in ("cmaes", "ga") else lv for lv in levels)
-        return replace(self, optimizer=name, levels=swap(self.levels), keyframe_levels=swap(self.keyframe_levels))
+        single = () if name == "ga" else swap(self.single_view_levels)
+        return replace(self, optimizer=name, levels=swap(self.levels), keyframe_levels=swap(self.keyframe_levels),
+                       single_view_levels=single)
+
+    def stages_for(self, n_views: int) -> tuple[LevelConfig, ...]:
+        """Per-instant stages for an instant seen by ``n_views`` views."""
+        return tuple(self.single_view_levels) if n_views == 1 and self.single_view_levels else tuple(self.levels)
 
     def box(self, frac: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Search box (lower, upper) of the 6-vector increment, camera axes."""
@@ -213,6 +232,10 @@ class Tracker:
         self.drr_bones: dict[str, DrrBone] = {b: DrrBone.from_volume(trial.load_volume(b)) for b in self.bones}
         self._fixed_cache: dict[tuple[str, int, float], FixedImage] = {}
         self._score_fn = {"gc": gradient_correlation, "ncc": ncc}[self.config.similarity]
+        uses_lm = any(lv.optimizer == "lm" for lv in self.config.levels + self.config.keyframe_levels
+                      + self.config.single_view_levels)
+        if uses_lm and self.config.similarity != "gc":
+            raise InputError("tracking: the 'lm' optimiser works on gradient correlation only (similarity = 'gc')")
 
     # --- images ---------------------------------------------------------------
     def views_at(self, index: int) -> list[str]:
@@ -285,6 +308,54 @@ class Tracker:
 
         return cost, pose
 
+    def _make_residual(self, bone: str, T0: np.ndarray, index: int, scale: float, method: str, *,
+                       roi_pad_px: int, max_block_px: float = 0.75):
+        """Residual r(delta6) with ``||r||^2 = 4 V (1 - mean GC)`` over the V views; ROI fixed from T0.
+
+        Returns (residual, pose, steps): ``steps`` (6,) are finite-difference
+        steps worth about half a pixel of this level (mm, mm, mm, deg, deg, deg).
+        """
+        db = self.drr_bones[bone]
+        views = self.views_at(index)
+        centre_world = tf.apply(T0, db.centre_model_mm)
+        R_axes = self.trial.camera(views[0]).R.T
+        per_view = []
+        steps = None
+        for v in views:
+            s = self.level_scale(v, scale)
+            cam = self._camera(v, s)
+            fixed = self.fixed_image(v, index, s)
+            box = projected_bbox(db, T0, cam, margin_px=int(round((self.config.roi_margin_px + roi_pad_px) * s)) + 2)
+            if box is None:
+                continue
+            drr0 = render_drr([db], [T0], cam, method=method, roi=box, max_block_px=max_block_px)
+            _, fvec = gc_unit_vectors(fixed, drr0, roi=box)
+            per_view.append((cam, fixed, box, fvec))
+            if steps is None:
+                z_mm = float(cam.to_cam(centre_world[None])[0, 2])
+                mm_per_px = z_mm / float(np.mean(cam.focal_length_px))
+                half_extent_px = 0.25 * ((box[2] - box[0]) + (box[3] - box[1]))
+                h_t = 0.5 * mm_per_px
+                h_z = 0.5 * z_mm / max(half_extent_px, 4.0) if len(views) == 1 else h_t
+                h_r = float(np.degrees(0.5 / max(half_extent_px, 4.0)))
+                steps = np.array([h_t, h_t, h_z, h_r, h_r, h_r])
+        if not per_view:
+            raise InputError(f"instant {index}: bone {bone} projects outside every image")
+
+        def residual(delta: np.ndarray) -> np.ndarray:
+            T = tf.perturb_about(T0, delta, centre_world, R_axes)
+            parts = []
+            for cam, fixed, box, fvec in per_view:
+                drr = render_drr([db], [T], cam, method=method, roi=box, max_block_px=max_block_px)
+                dvec, _ = gc_unit_vectors(fixed, drr, roi=box, fixed_part=False)
+                parts.append(dvec - fvec)
+            return np.concatenate(parts)
+
+        def pose(delta: np.ndarray) -> np.ndarray:
+            return tf.perturb_about(T0, delta, centre_world, R_axes)
+
+        return residual, pose, steps
+
     # --- registration ---------------------------------------------------------
     def register_bone(self, bone: str, index: int, T_init: np.ndarray, *, wide: bool = True) -> tuple[np.ndarray, float]:
         """Register one bone at one instant from ``T_init``; returns (T_world_from_model, score).
@@ -296,10 +367,18 @@ class Tracker:
         T = np.asarray(T_init, dtype=float)
         if not tf.is_rigid(T, tol=1e-4):
             raise InputError(f"initial pose of {bone} at instant {index} is not a rigid transform")
-        stages = (tuple(cfg.keyframe_levels) if wide else ()) + tuple(cfg.levels)
+        per_instant = cfg.stages_for(len(self.views_at(index)))
+        stages = (tuple(cfg.keyframe_levels) if wide else ()) + per_instant
         for k, lv in enumerate(stages):
             lower, upper = cfg.box(lv.box_frac)
             pad = int(np.ceil(self._pad_px(lv.box_frac)))
+            if lv.optimizer == "lm":
+                resid, pose, steps = self._make_residual(bone, T, index, lv.scale, lv.drr_method,
+                                                         roi_pad_px=pad, max_block_px=lv.max_block_px)
+                res = least_squares_fd(resid, np.zeros(6), lower, upper, steps, max_evals=lv.max_evals)
+                if np.any(res.x != 0.0):   # best point seen, never worse than the start
+                    T = pose(res.x)
+                continue
             cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
                                          max_block_px=lv.max_block_px)
             res = minimize(cost, np.zeros(6), lower, upper, method=lv.optimizer,
@@ -307,7 +386,8 @@ class Tracker:
             if res.fun <= cost(np.zeros(6)):
                 T = pose(res.x)
         T = tf.orthonormalize(T)
-        final = self.similarity(bone, T, index, scale=cfg.levels[-1].scale, method=cfg.levels[-1].drr_method)
+        last = per_instant[-1]
+        final = self.similarity(bone, T, index, scale=last.scale, method=last.drr_method)
         return T, float(final)
 
     def _hold_axis(self, index: int) -> np.ndarray | None:

@@ -270,3 +270,35 @@ def test_oblique_anisotropic_affine_ball(method):
     uv = np.round(np.array([[cu, cv], [cu + 6, cv], [cu, cv - 9], [cu - 7, cv + 7]]))
     expect = MU_BONE * _chord_ball(cam, uv, c_cam, r_mm)
     np.testing.assert_allclose(img[uv[:, 1].astype(int), uv[:, 0].astype(int)], expect, rtol=0.02)
+
+
+def test_empty_space_skipping_changes_nothing(bone):
+    """Skipping jumps whole steps where no bone can be: same samples, same image."""
+    cam = _camera(128, 853.0)
+    T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
+    lev = bone.ray_levels[0]
+    assert (lev.skip > 0).mean() > 0.2          # the field does skip (hollow shaft, empty corners)
+    with_skip = render_drr([bone], [T], cam, method="raymarch")
+    saved = lev.skip.copy()
+    try:
+        lev.skip[:] = 0
+        plain = render_drr([bone], [T], cam, method="raymarch")
+    finally:
+        lev.skip[:] = saved
+    np.testing.assert_allclose(with_skip, plain, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("block_px,level", [(1.5, 1), (3.0, 2)])
+def test_block_mean_ray_levels_agree_with_full_resolution(bone, block_px, level):
+    import core.drr as drr_mod
+    cam = _camera(64, 450.0)                               # 1 mm voxels project to 0.45 px
+    T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
+    lev = drr_mod._choose_ray_level(bone, drr_mod._T_cam_from_model(T, cam), cam, block_px)
+    assert lev is bone.ray_levels[level]
+    coarse = render_drr([bone], [T], cam, method="raymarch", max_block_px=block_px)
+    full = render_drr([bone], [T], cam, method="raymarch")
+    # the block means are a low-pass copy: same total attenuation, close inside the bone
+    assert abs(coarse.sum() / full.sum() - 1) < 0.02
+    m = full > 0.3 * full.max()
+    tol = 0.05 if level == 1 else 0.12
+    assert np.mean(np.abs(coarse[m] - full[m]) / full[m]) < tol

@@ -170,3 +170,25 @@ def test_callback_stops_early(method):
     assert r.message == "stopped by callback"
     assert 60 <= r.n_evals <= 60 + 50  # at most one population past the request
     assert all(b >= a for (_, a), (_, b) in zip(seen[1:], seen[:-1]))  # best never worsens
+
+
+def test_least_squares_fd_planted_minimum_and_budget():
+    from core.optimize import least_squares_fd
+
+    A = np.random.default_rng(1).normal(size=(40, 6)) * W      # mixed scales, like mm / deg
+    def resid(x):
+        d = np.asarray(x) - X_TRUE
+        return A @ d + 0.05 * np.sin(d).repeat(40 // 6 + 1)[:40]   # mildly non-linear
+    rec = Recorder(resid)
+    r = least_squares_fd(rec, np.zeros(6), LO, HI, step=[0.1, 0.1, 0.1, 0.1, 0.1, 0.1], max_evals=80)
+    np.testing.assert_allclose(r.x, X_TRUE, atol=0.02)
+    assert r.fun == pytest.approx(float(resid(r.x) @ resid(r.x)))
+    assert len(rec.xs) == r.n_evals <= 80
+    assert all(np.all(x >= LO) and np.all(x <= HI) for x in rec.xs)
+    # a planted minimum outside the box ends on the bound; a tiny budget is honoured
+    hi = np.full(6, 2.5)
+    r2 = least_squares_fd(resid, np.zeros(6), -hi, hi, step=np.full(6, 0.1), max_evals=200)
+    assert r2.x[0] == pytest.approx(2.5, abs=1e-3) and np.all(np.abs(r2.x) <= 2.5)
+    rec3 = Recorder(resid)
+    r3 = least_squares_fd(rec3, np.zeros(6), LO, HI, step=np.full(6, 0.1), max_evals=9)
+    assert len(rec3.xs) <= 9 and r3.fun <= float(resid(np.zeros(6)) @ resid(np.zeros(6)))

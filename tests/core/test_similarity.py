@@ -177,3 +177,24 @@ def test_polarity_auto_when_soft_tissue_fills_most_of_the_field():
     drr[(np.abs(u - 60) < 9) & (v > 8)] = 1.0                # a DRR of the bone alone
     assert prepare_fixed(drr, fov_mask=None).polarity == "bright_bone"
     assert gradient_correlation(f, drr, roi=(40, 0, 80, 100)) > 0.99   # the leg edges lie outside
+
+
+def test_gc_unit_vectors_give_gc_and_residual():
+    from core.similarity import gc_unit_vectors
+
+    rng = np.random.default_rng(5)
+    img = _drr_like()
+    drr = np.roll(img, 2, axis=0) + 0.1 * rng.random(img.shape).astype(np.float32)
+    fx = prepare_fixed(img, polarity="bright_bone", fov_mask=None)
+    roi = (5, 3, 100, 90)
+    mask = np.zeros(img.shape, bool)
+    mask[10:80, 20:90] = True
+    for m in (None, mask):
+        d, f = gc_unit_vectors(fx, drr, roi=roi, mask=m)
+        gc = gradient_correlation(fx, drr, roi=roi, mask=m)
+        assert d @ f / 2 == pytest.approx(gc, abs=1e-6)
+        assert float((d - f) @ (d - f)) == pytest.approx(4 - 4 * gc, abs=1e-5)
+        d2, none = gc_unit_vectors(fx, drr, roi=roi, mask=m, fixed_part=False)
+        assert none is None and np.array_equal(d, d2)
+    d0, _ = gc_unit_vectors(fx, np.zeros_like(drr), roi=roi)
+    assert not d0.any()                                   # a constant DRR scores 0

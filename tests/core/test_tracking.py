@@ -93,3 +93,40 @@ def test_constant_velocity_prediction():
 def test_tracking_order_forward_then_backward():
     order = tracking_order(6, [2], range(6))
     assert order == [(2, 1), (3, 1), (4, 1), (5, 1), (1, -1), (0, -1)]
+
+
+def test_fast_preset_gauss_newton_recovers_planted_pose(phantoms):
+    """The fast preset's single-view schedule ('lm' stages) from a 1.5 mm / 1.5 deg prediction error."""
+    from resources import resource_path
+
+    d = phantoms["ml"]
+    trial = load_trial(d / "trial")
+    cfg = load_tracking_config(resource_path("kneetrack_fast.toml"))
+    assert all(lv.optimizer == "lm" for lv in cfg.stages_for(1))
+    tracker = Tracker(trial, ["tibia"], cfg)
+    truth = read_tra(d / "truth" / "tibia.tra")[1]
+    cam = trial.camera("cam1")
+    db = tracker.drr_bones["tibia"]
+    start = _offset(truth, db.centre_model_mm, [1.5, -1.0, 1.0, 1.5, -1.0, 1.5], cam)
+    T, score = tracker.register_bone("tibia", 1, start, wide=False)
+    e = pose_errors_camera(T, truth, cam, db.centre_model_mm)
+    e0 = pose_errors_camera(start, truth, cam, db.centre_model_mm)
+    assert score > 0.3
+    # 160 px image: ~1.4 mm pixels at the knee; the local schedule ends within ~0.5 px
+    assert abs(e["x_mm"][0]) < 0.8 and abs(e["y_mm"][0]) < 0.8, e
+    assert abs(e["rz_deg"][0]) < 1.0, e                  # from 1.5 deg
+    assert abs(e["rx_deg"][0]) < 1.5 and abs(e["ry_deg"][0]) < 1.5, e
+    assert e["in_plane_mm"][0] < 0.5 * e0["in_plane_mm"][0]
+    assert e["rotation_deg"][0] < 0.6 * e0["rotation_deg"][0]
+
+
+def test_lm_needs_gradient_correlation(tmp_path):
+    from core.errors import InputError
+
+    p = tmp_path / "c.toml"
+    p.write_text('[tracking]\nsimilarity = "ncc"\n[[tracking.single_view_levels]]\nscale = 0.5\noptimizer = "lm"\n')
+    with pytest.raises(InputError, match="lm"):
+        load_tracking_config(p)
+    p.write_text('[tracking]\n[[tracking.levels]]\nscale = 0.5\noptimizer = "simplex"\n')
+    with pytest.raises(InputError, match="optimizer"):
+        load_tracking_config(p)
