@@ -12,7 +12,7 @@ from core.errors import InputError
 
 __all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from"]
 
-_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm")
+_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan")
 
 
 def default_config_path() -> Path:
@@ -79,8 +79,10 @@ def tracking_config_from(section: dict, source: str = "config"):
         if v.optimizer not in _LEVEL_OPTIMIZERS:
             raise InputError(f"{source}: tracking.levels optimizer must be one of "
                              f"{', '.join(_LEVEL_OPTIMIZERS)}, not {v.optimizer!r}")
-        if v.optimizer == "lm" and cfg.similarity != "gc":
-            raise InputError(f"{source}: optimizer 'lm' needs similarity = 'gc'")
+        if v.optimizer in ("lm", "scan") and cfg.similarity != "gc":
+            raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")
+        if v.optimizer == "scan" and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
+            raise InputError(f"{source}: a 'scan' stage needs scan_mm >= 0 and scan_step_mm > 0")
     return cfg
 
 

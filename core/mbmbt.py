@@ -50,7 +50,14 @@ __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar",
 
 @dataclass(frozen=True)
 class MbmbtParams:
-    """Parameters of steps 2 and 3 (defaults in resources/kneetrack.toml ``[mbmbt]``)."""
+    """Parameters of MbMBT (defaults in resources/kneetrack.toml ``[mbmbt]``).
+
+    ``step1_single_view_levels``: step 1 runs the tracking config's
+    ``single_view_levels`` (the ray scan); False (default): its ``levels``,
+    the papers' plain single-body registration; steps 2-3 fix the
+    out-of-plane translation, and on low-resolution images the scan's
+    out-of-plane estimate can wander.
+    """
 
     delta_mm: float = 1.0
     step2_optimizer: str = "cmaes"
@@ -62,6 +69,7 @@ class MbmbtParams:
     brent_range_mm: float = 15.0
     brent_xtol_mm: float = 0.05
     scale: float = 0.5
+    step1_single_view_levels: bool = False
 
     def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         t, r = self.search_translation_mm, self.search_rotation_deg
@@ -301,6 +309,9 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     params = mbmbt_params_from_config(load_config(config_path)["mbmbt"])
     n = trial.timeline().n_instants
     inst = sorted(set(int(i) for i in instants))
+    if not params.step1_single_view_levels:
+        from dataclasses import replace
+        cfg = replace(cfg, single_view_levels=())
     tracker = Tracker(trial, ["femur", "tibia"], cfg)
     if model is None:
         from core.kneemodel import knee_model_for_trial

@@ -51,8 +51,12 @@ class LevelConfig:
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
-    max_block_px : splatting's voxel-block limit (see :func:`core.drr.render_drr`);
-        larger is faster and coarser (use at coarse levels only).
+    max_block_px : pooled-voxel-block limit of both DRR methods (see
+        :func:`core.drr.render_drr`); larger is faster and coarser (coarse levels only).
+    scan_mm, scan_step_mm : optimizer 'scan' only: candidates every
+        ``scan_step_mm`` within +/- ``scan_mm`` along the viewing ray through
+        the bone's centre (the direction one view fixes worst), each refined
+        by 'lm' (``max_evals`` per candidate); the best GC wins.
     """
 
     scale: float
@@ -61,6 +65,8 @@ class LevelConfig:
     box_frac: float = 1.0
     drr_method: str = "splat"
     max_block_px: float = 0.75
+    scan_mm: float = 8.0
+    scan_step_mm: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -80,9 +86,10 @@ class TrackingConfig:
     levels : coarse-to-fine stages run at every instant seen by several views
         (synchronous biplane), and at single-view instants when
         ``single_view_levels`` is empty (see :class:`LevelConfig`).
-    single_view_levels : stages run at instants seen by one view; empty (the
-        default) = ``levels``. The fast preset puts a Gauss-Newton ('lm')
-        schedule here.
+    single_view_levels : stages run at instants seen by one view (empty =
+        ``levels``). Default: the coarse CMA-ES stages of ``levels``, then a
+        'scan' along the viewing ray (the direction one view fixes worst) and a
+        full-resolution 'lm' refinement.
     similarity : 'gc' (gradient correlation) or 'ncc'.
     polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
     prediction : initial guess between keyframes: 'velocity' (constant-velocity
@@ -101,7 +108,12 @@ class TrackingConfig:
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
         LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
     )
-    single_view_levels: tuple[LevelConfig, ...] = ()
+    single_view_levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(0.5, "scan", 15, 0.1, "splat", scan_mm=8.0, scan_step_mm=2.0),
+        LevelConfig(1.0, "lm", 15, 0.03, "raymarch"),
+    )
     similarity: str = "gc"
     polarity: str = "auto"
     prediction: str = "velocity"
@@ -232,10 +244,10 @@ class Tracker:
         self.drr_bones: dict[str, DrrBone] = {b: DrrBone.from_volume(trial.load_volume(b)) for b in self.bones}
         self._fixed_cache: dict[tuple[str, int, float], FixedImage] = {}
         self._score_fn = {"gc": gradient_correlation, "ncc": ncc}[self.config.similarity]
-        uses_lm = any(lv.optimizer == "lm" for lv in self.config.levels + self.config.keyframe_levels
+        uses_lm = any(lv.optimizer in ("lm", "scan") for lv in self.config.levels + self.config.keyframe_levels
                       + self.config.single_view_levels)
         if uses_lm and self.config.similarity != "gc":
-            raise InputError("tracking: the 'lm' optimiser works on gradient correlation only (similarity = 'gc')")
+            raise InputError("tracking: the 'lm' and 'scan' stages work on gradient correlation only (similarity = 'gc')")
 
     # --- images ---------------------------------------------------------------
     def views_at(self, index: int) -> list[str]:
@@ -373,11 +385,10 @@ class Tracker:
             lower, upper = cfg.box(lv.box_frac)
             pad = int(np.ceil(self._pad_px(lv.box_frac)))
             if lv.optimizer == "lm":
-                resid, pose, steps = self._make_residual(bone, T, index, lv.scale, lv.drr_method,
-                                                         roi_pad_px=pad, max_block_px=lv.max_block_px)
-                res = least_squares_fd(resid, np.zeros(6), lower, upper, steps, max_evals=lv.max_evals)
-                if np.any(res.x != 0.0):   # best point seen, never worse than the start
-                    T = pose(res.x)
+                T = self._lm(bone, T, index, lv, lower, upper, pad)
+                continue
+            if lv.optimizer == "scan":
+                T = self._ray_scan(bone, T, index, lv, lower, upper, pad)
                 continue
             cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
                                          max_block_px=lv.max_block_px)
@@ -389,6 +400,37 @@ class Tracker:
         last = per_instant[-1]
         final = self.similarity(bone, T, index, scale=last.scale, method=last.drr_method)
         return T, float(final)
+
+    def _lm(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig, lower, upper, pad: int) -> np.ndarray:
+        """One 'lm' stage from T: the best pose seen (never worse than T)."""
+        resid, pose, steps = self._make_residual(bone, T, index, lv.scale, lv.drr_method,
+                                                 roi_pad_px=pad, max_block_px=lv.max_block_px)
+        res = least_squares_fd(resid, np.zeros(6), lower, upper, steps, max_evals=lv.max_evals)
+        return pose(res.x) if np.any(res.x != 0.0) else T
+
+    def _ray_scan(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig, lower, upper, pad: int) -> np.ndarray:
+        """A 'scan' stage: candidates along the viewing ray, each refined by 'lm'; the best GC wins.
+
+        Moving a bone along the ray through its centre leaves its projection
+        almost unchanged, so one view's similarity is flat and bumpy there: a
+        local optimiser stays in the nearest bump, a scan finds the best one.
+        """
+        db = self.drr_bones[bone]
+        cam = self.trial.camera(self.views_at(index)[0])
+        c_world = tf.apply(T, db.centre_model_mm)
+        c_cam = cam.to_cam(c_world[None])[0]
+        ray_cam = c_cam / np.linalg.norm(c_cam)
+        half = float(lv.scan_mm)
+        step = max(float(lv.scan_step_mm), 1e-3)
+        offsets = np.arange(-half, half + 0.5 * step, step)
+        best_T, best_s = T, -np.inf
+        for off in offsets:
+            Ts = tf.perturb_about(T, np.r_[off * ray_cam, 0.0, 0.0, 0.0], c_world, cam.R.T)
+            Tc = self._lm(bone, Ts, index, lv, lower, upper, pad)
+            sc = self.similarity(bone, Tc, index, scale=lv.scale, method=lv.drr_method)
+            if sc > best_s:
+                best_T, best_s = Tc, sc
+        return best_T
 
     def _hold_axis(self, index: int) -> np.ndarray | None:
         """Optical axis of a single-view instant (not extrapolated), None with several views."""

@@ -130,3 +130,40 @@ def test_lm_needs_gradient_correlation(tmp_path):
     p.write_text('[tracking]\n[[tracking.levels]]\nscale = 0.5\noptimizer = "simplex"\n')
     with pytest.raises(InputError, match="optimizer"):
         load_tracking_config(p)
+
+
+@pytest.fixture(scope="module")
+def ml512(tmp_path_factory):
+    d = tmp_path_factory.mktemp("track_ml512") / "ml"
+    write_phantom(d, views="ml", n_frames=3, seed=3, image_size_px=512)
+    return d
+
+
+@pytest.mark.parametrize("bone", ["femur", "tibia"])
+def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
+    """6 mm off along the viewing ray: a local search stays far, the scan comes back."""
+    from dataclasses import replace
+
+    from core.tracking import LevelConfig
+
+    trial = load_trial(ml512 / "trial")
+    cam = trial.camera("cam1")
+    truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
+    final = LevelConfig(1.0, "lm", 15, 0.03, "raymarch")
+    schedules = {"local": (LevelConfig(0.5, "lm", 36, 0.25, "splat"), final),
+                 "scan": (LevelConfig(0.5, "scan", 15, 0.1, "splat", scan_mm=8.0, scan_step_mm=2.0), final)}
+    z = {}
+    for name, stages in schedules.items():
+        tracker = Tracker(trial, [bone], replace(load_tracking_config(), single_view_levels=stages))
+        db = tracker.drr_bones[bone]
+        c = tf.apply(truth, db.centre_model_mm)
+        ray = cam.to_cam(c[None])[0]
+        ray /= np.linalg.norm(ray)
+        start = tf.perturb_about(truth, np.r_[-6.0 * ray + [0.3, -0.2, 0.0], 0.5, -0.5, 0.3], c, cam.R.T)
+        T, _ = tracker.register_bone(bone, 1, start, wide=False)
+        e = pose_errors_camera(T, truth, cam, db.centre_model_mm)
+        z[name] = abs(float(e["z_mm"][0]))
+        if name == "scan":
+            assert e["in_plane_mm"][0] < 0.3 and e["rotation_deg"][0] < 0.6, e
+    assert z["scan"] < 2.0, z
+    assert z["local"] > 4.0, z        # what the scan is for: the local search stays in the nearest bump
