@@ -41,8 +41,8 @@ import numpy as np
 from core import transforms as tf
 from core.drr import combined_bbox, render_drr
 from core.errors import InputError
-from core.optimize import brent_scalar, minimize
-from core.similarity import gradient_correlation
+from core.optimize import brent_scalar, least_squares_fd, minimize
+from core.similarity import gc_unit_vectors, gradient_correlation
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
            "mbmbt_params_from_config"]
@@ -172,6 +172,24 @@ class MultibodyRegistrar:
         ct = tf.apply(Tt0, self.bones[1].centre_model_mm)
         return cam, fixed, roi, R_axes, cf, ct
 
+    def _lm_steps(self, cam, roi, cf: np.ndarray) -> np.ndarray:
+        """Finite-difference steps (mm, mm, mm, deg, deg, deg) worth ~half a pixel of this level."""
+        z_mm = float(cam.to_cam(np.asarray(cf, float)[None])[0, 2])
+        mm_per_px = z_mm / float(np.mean(cam.focal_length_px))
+        half_extent_px = max(0.25 * ((roi[2] - roi[0]) + (roi[3] - roi[1])), 4.0)
+        h_t = 0.5 * mm_per_px
+        h_r = float(np.degrees(0.5 / half_extent_px))
+        return np.array([h_t, h_t, 0.5 * z_mm / half_extent_px, h_r, h_r, h_r])
+
+    def _gc_residual(self, cam, fixed, roi, Tf0, Tt0):
+        """r(Tf, Tt) with ||r||^2 = 4 - 4 GC of the combined DRR (GC as in :meth:`_gc_sum` / 2)."""
+        _, fvec = gc_unit_vectors(fixed, render_drr(self.bones, [Tf0, Tt0], cam, method="splat", roi=roi), roi=roi)
+
+        def r(Tf, Tt):
+            drr = render_drr(self.bones, [Tf, Tt], cam, method="splat", roi=roi)
+            return gc_unit_vectors(fixed, drr, roi=roi, fixed_part=False)[0] - fvec
+        return r
+
     def _gc_sum(self, cam, fixed, roi, Tf, Tt) -> float:
         drr = render_drr(self.bones, [Tf, Tt], cam, method="splat", roi=roi)
         return 2.0 * gradient_correlation(fixed, drr, roi=roi)
@@ -217,6 +235,15 @@ class MultibodyRegistrar:
             Tt[:3, 3] += z * axis
             return Tf, Tt
 
+        if p.step2_optimizer == "lm":
+            r = self._gc_residual(cam, fixed, roi, Tf1, Tt1)
+            h6 = self._lm_steps(cam, roi, cf)
+            h = np.concatenate([h6, h6[[0, 1, 3, 4, 5]]])
+            res = least_squares_fd(lambda x: r(*poses(x)), np.zeros(11), lower, upper, h,
+                                   max_evals=p.step2_max_evals)
+            Tf, Tt = poses(res.x)
+            return Tf, Tt, self._gc_sum(cam, fixed, roi, Tf, Tt)
+
         def cost(x):
             Tf, Tt = poses(x)
             return -self._gc_sum(cam, fixed, roi, Tf, Tt)
@@ -227,14 +254,20 @@ class MultibodyRegistrar:
         return Tf, Tt, -float(res.fun)
 
     # --- step 3 ------------------------------------------------------------------
-    def model_deviation(self, T_femur_from_tibia: np.ndarray, F_lig: Sequence[Callable],
-                        F_sv: Sequence[Callable]) -> float:
-        """Eq. (3): E (mm^2) for a relative pose given the flexion polynomials."""
+    def model_residuals(self, T_femur_from_tibia: np.ndarray, F_lig: Sequence[Callable],
+                        F_sv: Sequence[Callable]) -> np.ndarray:
+        """(|l| + |c|,) mm: L*3D - F^l(theta_F) per ligament, then S*V - F^c(theta_F) per compartment."""
         L, _, SV = self.terms.terms(T_femur_from_tibia)
         th = self.terms.flexion_deg(T_femur_from_tibia)
         Fl = np.array([f(th) for f in F_lig])
         Fc = np.array([f(th) for f in F_sv])
-        return float(np.sum((L - Fl) ** 2) + np.sum((SV - Fc) ** 2))
+        return np.concatenate([L - Fl, SV - Fc])
+
+    def model_deviation(self, T_femur_from_tibia: np.ndarray, F_lig: Sequence[Callable],
+                        F_sv: Sequence[Callable]) -> float:
+        """Eq. (3): E (mm^2) for a relative pose given the flexion polynomials."""
+        e = self.model_residuals(T_femur_from_tibia, F_lig, F_sv)
+        return float(e @ e)
 
     def step3_instant(self, index: int, Tf2: np.ndarray, Tt2: np.ndarray, F_lig, F_sv):
         """12-DOF hybrid-objective registration of one instant from the step-2 poses.
@@ -250,6 +283,27 @@ class MultibodyRegistrar:
 
         def poses(x):
             return (tf.perturb_about(Tf2, x[:6], cf, R_axes), tf.perturb_about(Tt2, x[6:], ct, R_axes))
+
+        if p.step3_optimizer == "lm":
+            # Eq. (2) as a sum of squares: (2 - 2 GC) = ||r||^2 / 2, and E / (E + K delta^2) is
+            # carried by sqrt(rho(E)) times the unit vector of the model deviations (Eq. 3)
+            r = self._gc_residual(cam, fixed, roi, Tf2, Tt2)
+            K = n_terms * p.delta_mm ** 2
+
+            def resid(x):
+                Tf, Tt = poses(x)
+                e = self.model_residuals(tf.invert(Tf) @ Tt, F_lig, F_sv)
+                E = float(e @ e)
+                n = np.sqrt(E)
+                model = e * (np.sqrt(E / (E + K)) / n) if n > 0 else e
+                return np.concatenate([r(Tf, Tt) / np.sqrt(2.0), model])
+
+            h6 = self._lm_steps(cam, roi, cf)
+            res = least_squares_fd(resid, np.zeros(12), lower, upper, np.concatenate([h6, h6]),
+                                   max_evals=p.step3_max_evals)
+            Tf, Tt = poses(res.x)
+            E = self.model_deviation(tf.invert(Tf) @ Tt, F_lig, F_sv)
+            return Tf, Tt, hybrid_objective(self._gc_sum(cam, fixed, roi, Tf, Tt), E, n_terms, p.delta_mm)
 
         def cost(x):
             Tf, Tt = poses(x)

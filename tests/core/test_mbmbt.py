@@ -89,3 +89,44 @@ def test_mbmbt_reduces_out_of_plane_error(phantom):
     assert e_mb < 3.0  # 192 px images, 8 frames of a fast flexion
     assert all(np.all(np.isfinite(poses[b])) for b in poses)
     assert np.all(np.isfinite(scores["tibia"]))
+
+
+def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
+    """Steps 2 and 3 with optimiser 'lm' from a perturbed truth: the objective falls, the tibia returns."""
+    from dataclasses import replace
+
+    trial = load_trial(phantom / "trial")
+    tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
+    params = replace(MbmbtParams(), step2_optimizer="lm", step2_max_evals=60,
+                     step3_optimizer="lm", step3_max_evals=60)
+    reg = MultibodyRegistrar(tracker, terms, params)
+    cam = trial.camera("cam1")
+    i = 3
+    Tf = read_tra(phantom / "truth" / "femur.tra")[i]
+    Tt = read_tra(phantom / "truth" / "tibia.tra")[i]
+    ct = tf.apply(Tt, tracker.drr_bones["tibia"].centre_model_mm)
+    Tt_off = tf.perturb_about(Tt, [1.0, -0.8, 2.0, 1.0, -1.0, 0.8], ct, cam.R.T)
+
+    c_tib = tracker.drr_bones["tibia"].centre_model_mm
+    rel_true = tf.apply(tf.invert(Tf) @ Tt, c_tib)
+
+    def err_mm(Tf_est, Tt_est):
+        """Tibial centre in the femur's frame (the joint's pose) against the truth, mm."""
+        return float(np.linalg.norm(tf.apply(tf.invert(Tf_est) @ Tt_est, c_tib) - rel_true))
+
+    # step 2: the knee model fixes the tibia's out-of-plane translation, GC the rest
+    L_true = terms.lengths(tf.invert(Tf) @ Tt)
+    Tf2, Tt2, gc2 = reg.step2_instant(i, Tf, Tt_off, L_true)
+    assert gc2 > reg._gc_sum(*reg._setup(i, Tf, Tt_off)[:3], Tf, Tt_off)
+    assert err_mm(Tf2, Tt2) < 0.6 * err_mm(Tf, Tt_off)
+    # step 3: flexion polynomials equal to the truth's values (E = 0 there)
+    L, _, SV = terms.terms(tf.invert(Tf) @ Tt)
+    const = lambda v: (lambda th: v)  # noqa: E731
+    F_lig, F_sv = [const(x) for x in L], [const(x) for x in SV]
+    cam_l, fixed, roi = reg._setup(i, Tf, Tt_off)[:3]
+    n_terms = len(L) + len(SV)
+    start = hybrid_objective(reg._gc_sum(cam_l, fixed, roi, Tf, Tt_off),
+                             reg.model_deviation(tf.invert(Tf) @ Tt_off, F_lig, F_sv), n_terms, 1.0)
+    Tf3, Tt3, obj3 = reg.step3_instant(i, Tf, Tt_off, F_lig, F_sv)
+    assert obj3 < start
+    assert err_mm(Tf3, Tt3) < 0.6 * err_mm(Tf, Tt_off)
