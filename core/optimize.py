@@ -502,7 +502,7 @@ def least_squares_fd(residual: Callable[[np.ndarray], np.ndarray], x0, lower, up
 
     def jac(xf: np.ndarray) -> np.ndarray:
         r0 = r_of(xf)
-        J = np.empty((len(r0), len(xf)))
+        J = np.empty((len(xf), len(r0))).T          # column-major: each column written contiguously
         for j, i in enumerate(np.flatnonzero(free)):
             xj = xf.copy()
             hj = h[i] if xf[j] + h[i] <= P.upper[i] else -h[i]   # step back at the upper bound
