@@ -48,7 +48,7 @@ def joint(Tf, Tt, A, side):
     return {n: np.asarray(getattr(J, n), float) for n in JC_NAMES}
 
 
-def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg) -> dict:
+def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, config_path=None) -> dict:
     shape = KneeShape() if k == 0 else KneeShape.random(k)
     d = root / f"shape{k}_{motion}_{frames}_{size}"
     if not (d / "trial" / "trial.toml").exists():
@@ -58,7 +58,7 @@ def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg) -> d
     n = trial.timeline().n_instants
     init = read_init_poses(d / "init", ["femur", "tibia"], n)
     t0 = time.perf_counter()
-    poses, _scores, secs, steps, _ = run_mbmbt(trial, init, range(n), cfg)
+    poses, _scores, secs, steps, _ = run_mbmbt(trial, init, range(n), cfg, config_path=config_path)
     wall = time.perf_counter() - t0
     sh = tomllib.loads((d / "truth" / "shape.toml").read_text())
     A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     for motion in a.motions.split(","):
         sb, mb = [], []
         for k in range(a.shapes):
-            r = run_trial(root, k, motion, a.frames, a.size, cfg)
+            r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config)
             sb.append(r["sb"])
             mb.append(r["mb"])
             secs.append(r["wall_per_instant"])
