@@ -60,10 +60,10 @@ class MbmbtParams:
     """
 
     delta_mm: float = 1.0
-    step2_optimizer: str = "cmaes"
-    step2_max_evals: int = 150
-    step3_optimizer: str = "powell"
-    step3_max_evals: int = 150
+    step2_optimizer: str = "lm"
+    step2_max_evals: int = 48
+    step3_optimizer: str = "lm"
+    step3_max_evals: int = 39
     search_translation_mm: float = 3.0
     search_rotation_deg: float = 3.0
     brent_range_mm: float = 15.0
