@@ -42,7 +42,8 @@ from core import transforms as tf
 from core.drr import combined_bbox, render_drr
 from core.errors import InputError
 from core.optimize import brent_scalar, least_squares_fd, minimize
-from core.similarity import gc_unit_vectors, gradient_correlation
+from core.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
+from core.tracking import gauss_newton_steps
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
            "mbmbt_params_from_config"]
@@ -172,18 +173,9 @@ class MultibodyRegistrar:
         ct = tf.apply(Tt0, self.bones[1].centre_model_mm)
         return cam, fixed, roi, R_axes, cf, ct
 
-    def _lm_steps(self, cam, roi, cf: np.ndarray) -> np.ndarray:
-        """Finite-difference steps (mm, mm, mm, deg, deg, deg) worth ~half a pixel of this level."""
-        z_mm = float(cam.to_cam(np.asarray(cf, float)[None])[0, 2])
-        mm_per_px = z_mm / float(np.mean(cam.focal_length_px))
-        half_extent_px = max(0.25 * ((roi[2] - roi[0]) + (roi[3] - roi[1])), 4.0)
-        h_t = 0.5 * mm_per_px
-        h_r = float(np.degrees(0.5 / half_extent_px))
-        return np.array([h_t, h_t, 0.5 * z_mm / half_extent_px, h_r, h_r, h_r])
-
-    def _gc_residual(self, cam, fixed, roi, Tf0, Tt0):
+    def _gc_residual(self, cam, fixed, roi):
         """r(Tf, Tt) with ||r||^2 = 4 - 4 GC of the combined DRR (GC as in :meth:`_gc_sum` / 2)."""
-        _, fvec = gc_unit_vectors(fixed, render_drr(self.bones, [Tf0, Tt0], cam, method="splat", roi=roi), roi=roi)
+        fvec = gc_fixed_unit_vector(fixed, roi=roi)
 
         def r(Tf, Tt):
             drr = render_drr(self.bones, [Tf, Tt], cam, method="splat", roi=roi)
@@ -236,8 +228,8 @@ class MultibodyRegistrar:
             return Tf, Tt
 
         if p.step2_optimizer == "lm":
-            r = self._gc_residual(cam, fixed, roi, Tf1, Tt1)
-            h6 = self._lm_steps(cam, roi, cf)
+            r = self._gc_residual(cam, fixed, roi)
+            h6 = gauss_newton_steps(cam, cf, roi, single_view=True)
             h = np.concatenate([h6, h6[[0, 1, 3, 4, 5]]])
             res = least_squares_fd(lambda x: r(*poses(x)), np.zeros(11), lower, upper, h,
                                    max_evals=p.step2_max_evals)
@@ -287,7 +279,7 @@ class MultibodyRegistrar:
         if p.step3_optimizer == "lm":
             # Eq. (2) as a sum of squares: (2 - 2 GC) = ||r||^2 / 2, and E / (E + K delta^2) is
             # carried by sqrt(rho(E)) times the unit vector of the model deviations (Eq. 3)
-            r = self._gc_residual(cam, fixed, roi, Tf2, Tt2)
+            r = self._gc_residual(cam, fixed, roi)
             K = n_terms * p.delta_mm ** 2
 
             def resid(x):
@@ -298,7 +290,7 @@ class MultibodyRegistrar:
                 model = e * (np.sqrt(E / (E + K)) / n) if n > 0 else e
                 return np.concatenate([r(Tf, Tt) / np.sqrt(2.0), model])
 
-            h6 = self._lm_steps(cam, roi, cf)
+            h6 = gauss_newton_steps(cam, cf, roi, single_view=True)
             res = least_squares_fd(resid, np.zeros(12), lower, upper, np.concatenate([h6, h6]),
                                    max_evals=p.step3_max_evals)
             Tf, Tt = poses(res.x)

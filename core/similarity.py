@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["FixedImage", "prepare_fixed", "gradient_correlation", "ncc", "footprint_mask",
-           "gc_unit_vectors",
+           "gc_unit_vectors", "gc_fixed_unit_vector",
            "detect_fov_mask", "SIMILARITY", "POLARITIES"]
 
 POLARITIES = ("auto", "dark_bone", "bright_bone")
@@ -339,6 +339,22 @@ def _unit(a: np.ndarray) -> np.ndarray:
     return a / n if n > 1e-12 else np.zeros_like(a)
 
 
+def _roi_weights(fixed: FixedImage, roi, mask):
+    """Clipped roi box and a selector of its pixels (roi & fov & mask), flattened."""
+    _, box, w = _prepare(fixed, fixed.image, roi, mask)
+    if box is None:
+        raise ValueError("gc_unit_vectors: empty roi")
+    return box, (lambda a: a.reshape(-1)) if w is None else (lambda a: a[w])
+
+
+def gc_fixed_unit_vector(fixed: FixedImage, *, roi=None, mask=None) -> np.ndarray:
+    """The radiograph's part ``f`` of :func:`gc_unit_vectors` (compute it once per frame and roi)."""
+    box, sel = _roi_weights(fixed, roi, mask)
+    u0, v0, u1, v1 = box
+    return np.concatenate([_unit(sel(fixed.gx[v0:v1, u0:u1]).astype(np.float64)),
+                           _unit(sel(fixed.gy[v0:v1, u0:u1]).astype(np.float64))])
+
+
 def gc_unit_vectors(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None,
                     fixed_part: bool = True):
     """Gradient correlation as a dot product, for Gauss-Newton optimisers.
@@ -348,20 +364,16 @@ def gc_unit_vectors(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None,
     unit-norm, concatenated: (2N,) float64 each. Then
     ``gradient_correlation = (d @ f) / 2`` and ``||d - f||^2 = 4 - 4 GC``
     (a constant DRR gradient gives a zero part). ``f`` is None unless
-    ``fixed_part`` (it depends only on the radiograph and the pixels: compute it once).
+    ``fixed_part`` (it depends only on the radiograph and the pixels:
+    :func:`gc_fixed_unit_vector` computes it once).
     """
     d, box, w = _prepare(fixed, drr, roi, mask)
     if box is None:
         raise ValueError("gc_unit_vectors: empty roi")
-    u0, v0, u1, v1 = box
     gx, gy = _roi_sobel(d, box)
     sel = (lambda a: a.reshape(-1)) if w is None else (lambda a: a[w])
     dv = np.concatenate([_unit(sel(gx).astype(np.float64)), _unit(sel(gy).astype(np.float64))])
-    if not fixed_part:
-        return dv, None
-    fv = np.concatenate([_unit(sel(fixed.gx[v0:v1, u0:u1]).astype(np.float64)),
-                         _unit(sel(fixed.gy[v0:v1, u0:u1]).astype(np.float64))])
-    return dv, fv
+    return dv, (gc_fixed_unit_vector(fixed, roi=roi, mask=mask) if fixed_part else None)
 
 
 def ncc(fixed: FixedImage, drr: np.ndarray, *, roi=None, mask=None) -> float:

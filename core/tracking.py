@@ -26,13 +26,14 @@ from core import transforms as tf
 from core.drr import DrrBone, projected_bbox, render_drr
 from core.errors import InputError
 from core.optimize import least_squares_fd, minimize
-from core.similarity import FixedImage, gc_unit_vectors, gradient_correlation, ncc, prepare_fixed
+from core.similarity import (FixedImage, gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation, ncc,
+                             prepare_fixed)
 
 #: Image size (px) for which the configured pyramid scales hold.
 REFERENCE_SIZE_PX = 512
 
 __all__ = ["TrackingConfig", "InstantResult", "Tracker", "predict_initial_pose",
-           "tracking_order"]
+           "tracking_order", "gauss_newton_steps"]
 
 
 @dataclass(frozen=True)
@@ -198,6 +199,21 @@ def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str 
     return T1.copy()
 
 
+def gauss_newton_steps(camera, centre_world_mm: np.ndarray, box, *, single_view: bool) -> np.ndarray:
+    """Finite-difference steps (mm, mm, mm, deg, deg, deg) worth ~half a pixel of ``camera``'s level.
+
+    In-plane translations: half a pixel at the bone's depth; rotations: half a
+    pixel at the edge of the bone's ``box``; out-of-plane translation: half a
+    pixel of magnification at that edge with one view (else as in-plane).
+    """
+    z_mm = float(camera.to_cam(np.asarray(centre_world_mm, float)[None])[0, 2])
+    half_extent_px = max(0.25 * ((box[2] - box[0]) + (box[3] - box[1])), 4.0)
+    h_t = 0.5 * z_mm / float(np.mean(camera.focal_length_px))
+    h_z = 0.5 * z_mm / half_extent_px if single_view else h_t
+    h_r = float(np.degrees(0.5 / half_extent_px))
+    return np.array([h_t, h_t, h_z, h_r, h_r, h_r])
+
+
 def tracking_order(n_instants: int, keyframes: Sequence[int], instants: Sequence[int]) -> list[tuple[int, int]]:
     """Order in which to visit instants: forward from the first keyframe, then backward.
 
@@ -285,9 +301,12 @@ class Tracker:
         score, _ = self._make_cost(bone, T_world_from_model, index, scale, method, roi_pad_px=0)
         return -score(np.zeros(6))
 
-    def _make_cost(self, bone: str, T0: np.ndarray, index: int, scale: float, method: str, *, roi_pad_px: int,
-                   max_block_px: float = 0.75):
-        """Cost f(delta6) = -mean GC for one bone; ROI fixed from the pose T0."""
+    def _views(self, bone: str, T0: np.ndarray, index: int, scale: float, roi_pad_px: int):
+        """(centre_world, R_axes, [(camera, fixed image, roi box)]) of the instant's views at a level.
+
+        The roi is the bone's projected box at T0 grown by the margin and
+        ``roi_pad_px`` (full-resolution px); views it misses are left out.
+        """
         db = self.drr_bones[bone]
         views = self.views_at(index)
         if not views:
@@ -298,13 +317,18 @@ class Tracker:
         for v in views:
             s = self.level_scale(v, scale)
             cam = self._camera(v, s)
-            fixed = self.fixed_image(v, index, s)
             box = projected_bbox(db, T0, cam, margin_px=int(round((self.config.roi_margin_px + roi_pad_px) * s)) + 2)
-            if box is None:
-                continue
-            per_view.append((cam, fixed, box))
+            if box is not None:
+                per_view.append((cam, self.fixed_image(v, index, s), box))
         if not per_view:
             raise InputError(f"instant {index}: bone {bone} projects outside every image")
+        return centre_world, R_axes, per_view
+
+    def _make_cost(self, bone: str, T0: np.ndarray, index: int, scale: float, method: str, *, roi_pad_px: int,
+                   max_block_px: float = 0.75):
+        """Cost f(delta6) = -mean GC for one bone; ROI fixed from the pose T0."""
+        db = self.drr_bones[bone]
+        centre_world, R_axes, per_view = self._views(bone, T0, index, scale, roi_pad_px)
         score_fn = self._score_fn
 
         def cost(delta: np.ndarray) -> float:
@@ -328,31 +352,10 @@ class Tracker:
         steps worth about half a pixel of this level (mm, mm, mm, deg, deg, deg).
         """
         db = self.drr_bones[bone]
-        views = self.views_at(index)
-        centre_world = tf.apply(T0, db.centre_model_mm)
-        R_axes = self.trial.camera(views[0]).R.T
-        per_view = []
-        steps = None
-        for v in views:
-            s = self.level_scale(v, scale)
-            cam = self._camera(v, s)
-            fixed = self.fixed_image(v, index, s)
-            box = projected_bbox(db, T0, cam, margin_px=int(round((self.config.roi_margin_px + roi_pad_px) * s)) + 2)
-            if box is None:
-                continue
-            drr0 = render_drr([db], [T0], cam, method=method, roi=box, max_block_px=max_block_px)
-            _, fvec = gc_unit_vectors(fixed, drr0, roi=box)
-            per_view.append((cam, fixed, box, fvec))
-            if steps is None:
-                z_mm = float(cam.to_cam(centre_world[None])[0, 2])
-                mm_per_px = z_mm / float(np.mean(cam.focal_length_px))
-                half_extent_px = 0.25 * ((box[2] - box[0]) + (box[3] - box[1]))
-                h_t = 0.5 * mm_per_px
-                h_z = 0.5 * z_mm / max(half_extent_px, 4.0) if len(views) == 1 else h_t
-                h_r = float(np.degrees(0.5 / max(half_extent_px, 4.0)))
-                steps = np.array([h_t, h_t, h_z, h_r, h_r, h_r])
-        if not per_view:
-            raise InputError(f"instant {index}: bone {bone} projects outside every image")
+        centre_world, R_axes, views = self._views(bone, T0, index, scale, roi_pad_px)
+        per_view = [(cam, fixed, box, gc_fixed_unit_vector(fixed, roi=box)) for cam, fixed, box in views]
+        cam, _, box = views[0]
+        steps = gauss_newton_steps(cam, centre_world, box, single_view=len(views) == 1)
 
         def residual(delta: np.ndarray) -> np.ndarray:
             T = tf.perturb_about(T0, delta, centre_world, R_axes)
