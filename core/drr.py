@@ -324,11 +324,12 @@ def _raymarch_kernel(mu, skip, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, skip_uni
     """Add the line integrals of ``mu`` for pixels [v0:v1, u0:u1] to ``out``.
 
     Ray of pixel (u, v): ``p_vox(t) = s_vox + t * A @ [u, v, 1]``; its length in
-    mm per unit t is ``|Kinv @ [u, v, 1]|``. ``skip`` (same shape as ``mu``,
-    uint16, units of ``skip_unit_mm``; shape of ``mu`` minus 1) holds, per
-    trilinear cell, how far a sample in it may jump without reaching any
-    non-zero trilinear support; jumps are whole steps,
-    so the samples taken are exactly those of the plain march.
+    mm per unit t is ``|Kinv @ [u, v, 1]|``. ``skip`` (uint16, units of
+    ``skip_unit_mm``, one entry per trilinear cell: the shape of ``mu`` minus
+    1) holds how far a sample in that cell may jump without reaching any
+    non-zero trilinear support; jumps are whole steps, so the samples taken
+    are exactly those of the plain march. The skip field is read once per
+    run of up to 16 samples; the run itself is a plain loop.
     """
     ni, nj, nk = mu.shape
     bx = ni - 1.0
@@ -377,7 +378,7 @@ def _raymarch_kernel(mu, skip, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, skip_uni
             acc = 0.0
             k = 0
             while k < n:
-                # one skip lookup per run of _RUN samples; the run itself is a plain loop
+                # one skip lookup, then a plain run of up to 16 samples
                 t = tmin + (k + 0.5) * dt
                 i0 = min(max(int(s_vox[0] + t * dx), 0), ni - 2)
                 j0 = min(max(int(s_vox[1] + t * dy), 0), nj - 2)
