@@ -12,7 +12,7 @@ from core.errors import InputError
 
 __all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from"]
 
-_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan")
+_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray")
 
 
 def default_config_path() -> Path:
@@ -81,7 +81,7 @@ def tracking_config_from(section: dict, source: str = "config"):
                              f"{', '.join(_LEVEL_OPTIMIZERS)}, not {v.optimizer!r}")
         if v.optimizer in ("lm", "scan") and cfg.similarity != "gc":
             raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")
-        if v.optimizer == "scan" and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
+        if v.optimizer in ("scan", "ray") and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
             raise InputError(f"{source}: a 'scan' stage needs scan_mm >= 0 and scan_step_mm > 0")
     return cfg
 

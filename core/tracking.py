@@ -9,7 +9,8 @@ the axes of the instant's first camera (:func:`core.transforms.perturb_about`),
 so that rotations and translations do not couple and x, y are in-plane and z
 is along the optical axis. Search is coarse-to-fine over image-pyramid levels
 (global optimiser, CMA-ES by default or the papers' GA), then a local
-refinement (Powell) at the finest level.
+refinement (Powell) at the finest level; with one view, full-resolution
+profiles along the viewing ray alternate with Gauss-Newton refinements.
 
 Long runs are generators (:meth:`Tracker.track`) yielding one
 :class:`InstantResult` per instant; closing the generator stops cleanly.
@@ -48,16 +49,19 @@ class LevelConfig:
     optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead' | 'lm' (trust-region
         Gauss-Newton on the gradient-correlation residual, forward-difference
         Jacobian with steps of about half a pixel of this level: few
-        evaluations, local; GC only).
+        evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``).
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
     max_block_px : pooled-voxel-block limit of both DRR methods (see
         :func:`core.drr.render_drr`); larger is faster and coarser (coarse levels only).
-    scan_mm, scan_step_mm : optimizer 'scan' only: candidates every
+    scan_mm, scan_step_mm : optimizers 'scan' and 'ray': poses every
         ``scan_step_mm`` within +/- ``scan_mm`` along the viewing ray through
-        the bone's centre (the direction one view fixes worst), each refined
-        by 'lm' (``max_evals`` per candidate); the best GC wins.
+        the bone's centre (the direction one view fixes worst). 'scan' refines
+        each candidate by 'lm' (``max_evals`` per candidate) and keeps the best
+        similarity; 'ray' scores them as they are (other DOF fixed, no budget)
+        and moves the bone to the vertex of a parabola through the best
+        samples.
     """
 
     scale: float
@@ -88,9 +92,10 @@ class TrackingConfig:
         (synchronous biplane), and at single-view instants when
         ``single_view_levels`` is empty (see :class:`LevelConfig`).
     single_view_levels : stages run at instants seen by one view (empty =
-        ``levels``). Default: the coarse CMA-ES stages of ``levels``, then a
-        'scan' along the viewing ray (the direction one view fixes worst) and a
-        full-resolution 'lm' refinement.
+        ``levels``). Default: the coarse CMA-ES stages of ``levels``, then at
+        full resolution twice a 'ray' profile along the viewing ray (the
+        direction one view fixes worst; coarse levels are biased along it)
+        followed by an 'lm' refinement.
     similarity : 'gc' (gradient correlation) or 'ncc'.
     polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
     prediction : initial guess between keyframes: 'velocity' (constant-velocity
@@ -112,8 +117,10 @@ class TrackingConfig:
     single_view_levels: tuple[LevelConfig, ...] = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
-        LevelConfig(0.5, "scan", 15, 0.1, "splat", scan_mm=8.0, scan_step_mm=2.0),
-        LevelConfig(1.0, "lm", 15, 0.03, "raymarch"),
+        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
+        LevelConfig(1.0, "lm", 22, 0.1, "splat"),
+        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0),
+        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
     )
     similarity: str = "gc"
     polarity: str = "auto"
@@ -393,6 +400,9 @@ class Tracker:
             if lv.optimizer == "scan":
                 T = self._ray_scan(bone, T, index, lv, lower, upper, pad)
                 continue
+            if lv.optimizer == "ray":
+                T = self._ray_profile(bone, T, index, lv, pad)
+                continue
             cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
                                          max_block_px=lv.max_block_px)
             res = minimize(cost, np.zeros(6), lower, upper, method=lv.optimizer,
@@ -434,6 +444,36 @@ class Tracker:
             if sc > best_s:
                 best_T, best_s = Tc, sc
         return best_T
+
+    def _ray_profile(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig, pad: int) -> np.ndarray:
+        """A 'ray' stage: similarity sampled along the viewing ray, the bone moved to the parabola's vertex.
+
+        Samples every ``scan_step_mm`` within +/- ``scan_mm`` along the ray
+        through the bone's centre (other DOF fixed); a quadratic fitted to the
+        best sample and its neighbours gives the vertex, kept within one step
+        of the best sample. At full resolution this profile is smooth and
+        peaks at the true depth, where coarse levels are biased (the other
+        structures' broad gradients) and a local 6-DOF search barely moves
+        along the ray.
+        """
+        db = self.drr_bones[bone]
+        cam = self.trial.camera(self.views_at(index)[0])
+        c_world = tf.apply(T, db.centre_model_mm)
+        c_cam = cam.to_cam(c_world[None])[0]
+        ray_cam = c_cam / np.linalg.norm(c_cam)
+        step = max(float(lv.scan_step_mm), 1e-3)
+        offsets = np.arange(-float(lv.scan_mm), float(lv.scan_mm) + 0.5 * step, step)
+        cost, _ = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
+                                  max_block_px=lv.max_block_px)
+        scores = np.array([-cost(np.r_[o * ray_cam, 0.0, 0.0, 0.0]) for o in offsets])
+        k = int(np.argmax(scores))
+        lo, hi = max(k - 2, 0), min(k + 3, len(offsets))
+        best = float(offsets[k])
+        if hi - lo >= 3:
+            a, b, _ = np.polyfit(offsets[lo:hi] - best, scores[lo:hi], 2)
+            if a < 0:
+                best += float(np.clip(-b / (2 * a), -step, step))
+        return tf.perturb_about(T, np.r_[best * ray_cam, 0.0, 0.0, 0.0], c_world, cam.R.T)
 
     def _hold_axis(self, index: int) -> np.ndarray | None:
         """Optical axis of a single-view instant (not extrapolated), None with several views."""

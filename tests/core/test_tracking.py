@@ -167,3 +167,39 @@ def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
             assert e["in_plane_mm"][0] < 0.3 and e["rotation_deg"][0] < 0.6, e
     assert z["scan"] < 2.0, z
     assert z["local"] > 4.0, z        # what the scan is for: the local search stays in the nearest bump
+
+
+
+def test_default_single_view_schedule_recovers_out_of_plane_offsets(ml512):
+    """Planted +/-3 mm offsets along the viewing ray: the default schedule's ray profiles bring them back.
+
+    The same schedule without its 'ray' stages (coarse CMA-ES, full-resolution
+    Gauss-Newton) keeps most of the offset: one view fixes the depth poorly.
+    """
+    from dataclasses import replace
+
+    trial = load_trial(ml512 / "trial")
+    cam = trial.camera("cam1")
+    cfg = load_tracking_config()
+    stages = cfg.stages_for(1)
+    assert any(lv.optimizer == "ray" for lv in stages)
+    schedules = {"default": stages, "without ray": tuple(lv for lv in stages if lv.optimizer != "ray")}
+    z = {name: [] for name in schedules}
+    for bone in ("femur", "tibia"):
+        truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
+        for name, st in schedules.items():
+            tracker = Tracker(trial, [bone], replace(cfg, single_view_levels=st))
+            db = tracker.drr_bones[bone]
+            c = tf.apply(truth, db.centre_model_mm)
+            ray = cam.to_cam(c[None])[0]
+            ray /= np.linalg.norm(ray)
+            for off_mm in (3.0, -3.0):
+                start = tf.perturb_about(truth, np.r_[off_mm * ray + [0.2, -0.2, 0.0], 0.2, -0.2, 0.2], c, cam.R.T)
+                T, _ = tracker.register_bone(bone, 1, start, wide=False)
+                e = pose_errors_camera(T, truth, cam, db.centre_model_mm)
+                z[name].append(abs(float(e["z_mm"][0])))
+                if name == "default":
+                    assert e["in_plane_mm"][0] < 0.3 and e["rotation_deg"][0] < 1.0, e
+    mean = {k: float(np.mean(v)) for k, v in z.items()}
+    # measured: default 0.68 mm (worst case 2.1 mm), without ray 2.39 mm
+    assert mean["default"] < 1.0 and mean["default"] < 0.5 * mean["without ray"], z
