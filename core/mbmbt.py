@@ -53,11 +53,11 @@ __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar",
 class MbmbtParams:
     """Parameters of MbMBT (defaults in resources/kneetrack.toml ``[mbmbt]``).
 
-    ``step1_single_view_levels``: step 1 runs the tracking config's
-    ``single_view_levels`` (the ray scan); False (default): its ``levels``,
-    the papers' plain single-body registration; steps 2-3 fix the
-    out-of-plane translation, and on low-resolution images the scan's
-    out-of-plane estimate can wander.
+    ``step1_single_view_levels``: True: step 1 runs the tracking config's
+    ``single_view_levels`` (full-resolution ray profiles for the depth);
+    False (default): its ``levels``, the papers' plain single-body
+    registration. True is better on 512-px images and worse on 192-px ones
+    (see resources/kneetrack.toml).
     """
 
     delta_mm: float = 1.0

@@ -62,6 +62,9 @@ class LevelConfig:
         similarity; 'ray' scores them as they are (other DOF fixed, no budget)
         and moves the bone to the vertex of a parabola through the best
         samples.
+    max_pixel_mm : optimizer 'ray' only: the stage is skipped when a pixel of
+        its level spans more than this at the bone's depth (coarse images: the
+        profile is too flat to place the depth, and it wanders).
     """
 
     scale: float
@@ -72,6 +75,7 @@ class LevelConfig:
     max_block_px: float = 0.75
     scan_mm: float = 8.0
     scan_step_mm: float = 2.0
+    max_pixel_mm: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -457,9 +461,13 @@ class Tracker:
         along the ray.
         """
         db = self.drr_bones[bone]
-        cam = self.trial.camera(self.views_at(index)[0])
+        view = self.views_at(index)[0]
+        cam = self.trial.camera(view)
         c_world = tf.apply(T, db.centre_model_mm)
         c_cam = cam.to_cam(c_world[None])[0]
+        pixel_mm = c_cam[2] / (float(np.mean(cam.focal_length_px)) * self.level_scale(view, lv.scale))
+        if pixel_mm > lv.max_pixel_mm:
+            return T
         ray_cam = c_cam / np.linalg.norm(c_cam)
         step = max(float(lv.scan_step_mm), 1e-3)
         offsets = np.arange(-float(lv.scan_mm), float(lv.scan_mm) + 0.5 * step, step)

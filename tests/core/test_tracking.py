@@ -203,3 +203,20 @@ def test_default_single_view_schedule_recovers_out_of_plane_offsets(ml512):
     mean = {k: float(np.mean(v)) for k, v in z.items()}
     # measured: default 0.68 mm (worst case 2.1 mm), without ray 2.39 mm
     assert mean["default"] < 1.0 and mean["default"] < 0.5 * mean["without ray"], z
+
+
+def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
+    """The 'ray' stage moves a bone only where a pixel spans <= max_pixel_mm at its depth."""
+    from dataclasses import replace
+
+    from core.tracking import LevelConfig
+
+    lv = LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0)
+    for d, moved in ((ml512, True), (phantoms["ml"], False)):   # 0.47 mm and ~1.5 mm pixels at the knee
+        trial = load_trial(d / "trial")
+        tracker = Tracker(trial, ["tibia"], replace(load_tracking_config(), single_view_levels=(lv,)))
+        truth = read_tra(d / "truth" / "tibia.tra")[1]
+        cam = trial.camera("cam1")
+        start = _offset(truth, tracker.drr_bones["tibia"].centre_model_mm, [0.0, 0.0, 2.0, 0.0, 0.0, 0.0], cam)
+        T = tracker._ray_profile("tibia", start, 1, lv, pad=4)
+        assert (not np.allclose(T, start)) == moved
