@@ -82,7 +82,7 @@ def tracking_config_from(section: dict, source: str = "config"):
         if v.optimizer in ("lm", "scan") and cfg.similarity != "gc":
             raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")
         if v.optimizer in ("scan", "ray") and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
-            raise InputError(f"{source}: a 'scan' stage needs scan_mm >= 0 and scan_step_mm > 0")
+            raise InputError(f"{source}: a {v.optimizer!r} stage needs scan_mm >= 0 and scan_step_mm > 0")
         if v.optimizer == "ray" and not v.max_pixel_mm > 0:
             raise InputError(f"{source}: a 'ray' stage needs max_pixel_mm > 0")
     return cfg

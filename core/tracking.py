@@ -432,14 +432,7 @@ class Tracker:
         almost unchanged, so one view's similarity is flat and bumpy there: a
         local optimiser stays in the nearest bump, a scan finds the best one.
         """
-        db = self.drr_bones[bone]
-        cam = self.trial.camera(self.views_at(index)[0])
-        c_world = tf.apply(T, db.centre_model_mm)
-        c_cam = cam.to_cam(c_world[None])[0]
-        ray_cam = c_cam / np.linalg.norm(c_cam)
-        half = float(lv.scan_mm)
-        step = max(float(lv.scan_step_mm), 1e-3)
-        offsets = np.arange(-half, half + 0.5 * step, step)
+        cam, c_world, ray_cam, offsets, _ = self._viewing_ray(bone, T, index, lv)
         best_T, best_s = T, -np.inf
         for off in offsets:
             Ts = tf.perturb_about(T, np.r_[off * ray_cam, 0.0, 0.0, 0.0], c_world, cam.R.T)
@@ -456,21 +449,15 @@ class Tracker:
         through the bone's centre (other DOF fixed); a quadratic fitted to the
         best sample and its neighbours gives the vertex, kept within one step
         of the best sample. At full resolution this profile is smooth and
-        peaks at the true depth, where coarse levels are biased (the other
-        structures' broad gradients) and a local 6-DOF search barely moves
-        along the ray.
+        peaks near the true depth (within ~1 mm on the phantom), where coarse
+        levels are biased (sub-pixel edge shifts from the radiograph's blur
+        and display curve read as magnification) and a local 6-DOF search
+        barely moves along the ray.
         """
-        db = self.drr_bones[bone]
-        view = self.views_at(index)[0]
-        cam = self.trial.camera(view)
-        c_world = tf.apply(T, db.centre_model_mm)
-        c_cam = cam.to_cam(c_world[None])[0]
-        pixel_mm = c_cam[2] / (float(np.mean(cam.focal_length_px)) * self.level_scale(view, lv.scale))
+        cam, c_world, ray_cam, offsets, pixel_mm = self._viewing_ray(bone, T, index, lv)
         if pixel_mm > lv.max_pixel_mm:
             return T
-        ray_cam = c_cam / np.linalg.norm(c_cam)
         step = max(float(lv.scan_step_mm), 1e-3)
-        offsets = np.arange(-float(lv.scan_mm), float(lv.scan_mm) + 0.5 * step, step)
         cost, _ = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
                                   max_block_px=lv.max_block_px)
         scores = np.array([-cost(np.r_[o * ray_cam, 0.0, 0.0, 0.0]) for o in offsets])
@@ -482,6 +469,22 @@ class Tracker:
             if a < 0:
                 best += float(np.clip(-b / (2 * a), -step, step))
         return tf.perturb_about(T, np.r_[best * ray_cam, 0.0, 0.0, 0.0], c_world, cam.R.T)
+
+    def _viewing_ray(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig):
+        """(camera, centre_world, ray_cam (3,), offsets_mm, pixel_mm) of a 'scan' / 'ray' stage.
+
+        The ray runs from the first view's source through the bone's centre
+        (unit vector, camera axes); offsets every ``scan_step_mm`` within +/-
+        ``scan_mm``; ``pixel_mm`` is one pixel of the stage's level at the centre's depth.
+        """
+        view = self.views_at(index)[0]
+        cam = self.trial.camera(view)
+        c_world = tf.apply(T, self.drr_bones[bone].centre_model_mm)
+        c_cam = cam.to_cam(c_world[None])[0]
+        step = max(float(lv.scan_step_mm), 1e-3)
+        offsets = np.arange(-float(lv.scan_mm), float(lv.scan_mm) + 0.5 * step, step)
+        pixel_mm = float(c_cam[2]) / (float(np.mean(cam.focal_length_px)) * self.level_scale(view, lv.scale))
+        return cam, c_world, c_cam / np.linalg.norm(c_cam), offsets, pixel_mm
 
     def _hold_axis(self, index: int) -> np.ndarray | None:
         """Optical axis of a single-view instant (not extrapolated), None with several views."""
