@@ -53,11 +53,10 @@ __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar",
 class MbmbtParams:
     """Parameters of MbMBT (defaults in resources/kneetrack.toml ``[mbmbt]``).
 
-    ``step1_single_view_levels``: True: step 1 runs the tracking config's
-    ``single_view_levels`` (full-resolution ray profiles for the depth);
-    False (default): its ``levels``, the papers' plain single-body
-    registration. True is better on 512-px images and worse on 192-px ones
-    (see resources/kneetrack.toml).
+    ``step1_single_view_levels``: True (default): step 1 runs the tracking
+    config's ``single_view_levels`` (full-resolution ray profiles for the
+    depth; on images too coarse for them, ``levels``); False: its
+    ``levels``, the papers' plain single-body registration.
     """
 
     delta_mm: float = 1.0
@@ -70,7 +69,7 @@ class MbmbtParams:
     brent_range_mm: float = 15.0
     brent_xtol_mm: float = 0.05
     scale: float = 0.5
-    step1_single_view_levels: bool = False
+    step1_single_view_levels: bool = True
 
     def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         t, r = self.search_translation_mm, self.search_rotation_deg

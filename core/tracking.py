@@ -64,7 +64,8 @@ class LevelConfig:
         samples.
     max_pixel_mm : optimizer 'ray' only: the stage is skipped when a pixel of
         its level spans more than this at the bone's depth (coarse images: the
-        profile is too flat to place the depth, and it wanders).
+        profile is too flat to place the depth, and it wanders); when every
+        'ray' stage of a schedule would be skipped, the instant runs ``levels``.
     """
 
     scale: float
@@ -394,6 +395,9 @@ class Tracker:
         if not tf.is_rigid(T, tol=1e-4):
             raise InputError(f"initial pose of {bone} at instant {index} is not a rigid transform")
         per_instant = cfg.stages_for(len(self.views_at(index)))
+        rays = [lv for lv in per_instant if lv.optimizer == "ray"]
+        if rays and all(self._viewing_ray(bone, T, index, lv)[4] > lv.max_pixel_mm for lv in rays):
+            per_instant = tuple(cfg.levels)  # pixels too coarse for the ray profiles: the plain schedule
         stages = (tuple(cfg.keyframe_levels) if wide else ()) + per_instant
         for k, lv in enumerate(stages):
             lower, upper = cfg.box(lv.box_frac)
