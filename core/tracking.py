@@ -120,7 +120,7 @@ class TrackingConfig:
         LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
     )
     single_view_levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
         LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
         LevelConfig(1.0, "lm", 22, 0.1, "splat"),
