@@ -13,6 +13,16 @@ The ratio model is the shipped one, trained on phantom subjects of other
 shapes (seeds 1101-1106), so every benchmark subject is left out.
 
     python benchmarks/bench_mbmbt.py [--shapes 3] [--frames 30] [--size 512] [--keep DIR]
+        [--contact seated|prescribed] [--config FILE]
+
+Phantom contact: 'prescribed' (default) plants all six components of the
+profile independently (the lunge then lifts the lateral condyle by up to
+1.5 mm); 'seated' solves each instant's proximal translation and adduction so
+that both condyles keep their extension gap, as in a loaded knee. Measured:
+the lunge's MbMBT medial precision is the same with both (0.82 / 0.89 mm):
+its error comes from the knee model's shift S, which grows to 2-3 mm at the
+true poses of either lunge (internal rotation swings the condyles off the
+plateau tubes' axes) while Eq. 1 drives it to 0.
 
 Targets (issue 5): MbMBT precision <= 0.5 mm / 0.5 deg in all six components;
 medial/lateral MAD <= 1.0 mm and precision >= 65 % better than SbMBT;
@@ -48,12 +58,13 @@ def joint(Tf, Tt, A, side):
     return {n: np.asarray(getattr(J, n), float) for n in JC_NAMES}
 
 
-def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, config_path=None) -> dict:
+def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, config_path=None,
+              contact: str = "prescribed") -> dict:
     shape = KneeShape() if k == 0 else KneeShape.random(k)
-    d = root / f"shape{k}_{motion}_{frames}_{size}"
+    d = root / (f"shape{k}_{motion}_{frames}_{size}" + ("" if contact == "prescribed" else f"_{contact}"))
     if not (d / "trial" / "trial.toml").exists():
         write_phantom(d, views="ml", n_frames=frames, seed=k, image_size_px=size, shape=shape,
-                      motion=motion, overwrite=True)
+                      motion=motion, contact=contact, overwrite=True)
     trial = load_trial(d / "trial")
     n = trial.timeline().n_instants
     init = read_init_poses(d / "init", ["femur", "tibia"], n)
@@ -78,16 +89,19 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--config", default=None)
     ap.add_argument("--keep", default=None, help="folder to cache generated phantoms")
+    ap.add_argument("--contact", choices=("prescribed", "seated"), default="prescribed",
+                    help="phantom joint contact: prescribed (all six components as the profile says, "
+                         "default; the lunge lifts a condyle) or seated (both condyles keep their gap)")
     a = ap.parse_args(argv)
     cfg = load_tracking_config(a.config)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_mbmbt_"))
     root.mkdir(parents=True, exist_ok=True)
-    print(f"phantoms in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
+    print(f"phantoms ({a.contact} contact) in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
     all_sb, all_mb, secs = [], [], []
     for motion in a.motions.split(","):
         sb, mb = [], []
         for k in range(a.shapes):
-            r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config)
+            r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config, contact=a.contact)
             sb.append(r["sb"])
             mb.append(r["mb"])
             secs.append(r["wall_per_instant"])

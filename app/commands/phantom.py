@@ -21,6 +21,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--size", type=int, default=512, metavar="PX", help="image width = height in pixels (default 512)")
     p.add_argument("--motion", choices=MOTIONS, default="flexion", help="motion profile (default flexion)")
+    p.add_argument("--contact", choices=("prescribed", "seated"), default="prescribed",
+                   help="prescribed: all six joint components as the profile says (a condyle may float); "
+                        "seated: proximal translation and adduction keep both condyles on their plateaus")
     p.add_argument("--side", choices=("right", "left"), default="right", help="which knee (default right)")
     p.add_argument("--voxel", type=float, default=0.8, metavar="MM", help="CT voxel size in mm (default 0.8)")
     p.add_argument("--force", action="store_true", help="write into a non-empty OUT_DIR, replacing files")
@@ -37,7 +40,7 @@ def _progress(quiet: bool):
 def run(args: argparse.Namespace) -> int:
     prog = _progress(args.quiet)
     res = write_phantom(args.out_dir, views=args.views, n_frames=args.frames, seed=args.seed,
-                        image_size_px=args.size, motion=args.motion, side=args.side,
+                        image_size_px=args.size, motion=args.motion, contact=args.contact, side=args.side,
                         voxel_size_mm=args.voxel, overwrite=args.force, progress=prog)
     if prog:
         print("\r" + " " * 44 + "\r", end="", file=sys.stderr)

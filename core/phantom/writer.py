@@ -33,10 +33,13 @@ from core.io.calibration import write_mayacam2
 from core.io.tra import write_tra
 from core.timeline import build_timeline
 from core.transforms import perturb_about
+from core.phantom.contact import seat_condyles
 from core.phantom.motion import MOTIONS, Motion, make_motion
 from core.phantom.setups import VIEWS, CameraSetup, make_setup
 from core.phantom.shapes import BONES, Knee, KneeShape, make_knee, neutral_proximal_mm
 from core.phantom.xray import simulate_radiograph
+
+CONTACTS = ("prescribed", "seated")
 
 __all__ = ["PhantomResult", "write_phantom", "init_offsets"]
 
@@ -168,7 +171,8 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
                   image_size_px: int = 512, shape: KneeShape | None = None, motion: str = "flexion",
                   voxel_size_mm: float = 0.8, side: str = "right", frame_rate_hz: float = 30.0,
                   init_offset_mm: float = 3.0, init_offset_deg: float = 3.0, overwrite: bool = False,
-                  ct_frame: bool = True, progress=None, **xray_options) -> PhantomResult:
+                  ct_frame: bool = True, contact: str = "prescribed", progress=None,
+                  **xray_options) -> PhantomResult:
     """Generate and write a phantom trial (layout: module docstring).
 
     Parameters
@@ -180,6 +184,11 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     image_size_px : W = H of every camera.
     shape : knee shape (default :class:`KneeShape`).
     motion : 'flexion' | 'lunge'.
+    contact : 'prescribed' (all six joint components as the profile says; the
+        condyles may float above or sink into the plateaus) or 'seated'
+        (proximal translation and adduction solved per instant so that both
+        compartments keep their extension gap: weight-bearing contact, see
+        :mod:`core.phantom.contact`).
     voxel_size_mm : CT voxel size.
     side : 'right' | 'left'.
     frame_rate_hz : per camera.
@@ -204,6 +213,8 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         raise InputError(f"views must be one of {', '.join(VIEWS)}, got {views!r}")
     if motion not in MOTIONS:
         raise InputError(f"motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
+    if contact not in CONTACTS:
+        raise InputError(f"contact must be one of {', '.join(CONTACTS)}, got {contact!r}")
     if int(n_frames) < 1:
         raise InputError(f"frames must be >= 1, got {n_frames}")
     if int(image_size_px) < 16:
@@ -220,6 +231,9 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
                          for i, c in enumerate(setup.cameras)])
     mot = make_motion(tl.times_s, profile=motion, side=side,
                       neutral_proximal_mm=neutral_proximal_mm(shape), seed=int(rng.integers(2 ** 31)))
+    if contact == "seated":
+        say("seating the condyles")
+        mot = seat_condyles(mot, knee)
     files: list[Path] = []
     trial = out / "trial"
     ow = bool(overwrite)

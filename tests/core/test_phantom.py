@@ -331,3 +331,44 @@ def test_cli_phantom(tmp_path, capsys):
     assert main(["phantom", str(out), "--frames", "2", "--size", "32", "--voxel", "2.0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(out) in err[0]
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_seated_contact_keeps_both_compartment_gaps(side):
+    """Seating solves proximal translation and adduction so both condyles keep their extension gap."""
+    from core.phantom import neutral_proximal_mm
+    from core.phantom.contact import compartment_gaps_mm, seat_condyles
+
+    shape = KneeShape()
+    knee_s = make_knee(shape, 1.2, side=side, seed=5)
+    m = make_motion(np.linspace(0.0, 1.0, 9), profile="lunge", side=side,
+                    neutral_proximal_mm=neutral_proximal_mm(shape))
+    s = seat_condyles(m, knee_s)
+    g_planted = np.array([compartment_gaps_mm(knee_s, relative_pose(*j, side=side)) for j in m.joint])
+    g_seated = np.array([compartment_gaps_mm(knee_s, relative_pose(*j, side=side)) for j in s.joint])
+    # the prescribed lunge lifts the lateral condyle by more than 1 mm at deep flexion ...
+    assert np.ptp(g_planted[:, 1]) > 1.0
+    # ... the seated one keeps both gaps at their value at instant 0 (to 0.01 mm)
+    assert np.allclose(g_seated, g_seated[0], atol=0.01), g_seated
+    # flexion, internal rotation, anterior and medial translation are kept; tibia poses follow the joint
+    assert np.allclose(s.joint[:, [0, 2, 3, 5]], m.joint[:, [0, 2, 3, 5]])
+    assert np.abs(s.joint[:, 1]).max() < np.abs(m.joint[:, 1]).max()
+    for i in (0, 4, 8):
+        T_ft = np.linalg.inv(s.T_world_from_femur[i]) @ s.T_world_from_tibia[i]
+        assert np.allclose(T_ft, relative_pose(*s.joint[i], side=side), atol=1e-9)
+
+
+def test_write_phantom_seated_contact(tmp_path):
+    from core.errors import InputError
+    from core.phantom import write_phantom
+
+    common = dict(views="ml", n_frames=4, image_size_px=32, voxel_size_mm=2.0, motion="lunge")
+    a = write_phantom(tmp_path / "a", **common)
+    b = write_phantom(tmp_path / "b", contact="seated", **common)
+    # same flexion profile; the seated truth has its own adduction and proximal translation
+    assert np.allclose(a.motion.joint[:, 0], b.motion.joint[:, 0])
+    assert not np.allclose(a.motion.joint[:, 1], b.motion.joint[:, 1])
+    rows = list(csv.DictReader(open(tmp_path / "b" / "truth" / "kinematics.csv")))
+    assert np.allclose([float(r["adduction_deg"]) for r in rows], b.motion.joint[:, 1], atol=1e-5)
+    with pytest.raises(InputError, match="contact"):
+        write_phantom(tmp_path / "c", contact="floating", **common)
