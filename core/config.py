@@ -10,7 +10,8 @@ from pathlib import Path
 
 from core.errors import InputError
 
-__all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from"]
+__all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from", "levels_from",
+           "check_levels"]
 
 _LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray")
 
@@ -71,7 +72,24 @@ def tracking_config_from(section: dict, source: str = "config"):
         raise InputError(f"{source}: tracking.optimizer must be cmaes or ga, not {cfg.optimizer!r}")
     if cfg.similarity not in ("gc", "ncc"):
         raise InputError(f"{source}: tracking.similarity must be gc or ncc, not {cfg.similarity!r}")
-    for v in lv + kf + sv:
+    check_levels(lv + kf + sv, source, cfg.similarity)
+    return cfg
+
+
+def levels_from(tables, source: str, similarity: str = "gc") -> tuple:
+    """Validated :class:`core.tracking.LevelConfig` stages from a list of TOML tables."""
+    from core.tracking import LevelConfig
+    try:
+        levels = tuple(LevelConfig(**d) for d in tables)
+    except TypeError as exc:
+        raise InputError(f"{source}: bad stage table: {exc}") from None
+    check_levels(levels, source, similarity)
+    return levels
+
+
+def check_levels(levels, source: str, similarity: str = "gc") -> None:
+    """One-line InputError naming ``source`` for the first invalid stage."""
+    for v in levels:
         if not 0 < v.scale <= 1.0:
             raise InputError(f"{source}: tracking.levels scale must be in (0, 1], got {v.scale}")
         if v.drr_method not in ("splat", "raymarch"):
@@ -79,13 +97,12 @@ def tracking_config_from(section: dict, source: str = "config"):
         if v.optimizer not in _LEVEL_OPTIMIZERS:
             raise InputError(f"{source}: tracking.levels optimizer must be one of "
                              f"{', '.join(_LEVEL_OPTIMIZERS)}, not {v.optimizer!r}")
-        if v.optimizer in ("lm", "scan") and cfg.similarity != "gc":
+        if v.optimizer in ("lm", "scan") and similarity != "gc":
             raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")
         if v.optimizer in ("scan", "ray") and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
             raise InputError(f"{source}: a {v.optimizer!r} stage needs scan_mm >= 0 and scan_step_mm > 0")
         if v.optimizer == "ray" and not v.max_pixel_mm > 0:
             raise InputError(f"{source}: a 'ray' stage needs max_pixel_mm > 0")
-    return cfg
 
 
 def load_tracking_config(path=None):

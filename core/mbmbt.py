@@ -43,7 +43,7 @@ from core.drr import combined_bbox, render_drr
 from core.errors import InputError
 from core.optimize import brent_scalar, least_squares_fd, minimize
 from core.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
-from core.tracking import gauss_newton_steps
+from core.tracking import LevelConfig, gauss_newton_steps
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
            "mbmbt_params_from_config"]
@@ -53,10 +53,12 @@ __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar",
 class MbmbtParams:
     """Parameters of MbMBT (defaults in resources/kneetrack.toml ``[mbmbt]``).
 
-    ``step1_single_view_levels``: True (default): step 1 runs the tracking
-    config's ``single_view_levels`` (full-resolution ray profiles for the
-    depth; on images too coarse for them, ``levels``); False: its
-    ``levels``, the papers' plain single-body registration.
+    ``step1_levels``: stages of step 1 (single-body tracking) at every
+    instant: a lighter version of the tracking default's single-view
+    schedule (steps 2-3 refine the poses, so step 1 needs less), including
+    a full-resolution ray profile for the depth; where pixels are too coarse
+    for it, or when empty, the tracking config's ``levels`` (the papers'
+    single-body registration).
     """
 
     delta_mm: float = 1.0
@@ -69,7 +71,12 @@ class MbmbtParams:
     brent_range_mm: float = 15.0
     brent_xtol_mm: float = 0.05
     scale: float = 0.5
-    step1_single_view_levels: bool = True
+    step1_levels: tuple = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
+        LevelConfig(0.5, "cmaes", 80, 0.25, "splat"),
+        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
+        LevelConfig(1.0, "lm", 15, 0.1, "splat"),
+    )
 
     def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
         t, r = self.search_translation_mm, self.search_rotation_deg
@@ -80,8 +87,12 @@ class MbmbtParams:
 
 def mbmbt_params_from_config(cfg: dict) -> MbmbtParams:
     """MbmbtParams from the ``[mbmbt]`` table of :func:`core.config.load_config`."""
+    from core.config import levels_from
+    d = dict(cfg)
+    if "step1_levels" in d:
+        d["step1_levels"] = levels_from(d["step1_levels"], "config: [mbmbt] step1_levels")
     try:
-        return MbmbtParams(**cfg)
+        return MbmbtParams(**d)
     except TypeError as exc:
         raise InputError(f"config: bad [mbmbt] table: {exc}") from None
 
@@ -354,9 +365,8 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     params = mbmbt_params_from_config(load_config(config_path)["mbmbt"])
     n = trial.timeline().n_instants
     inst = sorted(set(int(i) for i in instants))
-    if not params.step1_single_view_levels:
-        from dataclasses import replace
-        cfg = replace(cfg, single_view_levels=())
+    from dataclasses import replace
+    cfg = replace(cfg, single_view_levels=tuple(params.step1_levels))
     tracker = Tracker(trial, ["femur", "tibia"], cfg)
     if model is None:
         from core.kneemodel import knee_model_for_trial

@@ -130,3 +130,18 @@ def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
     Tf3, Tt3, obj3 = reg.step3_instant(i, Tf, Tt_off, F_lig, F_sv)
     assert obj3 < start
     assert err_mm(Tf3, Tt3) < 0.6 * err_mm(Tf, Tt_off)
+
+
+def test_step1_levels_from_config(tmp_path):
+    from core.config import load_config
+    from core.errors import InputError
+    from core.mbmbt import mbmbt_params_from_config
+
+    default = mbmbt_params_from_config(load_config()["mbmbt"])
+    assert default == MbmbtParams() and any(lv.optimizer == "ray" for lv in default.step1_levels)
+    p = tmp_path / "c.toml"
+    p.write_text("[mbmbt]\nstep1_levels = []\n")          # the papers' SbMBT: tracking.levels
+    assert mbmbt_params_from_config(load_config(p)["mbmbt"]).step1_levels == ()
+    p.write_text('[[mbmbt.step1_levels]]\nscale = 0.5\noptimizer = "simplex"\n')
+    with pytest.raises(InputError, match="step1_levels"):
+        mbmbt_params_from_config(load_config(p)["mbmbt"])
