@@ -19,7 +19,8 @@ Phantom contact: 'prescribed' (default) plants all six components of the
 profile independently (the lunge then lifts the lateral condyle by up to
 1.5 mm); 'seated' solves each instant's proximal translation and adduction so
 that both condyles keep their extension gap, as in a loaded knee. Measured:
-the lunge's MbMBT medial precision is the same with both (0.82 / 0.89 mm):
+the lunge's MbMBT medial precision is about the same with both (0.82 / 0.89 mm,
+measured with tracking.single_view_levels as step 1):
 its error comes from the knee model's shift S, which grows to 2-3 mm at the
 true poses of either lunge (internal rotation swings the condyles off the
 plateau tubes' axes) while Eq. 1 drives it to 0.

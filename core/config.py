@@ -91,11 +91,11 @@ def check_levels(levels, source: str, similarity: str = "gc") -> None:
     """One-line InputError naming ``source`` for the first invalid stage."""
     for v in levels:
         if not 0 < v.scale <= 1.0:
-            raise InputError(f"{source}: tracking.levels scale must be in (0, 1], got {v.scale}")
+            raise InputError(f"{source}: a stage's scale must be in (0, 1], got {v.scale}")
         if v.drr_method not in ("splat", "raymarch"):
-            raise InputError(f"{source}: tracking.levels drr_method must be splat or raymarch")
+            raise InputError(f"{source}: a stage's drr_method must be splat or raymarch, not {v.drr_method!r}")
         if v.optimizer not in _LEVEL_OPTIMIZERS:
-            raise InputError(f"{source}: tracking.levels optimizer must be one of "
+            raise InputError(f"{source}: a stage's optimizer must be one of "
                              f"{', '.join(_LEVEL_OPTIMIZERS)}, not {v.optimizer!r}")
         if v.optimizer in ("lm", "scan") and similarity != "gc":
             raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")

@@ -80,7 +80,7 @@ def seat_condyles(motion: Motion, knee) -> Motion:
             row[1], row[4] = ap
             return gaps(row) - target
 
-        x = least_squares(resid, x, x_scale=[1.0, 1.0], diff_step=1e-3, xtol=1e-6).x
+        x = least_squares(resid, x, diff_step=1e-3, xtol=1e-6).x
         joint[i, 1], joint[i, 4] = x
     Tf = np.asarray(motion.T_world_from_femur, float)
     Tt = np.array([Tf[i] @ relative_pose(*joint[i], side=side) for i in range(len(joint))])
