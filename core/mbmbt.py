@@ -46,7 +46,7 @@ from core.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_corr
 from core.tracking import LevelConfig, gauss_newton_steps
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
-           "mbmbt_params_from_config"]
+           "mbmbt_params_from_config", "step1_tracking_config"]
 
 
 @dataclass(frozen=True)
@@ -57,8 +57,8 @@ class MbmbtParams:
     instant: a lighter version of the tracking default's single-view
     schedule (steps 2-3 refine the poses, so step 1 needs less), including
     a full-resolution ray profile for the depth; where pixels are too coarse
-    for it, or when empty, the tracking config's ``levels`` (the papers'
-    single-body registration).
+    for it, when empty, or with the papers' GA (tracking optimizer 'ga'),
+    the tracking config's ``levels`` (the papers' single-body registration).
     """
 
     delta_mm: float = 1.0
@@ -345,6 +345,18 @@ def predict_target_lengths(terms: KneeTerms, ratio_model, T_ft_step1: np.ndarray
     return phi * L2
 
 
+def step1_tracking_config(cfg, params: MbmbtParams):
+    """The tracking config of step 1: ``params.step1_levels`` at single-view instants.
+
+    With the papers' GA (``cfg.optimizer == 'ga'``, ``--optimizer ga``) or empty
+    ``step1_levels``, step 1 runs ``cfg.levels`` (the GA / CMA-ES schedule of
+    the papers' single-body registration).
+    """
+    from dataclasses import replace
+    step1 = () if cfg.optimizer == "ga" else tuple(params.step1_levels)
+    return replace(cfg, single_view_levels=step1)
+
+
 def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None, config_path=None,
               model=None, ratio_model="default"):
     """Run the three MbMBT steps over ``instants`` of a single-plane trial.
@@ -365,8 +377,7 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     params = mbmbt_params_from_config(load_config(config_path)["mbmbt"])
     n = trial.timeline().n_instants
     inst = sorted(set(int(i) for i in instants))
-    from dataclasses import replace
-    cfg = replace(cfg, single_view_levels=tuple(params.step1_levels))
+    cfg = step1_tracking_config(cfg, params)
     tracker = Tracker(trial, ["femur", "tibia"], cfg)
     if model is None:
         from core.kneemodel import knee_model_for_trial

@@ -145,3 +145,13 @@ def test_step1_levels_from_config(tmp_path):
     p.write_text('[[mbmbt.step1_levels]]\nscale = 0.5\noptimizer = "simplex"\n')
     with pytest.raises(InputError, match="step1_levels"):
         mbmbt_params_from_config(load_config(p)["mbmbt"])
+
+
+def test_step1_follows_the_papers_ga():
+    from core.mbmbt import step1_tracking_config
+
+    cfg = load_tracking_config()
+    params = MbmbtParams()
+    assert step1_tracking_config(cfg, params).stages_for(1) == params.step1_levels
+    ga = step1_tracking_config(cfg.with_optimizer("ga"), params)
+    assert ga.stages_for(1) == ga.levels and all(lv.optimizer in ("ga", "powell") for lv in ga.levels)
