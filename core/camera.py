@@ -25,6 +25,7 @@ class Camera:
     t_mm : (3,) translation camera <- world, mm.
     width_px, height_px : image size W, H.
     name : optional label.
+    K_inv : (3, 3) inverse of K (derived).
     """
 
     K: np.ndarray
@@ -33,6 +34,7 @@ class Camera:
     width_px: int
     height_px: int
     name: str = field(default="", compare=False)
+    K_inv: np.ndarray = field(init=False, repr=False, compare=False)  # (3, 3) inverse of K
 
     def __post_init__(self):
         object.__setattr__(self, "K", np.asarray(self.K, dtype=float).reshape(3, 3))
@@ -40,6 +42,7 @@ class Camera:
         object.__setattr__(self, "t_mm", np.asarray(self.t_mm, dtype=float).reshape(3))
         object.__setattr__(self, "width_px", int(self.width_px))
         object.__setattr__(self, "height_px", int(self.height_px))
+        object.__setattr__(self, "K_inv", np.linalg.inv(self.K))
 
     # --- geometry -----------------------------------------------------------
     @property

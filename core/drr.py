@@ -428,87 +428,105 @@ def _splat_kernel(pts, w, P, K, offsets, u0, v0, u1, v1, bufs):
 
     ``P`` (3, 4) maps model mm -> camera mm; ``offsets`` (S, 3) sub-voxel
     offsets in model mm (S = 1 and zeros: no supersampling). Each point's
-    weight ``w`` (mu * volume, mm^2) becomes ``w * fx * fy * |p_cam| / z^3`` per
-    unit pixel area, shared bilinearly by the 4 nearest pixel centres.
+    weight ``w`` (mu * volume, mm^2) becomes ``w * fx * fy / z^2`` per unit
+    pixel area, shared bilinearly by the 4 nearest pixel centres; the ray's
+    obliquity ``|p_cam| / z`` depends on the pixel only and is applied by
+    :func:`_sum_chunks`. Two passes per block of points, in float32: the
+    projection (vectorised), then the scatter.
     """
     nch = bufs.shape[0]
     n = pts.shape[0]
     ns = offsets.shape[0]
     M = K @ P
-    fxfy = K[0, 0] * K[1, 1] / ns
-    # offsets in the (u*z, v*z, z) and camera frames
-    offm = np.empty((ns, 3))
-    offc = np.empty((ns, 3))
+    # offsets in the (u*z, v*z, z) frame
+    offm = np.empty((ns, 3), np.float32)
     for s in range(ns):
         for r in range(3):
             offm[s, r] = M[r, 0] * offsets[s, 0] + M[r, 1] * offsets[s, 1] + M[r, 2] * offsets[s, 2]
-            offc[s, r] = P[r, 0] * offsets[s, 0] + P[r, 1] * offsets[s, 1] + P[r, 2] * offsets[s, 2]
-    umax = u1 - u0 - 1
-    vmax = v1 - v0 - 1
-    fu0 = float(u0)
-    fv0 = float(v0)
+    m00, m01, m02, m03 = np.float32(M[0, 0]), np.float32(M[0, 1]), np.float32(M[0, 2]), np.float32(M[0, 3])
+    m10, m11, m12, m13 = np.float32(M[1, 0]), np.float32(M[1, 1]), np.float32(M[1, 2]), np.float32(M[1, 3])
+    m20, m21, m22, m23 = np.float32(M[2, 0]), np.float32(M[2, 1]), np.float32(M[2, 2]), np.float32(M[2, 3])
+    fxfy = np.float32(K[0, 0] * K[1, 1] / ns)
+    umax = np.float32(u1 - u0 - 1)
+    vmax = np.float32(v1 - v0 - 1)
+    fu0 = np.float32(u0)
+    fv0 = np.float32(v0)
+    width = bufs.shape[2]
+    nb = 1024
     for c in prange(nch):
         start = (n * c) // nch
         stop = (n * (c + 1)) // nch
-        buf = bufs[c]
-        for i in range(start, stop):
-            px = float(pts[i, 0])
-            py = float(pts[i, 1])
-            pz = float(pts[i, 2])
-            uh0 = M[0, 0] * px + M[0, 1] * py + M[0, 2] * pz + M[0, 3]
-            vh0 = M[1, 0] * px + M[1, 1] * py + M[1, 2] * pz + M[1, 3]
-            x0 = P[0, 0] * px + P[0, 1] * py + P[0, 2] * pz + P[0, 3]
-            y0 = P[1, 0] * px + P[1, 1] * py + P[1, 2] * pz + P[1, 3]
-            z0 = P[2, 0] * px + P[2, 1] * py + P[2, 2] * pz + P[2, 3]
-            wi = w[i] * fxfy
+        buf = bufs[c].reshape(-1)
+        U = np.empty(nb, np.float32)
+        V = np.empty(nb, np.float32)
+        Wt = np.empty(nb, np.float32)
+        for b0 in range(start, stop, nb):
+            b1 = min(b0 + nb, stop)
             for s in range(ns):
-                z = z0 + offc[s, 2]
-                if z <= 1e-6:
-                    continue
-                iz = 1.0 / z
-                u = (uh0 + offm[s, 0]) * iz - fu0
-                v = (vh0 + offm[s, 1]) * iz - fv0
-                x = x0 + offc[s, 0]
-                y = y0 + offc[s, 1]
-                wt = wi * np.sqrt(x * x + y * y + z * z) * iz * iz * iz
-                if u >= 0.0 and v >= 0.0 and u < umax and v < vmax:
-                    iu = int(u)
-                    iv = int(v)
-                    au = u - iu
-                    av = v - iv
-                    b = wt * av
-                    a = wt - b
-                    buf[iv, iu] += a * (1.0 - au)
-                    buf[iv, iu + 1] += a * au
-                    buf[iv + 1, iu] += b * (1.0 - au)
-                    buf[iv + 1, iu + 1] += b * au
-                elif u > -1.0 and v > -1.0 and u < umax + 1.0 and v < vmax + 1.0:
-                    iu = int(np.floor(u))
-                    iv = int(np.floor(v))
-                    au = u - iu
-                    av = v - iv
-                    if iv >= 0:
-                        if iu >= 0:
-                            buf[iv, iu] += wt * (1.0 - au) * (1.0 - av)
-                        if iu + 1 <= umax:
-                            buf[iv, iu + 1] += wt * au * (1.0 - av)
-                    if iv + 1 <= vmax:
-                        if iu >= 0:
-                            buf[iv + 1, iu] += wt * (1.0 - au) * av
-                        if iu + 1 <= umax:
-                            buf[iv + 1, iu + 1] += wt * au * av
+                o0 = offm[s, 0]
+                o1 = offm[s, 1]
+                o2 = offm[s, 2]
+                for i in range(b0, b1):
+                    px = pts[i, 0]
+                    py = pts[i, 1]
+                    pz = pts[i, 2]
+                    z = m20 * px + m21 * py + m22 * pz + m23 + o2
+                    iz = np.float32(1.0) / z
+                    U[i - b0] = (m00 * px + m01 * py + m02 * pz + m03 + o0) * iz - fu0
+                    V[i - b0] = (m10 * px + m11 * py + m12 * pz + m13 + o1) * iz - fv0
+                    Wt[i - b0] = w[i] * fxfy * iz * iz if z > 1e-6 else np.float32(0.0)
+                for j in range(b1 - b0):
+                    u = U[j]
+                    v = V[j]
+                    wt = Wt[j]
+                    if u >= 0.0 and v >= 0.0 and u < umax and v < vmax:
+                        iu = int(u)
+                        iv = int(v)
+                        au = u - iu
+                        av = v - iv
+                        bw = wt * av
+                        aw = wt - bw
+                        q = iv * width + iu
+                        buf[q] += aw * (1.0 - au)
+                        buf[q + 1] += aw * au
+                        buf[q + width] += bw * (1.0 - au)
+                        buf[q + width + 1] += bw * au
+                    elif u > -1.0 and v > -1.0 and u < umax + 1.0 and v < vmax + 1.0:
+                        iu = int(np.floor(u))
+                        iv = int(np.floor(v))
+                        au = u - iu
+                        av = v - iv
+                        if iv >= 0:
+                            if iu >= 0:
+                                buf[iv * width + iu] += wt * (1.0 - au) * (1.0 - av)
+                            if iu + 1 <= umax:
+                                buf[iv * width + iu + 1] += wt * au * (1.0 - av)
+                        if iv + 1 <= vmax:
+                            if iu >= 0:
+                                buf[(iv + 1) * width + iu] += wt * (1.0 - au) * av
+                            if iu + 1 <= umax:
+                                buf[(iv + 1) * width + iu + 1] += wt * au * av
 
 
-@njit(cache=True)
-def _sum_chunks(bufs, out, u0, v0):
-    """``out[v0+r, u0+c] += sum_k bufs[k, r, c]`` in fixed chunk order."""
+@njit(parallel=True, fastmath=True, cache=True)
+def _sum_chunks(bufs, out, u0, v0, Kinv):
+    """``out[v0+r, u0+c] += |Kinv @ (u, v, 1)| * sum_k bufs[k, r, c]`` in fixed chunk order.
+
+    The factor is the ray's obliquity ``|p_cam| / z`` at the pixel centre (the
+    line-integral length per unit depth).
+    """
     nch, h, w = bufs.shape
-    for r in range(h):
+    for r in prange(h):
+        vv = v0 + r
         for c in range(w):
+            uu = u0 + c
+            x = Kinv[0, 0] * uu + Kinv[0, 1] * vv + Kinv[0, 2]
+            y = Kinv[1, 0] * uu + Kinv[1, 1] * vv + Kinv[1, 2]
+            zz = Kinv[2, 0] * uu + Kinv[2, 1] * vv + Kinv[2, 2]
             acc = 0.0
             for k in range(nch):
                 acc += bufs[k, r, c]
-            out[v0 + r, u0 + c] += acc
+            out[vv, uu] += acc * np.sqrt(x * x + y * y + zz * zz) / zz
 
 
 # --------------------------------------------------------------------------- rendering
@@ -615,7 +633,7 @@ def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, s
     bufs = np.zeros((_N_SPLAT_CHUNKS, v1 - v0, u1 - u0), np.float32)
     _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
                   offs, u0, v0, u1, v1, bufs)
-    _sum_chunks(bufs, out, u0, v0)
+    _sum_chunks(bufs, out, u0, v0, camera.K_inv)
 
 
 def render_drr(bones: Sequence[DrrBone], poses: Sequence[np.ndarray], camera: Camera, *,

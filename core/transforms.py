@@ -73,6 +73,20 @@ def apply_vectors(T: np.ndarray, vecs: np.ndarray) -> np.ndarray:
     return np.asarray(vecs, dtype=float) @ np.asarray(T, dtype=float)[:3, :3].T
 
 
+def rotation_from_rotvec_rad(rv) -> np.ndarray:
+    """(3,) rotation vector (rad) -> (3, 3) rotation matrix (Rodrigues; cheap for one vector)."""
+    x, y, z = (float(a) for a in np.asarray(rv, dtype=float).reshape(3))
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:  # second-order series
+        s, c = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = np.sqrt(th2)
+        s, c = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+    return np.array([[1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y],
+                     [c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x],
+                     [c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)]])
+
+
 def pose_from_params(params) -> np.ndarray:
     """6-vector [t_mm(3), rotvec_deg(3)] -> (4, 4) pose."""
     p = np.asarray(params, dtype=float).reshape(6)
@@ -104,7 +118,7 @@ def perturb_about(T_world_from_model: np.ndarray, delta_params, center_world_mm,
     """
     d = np.asarray(delta_params, dtype=float).reshape(6)
     A = np.eye(3) if R_world_from_axes is None else np.asarray(R_world_from_axes, float)
-    R_axes = Rotation.from_rotvec(np.deg2rad(d[3:])).as_matrix()
+    R_axes = rotation_from_rotvec_rad(np.deg2rad(d[3:]))
     R_world = A @ R_axes @ A.T
     c = np.asarray(center_world_mm, dtype=float).reshape(3)
     t_world = A @ d[:3]
