@@ -13,7 +13,7 @@ import traceback
 from importlib import resources as ir
 from pathlib import Path
 
-from qtpy.QtCore import QEvent, QObject, QSettings, Qt, Signal
+from qtpy.QtCore import QEvent, QObject, QSettings, Qt, QTimer, Signal
 from qtpy.QtGui import QAction, QKeySequence
 from qtpy.QtWidgets import (QAbstractSpinBox, QApplication, QDockWidget, QFileDialog, QGridLayout, QLabel,
                             QLineEdit, QMainWindow, QMessageBox, QTextEdit, QWidget)
@@ -226,6 +226,8 @@ class MainWindow(QMainWindow):
         e.addSeparator()
         self._act(e, "Toggle keyframe", lambda: self.state and self.state.toggle_keyframe(), "keyframe")
         self._act(e, "Toggle flag (suspect)", lambda: self.state and self.state.toggle_flag(), "flag")
+        self._act(e, "Next automatic suspect", lambda: self.go_to_suspect(+1), "next_suspect")
+        self._act(e, "Previous automatic suspect", lambda: self.go_to_suspect(-1), "previous_suspect")
         self._act(e, "Next bone", lambda: self.state and self.state.cycle_active_bone(), "next_bone")
         self._act(e, "Next nudge camera", lambda: self.state and self.state.cycle_nudge_camera(), "next_camera")
 
@@ -343,6 +345,8 @@ class MainWindow(QMainWindow):
             "joint_mode": self.toggle_joint_mode,
             "keyframe": st.toggle_keyframe,
             "flag": st.toggle_flag,
+            "next_suspect": lambda: self.go_to_suspect(+1),
+            "previous_suspect": lambda: self.go_to_suspect(-1),
             "undo": self.undo,
             "redo": self.redo,
             "optimise_instant": self.optimise_instant,
@@ -527,6 +531,12 @@ class MainWindow(QMainWindow):
         elif recs:
             self.journal.restart(self.session_path)
         self._build_views()
+        self._suspect_timer = QTimer(self)
+        self._suspect_timer.setSingleShot(True)
+        self._suspect_timer.setInterval(300)
+        self._suspect_timer.timeout.connect(self._update_suspects)
+        state.poses_changed.connect(lambda *a: self._suspect_timer.start())
+        self._update_suspects()
         self._add_recent(state.trial_path)
         self.setWindowTitle(f"kneetrack — {Path(state.trial_path).parent.name}"
                             + (f" — {self.session_path.name}" if self.session_path else "") + "[*]")
@@ -534,6 +544,8 @@ class MainWindow(QMainWindow):
               f"{state.n_instants} instants"
         if recovered:
             msg += f"; recovered {len(recs)} change(s) from the journal"
+        if state.suspects:
+            msg += f"; {len(state.suspect_indices())} suspect instant(s) to review (N)"
         if res.messages:
             msg += "; " + "; ".join(res.messages)
         self.info(msg)
@@ -742,10 +754,28 @@ class MainWindow(QMainWindow):
             self.runner.cancel()
 
     def _run_finished(self, cancelled: bool, error: str):
+        self._update_suspects()
         if error:
             self.error(error)
         else:
-            self.info("registration cancelled" if cancelled else "registration done")
+            n = len(self.state.suspect_indices()) if self.state is not None else 0
+            self.info(("registration cancelled" if cancelled else "registration done")
+                      + (f"; {n} suspect instant(s) to review (N)" if n else ""))
+
+    # ================================================================= review
+    def _update_suspects(self):
+        if self.state is not None and self.state.run_status == RunStatus.IDLE:
+            self._guard(self.state.update_suspects)
+
+    def go_to_suspect(self, direction: int = +1):
+        """Jump to the next / previous automatic suspect instant (score drop or pose jump)."""
+        if self.state is None:
+            return
+        j = self.state.go_to_suspect(direction)
+        if j is None:
+            self.info("no suspect instants (scores and poses are smooth)")
+        else:
+            self.info(f"instant {j}: " + "; ".join(self.state.suspect_reasons(j)))
 
     # ================================================================= session
     def save_session(self, path=None, *, ask_path: bool = False, overwrite: bool | None = None):

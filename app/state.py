@@ -155,6 +155,8 @@ class SessionState:
         self.undo_changed = Signal()         # ()
         self.recorded = Signal()             # (record dict) for the autosave journal
         self.dirty_changed = Signal()        # (bool)
+        self.suspects_changed = Signal()     # ()
+        self.suspects: list = []             # core.review.Suspect, sorted by instant
 
     # ------------------------------------------------------------------ basics
     @property
@@ -356,6 +358,34 @@ class SessionState:
             n = ok.sum(axis=0)
             tot = np.where(ok, S, 0.0).sum(axis=0)
             return np.where(n > 0, tot / np.maximum(n, 1), np.nan)
+
+    # ------------------------------------------------------------------ suspects
+    def update_suspects(self, config=None) -> list:
+        """Recompute :attr:`suspects` (:func:`core.review.suspect_instants`) from the stored poses and scores."""
+        from core.review import suspect_instants
+        self.suspects = suspect_instants(self.scores, self.poses, self.centres_model_mm, config)
+        self.suspects_changed.emit()
+        return self.suspects
+
+    def suspect_indices(self) -> list[int]:
+        """Sorted instants with at least one suspect bone."""
+        return sorted({s.index for s in self.suspects})
+
+    def suspect_reasons(self, i: int | None = None) -> list[str]:
+        """'bone: reason' lines for instant ``i`` (default: the current one)."""
+        i = self.current_index if i is None else int(i)
+        return [f"{s.bone}: {s.reason}" for s in self.suspects if s.index == i]
+
+    def go_to_suspect(self, direction: int = +1) -> int | None:
+        """Move to the next (``+1``) or previous (``-1``) suspect instant, wrapping; None if there is none."""
+        idx = self.suspect_indices()
+        if not idx:
+            return None
+        i = self.current_index
+        after = [j for j in idx if (j > i if direction > 0 else j < i)]
+        j = (after[0] if direction > 0 else after[-1]) if after else (idx[0] if direction > 0 else idx[-1])
+        self.set_current(j)
+        return j
 
     def set_flag(self, i: int, on: bool) -> None:
         i = int(i)

@@ -2,8 +2,10 @@
 
 For each knee shape (default shape + ``KneeShape.random(seed)``) and motion
 ('flexion' = isolated flexion, 'lunge' = more rotation and translation), a
-mediolateral single-plane phantom is generated and tracked with MbMBT; step 1
-is SbMBT. Tibiofemoral Grood–Suntay kinematics of both methods are compared
+mediolateral single-plane phantom is generated and tracked with SbMBT (the
+tracking default, ``tracking.single_view_levels``) and with MbMBT, whose
+step 1 is a lighter single-body tracking (``mbmbt.step1_levels``; its table is
+printed too). Tibiofemoral Grood–Suntay kinematics of both methods are compared
 with the planted truth, using the phantom's true anatomical frames so that
 only tracking error is measured. Printed per motion: mean ± SD over trials of
 MAD, bias, precision (SD of differences) and R² for the six components, the
@@ -13,7 +15,7 @@ The ratio model is the shipped one, trained on phantom subjects of other
 shapes (seeds 1101-1106), so every benchmark subject is left out.
 
     python benchmarks/bench_mbmbt.py [--shapes 3] [--frames 30] [--size 512] [--keep DIR]
-        [--contact seated|prescribed] [--config FILE]
+        [--contact seated|prescribed] [--config FILE] [--reuse-sbmbt]
 
 Phantom contact: 'prescribed' (default) plants all six components of the
 profile independently (the lunge then lifts the lateral condyle by up to
@@ -24,6 +26,12 @@ measured with tracking.single_view_levels as step 1):
 its error comes from the knee model's shift S, which grows to 2-3 mm at the
 true poses of either lunge (internal rotation swings the condyles off the
 plateau tubes' axes) while Eq. 1 drives it to 0.
+
+After each motion's tables, the precision an estimate would have if it were
+the planted curve's best cubic in flexion: the floor of what the knee-model
+terms can represent (see :func:`flexion_floor`). The profiles plant a
+medial/lateral translation of 0.5 mm (flexion) / 1.0 mm (lunge) x sin(2 pi s),
+different going down and coming up, so that floor is about 0.35 / 0.7 mm.
 
 Targets (issue 5): MbMBT precision <= 0.5 mm / 0.5 deg in all six components;
 medial/lateral MAD <= 1.0 mm and precision >= 65 % better than SbMBT;
@@ -52,6 +60,7 @@ from core.mbmbt import run_mbmbt  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
 from core.phantom.shapes import KneeShape  # noqa: E402
 from core.pipeline import read_init_poses  # noqa: E402
+from core.tracking import Tracker  # noqa: E402
 
 
 def joint(Tf, Tt, A, side):
@@ -60,7 +69,7 @@ def joint(Tf, Tt, A, side):
 
 
 def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, config_path=None,
-              contact: str = "prescribed") -> dict:
+              contact: str = "prescribed", reuse_sbmbt: bool = False) -> dict:
     shape = KneeShape() if k == 0 else KneeShape.random(k)
     d = root / (f"shape{k}_{motion}_{frames}_{size}" + ("" if contact == "prescribed" else f"_{contact}"))
     if not (d / "trial" / "trial.toml").exists():
@@ -72,14 +81,60 @@ def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, conf
     t0 = time.perf_counter()
     poses, _scores, secs, steps, _ = run_mbmbt(trial, init, range(n), cfg, config_path=config_path)
     wall = time.perf_counter() - t0
+    Tsb = sbmbt_poses(d, trial, init, cfg, reuse_sbmbt)
     sh = tomllib.loads((d / "truth" / "shape.toml").read_text())
     A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
     ref = joint(read_tra(d / "truth" / "femur.tra"), read_tra(d / "truth" / "tibia.tra"), A, trial.side)
-    sb = joint(steps["step1"]["femur"], steps["step1"]["tibia"], A, trial.side)
+    sb = joint(Tsb["femur"], Tsb["tibia"], A, trial.side)
+    s1 = joint(steps["step1"]["femur"], steps["step1"]["tibia"], A, trial.side)
     mb = joint(poses["femur"], poses["tibia"], A, trial.side)
     per_instant = secs["femur"] + secs["tibia"]
-    return {"sb": agreement_table(sb, ref), "mb": agreement_table(mb, ref),
+    return {"sb": agreement_table(sb, ref), "step1": agreement_table(s1, ref), "mb": agreement_table(mb, ref),
+            "floor": flexion_floor(ref),
             "s_per_instant": float(np.median(per_instant)), "wall_per_instant": wall / n}
+
+
+def sbmbt_poses(d: Path, trial, init, cfg, reuse: bool) -> dict:
+    """SbMBT: single-body tracking with the tracking config (``tracking.single_view_levels``).
+
+    Saved in ``d`` per tracking config (``sbmbt_<hash>.npz``); with ``reuse``
+    a saved run is read back, so MbMBT variants are compared with one SbMBT
+    run (valid only while the tracking code is unchanged).
+    """
+    import hashlib
+    key = hashlib.sha1(repr(cfg).encode()).hexdigest()[:12]
+    cache = d / f"sbmbt_{key}.npz"
+    if reuse and cache.exists():
+        z = np.load(cache)
+        return {b: z[b] for b in ("femur", "tibia")}
+    n = trial.timeline().n_instants
+    out = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
+    for r in Tracker(trial, ["femur", "tibia"], cfg).track(init):
+        for b in out:
+            out[b][r.index] = r.poses[b]
+    np.savez(cache, **out)
+    return out
+
+
+def flexion_floor(ref: dict) -> dict:
+    """Per component: SD of the planted curve about its best cubic in flexion.
+
+    Step 3's knee-model term pulls each ligament length and S_V towards a cubic
+    in flexion (Eq. 3), and step 2's Eq. 1 fixes the tibia's depth from the
+    model alone. What the planted motion does beyond a function of flexion
+    (the same flexion going down and coming up with a different
+    medial/lateral translation) only the single-plane image can recover, and it
+    resolves depth poorly: an estimate equal to that best cubic would have this
+    precision.
+    """
+    th = ref["flexion_deg"]
+    out = {}
+    for c in JC_NAMES:
+        if c == "flexion_deg":
+            continue
+        y = ref[c]
+        out[c] = float(np.std(y - np.polyval(np.polyfit(th, y, 3), th), ddof=1))
+    return out
 
 
 def main(argv=None) -> int:
@@ -93,6 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--contact", choices=("prescribed", "seated"), default="prescribed",
                     help="phantom joint contact: prescribed (all six components as the profile says, "
                          "default; the lunge lifts a condyle) or seated (both condyles keep their gap)")
+    ap.add_argument("--reuse-sbmbt", action="store_true",
+                    help="read SbMBT poses saved by an earlier run in --keep (same tracking config and code)")
     a = ap.parse_args(argv)
     cfg = load_tracking_config(a.config)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_mbmbt_"))
@@ -100,20 +157,25 @@ def main(argv=None) -> int:
     print(f"phantoms ({a.contact} contact) in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
     all_sb, all_mb, secs = [], [], []
     for motion in a.motions.split(","):
-        sb, mb = [], []
+        sb, s1, mb, floors = [], [], [], []
         for k in range(a.shapes):
-            r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config, contact=a.contact)
+            r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config, contact=a.contact,
+                          reuse_sbmbt=a.reuse_sbmbt)
             sb.append(r["sb"])
+            s1.append(r["step1"])
             mb.append(r["mb"])
+            floors.append(r["floor"])
             secs.append(r["wall_per_instant"])
             print(f"  {motion} shape {k}: {r['wall_per_instant']:.2f} s per instant (3 steps, wall); "
                   f"medial precision SbMBT {r['sb']['medial_mm']['precision']:.2f} -> "
                   f"MbMBT {r['mb']['medial_mm']['precision']:.2f} mm", flush=True)
         all_sb += sb
         all_mb += mb
-        for name, tabs in (("SbMBT", sb), ("MbMBT", mb)):
+        for name, tabs in (("SbMBT", sb), ("MbMBT step 1", s1), ("MbMBT", mb)):
             print()
             print(format_table(aggregate_tables(tabs), title=f"{motion}: {name} (mean ± SD over {len(tabs)} trials)"))
+        print(f"{motion}: precision of the best cubic in flexion of the planted curve (mean over trials):")
+        print("  " + ", ".join(f"{c} {np.mean([f[c] for f in floors]):.2f}" for c in floors[0]))
     print()
     cmp_ = compare_methods(all_sb, all_mb, metric="precision")
     print(f"Wilcoxon signed-rank, precision SbMBT vs MbMBT over {len(all_sb)} trials:")

@@ -29,6 +29,7 @@ deterministic: each pixel (ray marching) or each fixed chunk of voxels
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -277,21 +278,22 @@ def projected_bbox(bone: DrrBone, T_world_from_model: np.ndarray, camera: Camera
     corner is at or behind the source plane.
     """
     T = np.asarray(T_world_from_model, dtype=float)
-    pw = bone.bbox_model_mm @ T[:3, :3].T + T[:3, 3]
-    pc = camera.to_cam(pw)
-    if np.any(pc[:, 2] <= 1e-6):
+    A = camera.R @ T[:3, :3]                      # camera <- model
+    b = camera.R @ T[:3, 3] + camera.t_mm
+    pc = bone.bbox_model_mm @ A.T + b
+    if pc[:, 2].min() <= 1e-6:
         return None
     uvw = pc @ camera.K.T
-    uv = uvw[:, :2] / uvw[:, 2:3]
-    if not np.all(np.isfinite(uv)):
+    u = uvw[:, 0] / uvw[:, 2]
+    v = uvw[:, 1] / uvw[:, 2]
+    umin, umax, vmin, vmax = u.min(), u.max(), v.min(), v.max()
+    if not (math.isfinite(umin) and math.isfinite(umax) and math.isfinite(vmin) and math.isfinite(vmax)):
         return None
     W, H = camera.width_px, camera.height_px
-    lo = np.floor(uv.min(axis=0)) - margin_px
-    hi = np.ceil(uv.max(axis=0)) + 1 + margin_px
-    u0 = int(max(0, min(W, lo[0])))
-    v0 = int(max(0, min(H, lo[1])))
-    u1 = int(max(0, min(W, hi[0])))
-    v1 = int(max(0, min(H, hi[1])))
+    u0 = int(max(0, min(W, math.floor(umin) - margin_px)))
+    v0 = int(max(0, min(H, math.floor(vmin) - margin_px)))
+    u1 = int(max(0, min(W, math.ceil(umax) + 1 + margin_px)))
+    v1 = int(max(0, min(H, math.ceil(vmax) + 1 + margin_px)))
     if u1 <= u0 or v1 <= v0:
         return None
     return u0, v0, u1, v1

@@ -75,7 +75,6 @@ class MbmbtParams:
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
         LevelConfig(0.5, "cmaes", 80, 0.25, "splat"),
         LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
-        LevelConfig(1.0, "lm", 15, 0.1, "splat"),
     )
 
     def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -183,13 +182,35 @@ class MultibodyRegistrar:
         ct = tf.apply(Tt0, self.bones[1].centre_model_mm)
         return cam, fixed, roi, R_axes, cf, ct
 
+    def _combined_drr(self, cam, roi):
+        """``drr(Tf, Tt)``: the combined splatted DRR, each bone's image cached by its pose.
+
+        Finite-difference Jacobian columns move one bone at a time, so the
+        other bone's DRR is reused (the sum is the same as rendering both).
+        """
+        caches = ({}, {})
+
+        def one(k, T):
+            key = T.tobytes()
+            img = caches[k].get(key)
+            if img is None:
+                if len(caches[k]) >= 16:
+                    caches[k].clear()
+                img = render_drr([self.bones[k]], [T], cam, method="splat", roi=roi)
+                caches[k][key] = img
+            return img
+
+        def drr(Tf, Tt):
+            return one(0, np.ascontiguousarray(Tf, dtype=float)) + one(1, np.ascontiguousarray(Tt, dtype=float))
+        return drr
+
     def _gc_residual(self, cam, fixed, roi):
         """r(Tf, Tt) with ||r||^2 = 4 - 4 GC of the combined DRR (GC as in :meth:`_gc_sum` / 2)."""
         fvec = gc_fixed_unit_vector(fixed, roi=roi)
+        drr = self._combined_drr(cam, roi)
 
         def r(Tf, Tt):
-            drr = render_drr(self.bones, [Tf, Tt], cam, method="splat", roi=roi)
-            return gc_unit_vectors(fixed, drr, roi=roi, fixed_part=False)[0] - fvec
+            return gc_unit_vectors(fixed, drr(Tf, Tt), roi=roi, fixed_part=False)[0] - fvec
         return r
 
     def _gc_sum(self, cam, fixed, roi, Tf, Tt) -> float:

@@ -1,7 +1,9 @@
 """Timeline: frame scrubber with per-instant status, score and keyframes; playback.
 
 Status colours: untracked = grey, automatic = green, edited by hand = blue,
-flagged as suspect = red. Keyframes are marked by a yellow triangle; the score
+flagged as suspect = red. Keyframes are marked by a yellow triangle, automatic
+suspects (:mod:`core.review`: score drops, pose jumps) by an orange bar above
+the strip; the score
 (mean over bones, 0..1) is drawn as a white line above the status strip.
 Click or drag to scrub.
 """
@@ -33,13 +35,15 @@ class TimelineBar(QWidget):
         self.setMinimumHeight(46)
         self.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Fixed)
         self.setToolTip("Timeline: grey untracked, green automatic, blue edited by hand, red flagged; "
-                        "yellow = keyframe; white line = score. Click or drag to scrub.")
-        for sig in (state.current_changed, state.status_changed, state.keyframes_changed, state.poses_changed):
+                        "yellow = keyframe; orange = automatic suspect (N / Shift+N jump to it); white line = score. "
+                        "Click or drag to scrub.")
+        for sig in (state.current_changed, state.status_changed, state.keyframes_changed, state.poses_changed,
+                    state.suspects_changed):
             sig.connect(self._changed)
 
     def detach(self):
         for sig in (self.state.current_changed, self.state.status_changed, self.state.keyframes_changed,
-                    self.state.poses_changed):
+                    self.state.poses_changed, self.state.suspects_changed):
             sig.disconnect(self._changed)
 
     def _changed(self, *a):
@@ -83,6 +87,10 @@ class TimelineBar(QWidget):
                 prev = pt
             else:
                 prev = None
+        # automatic suspects: orange bars just above the status strip
+        p.setPen(Qt.NoPen)
+        for k in st.suspect_indices():
+            p.fillRect(QRectF(4 + k * cw, y0 - 4, max(cw - (1 if cw > 4 else 0), 2), 3), QColor(255, 150, 30))
         # keyframes
         p.setPen(Qt.NoPen)
         p.setBrush(QColor(250, 210, 40))

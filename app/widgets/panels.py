@@ -74,13 +74,14 @@ class PosePanel(QWidget):
         lay.addWidget(self.readout)
         lay.addStretch(1)
         for sig in (state.poses_changed, state.current_changed, state.active_changed, state.settings_changed,
-                    state.keyframes_changed, state.status_changed):
+                    state.keyframes_changed, state.status_changed, state.suspects_changed):
             sig.connect(self.sync)
         self.sync()
 
     def detach(self):
         for sig in (self.state.poses_changed, self.state.current_changed, self.state.active_changed,
-                    self.state.settings_changed, self.state.keyframes_changed, self.state.status_changed):
+                    self.state.settings_changed, self.state.keyframes_changed, self.state.status_changed,
+                    self.state.suspects_changed):
             sig.disconnect(self.sync)
 
     def sync(self, *a):
@@ -110,6 +111,7 @@ class PosePanel(QWidget):
             rows.append(f"{b}{stored}: {status}, score {'-' if not np.isfinite(sc) else f'{sc:.3f}'}\n"
                         f"  t_mm  {p[0]:8.2f} {p[1]:8.2f} {p[2]:8.2f}\n"
                         f"  rv_deg{p[3]:8.2f} {p[4]:8.2f} {p[5]:8.2f}")
+        rows += [f"suspect - {r}" for r in st.suspect_reasons(i)]
         self.readout.setText("\n".join(rows))
 
 

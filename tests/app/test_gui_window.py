@@ -250,3 +250,43 @@ def test_playback_zoom_pan_and_recent_files(make_window, small_trial, qtbot):
     assert v.transform().m11() == pytest.approx(s0, rel=1e-3)
     recent = [a.text() for a in w.recent_menu.actions()]
     assert st.trial_path in recent
+
+
+@pytest.fixture(scope="module")
+def longer_trial(tmp_path_factory):
+    from small_trial import make_small_trial
+    return make_small_trial(tmp_path_factory.mktemp("review_phantom"), n_frames=12, image_size_px=128)
+
+
+def test_automatic_suspects_are_marked_and_reached_with_n(make_window, longer_trial, qtbot):
+    """Planted faults (a femur jump, a tibia score drop) become suspects; N / Shift+N visit them."""
+    from core import transforms as tf
+    from core.io.tra import read_tra
+    w = make_window(longer_trial)
+    st = w.state
+    rng = np.random.default_rng(0)
+    for b in st.bone_names:
+        T = read_tra(longer_trial / "truth" / f"{b}.tra")
+        for i in range(st.n_instants):
+            st.set_pose(b, i, T[i], status=InstantStatus.AUTOMATIC, score=0.8 + rng.normal(0, 0.003),
+                        undoable=False)
+    st.set_pose("femur", 4, tf.translation_pose([0.0, 3.0, 0.0]) @ st.poses["femur"][4],
+                status=InstantStatus.AUTOMATIC, score=st.scores["femur"][4], undoable=False)
+    st.set_pose("tibia", 8, st.poses["tibia"][8], status=InstantStatus.AUTOMATIC, score=0.6, undoable=False)
+    qtbot.waitUntil(lambda: st.suspect_indices() == [4, 8], timeout=3000)   # recomputed after edits
+    v = w.views[0]
+    st.set_current(0)
+    qtbot.keyClick(v, Qt.Key_N)
+    assert st.current_index == 4
+    assert "femur" in w.pose_panel.readout.text() and "suspect" in w.pose_panel.readout.text()
+    qtbot.keyClick(v, Qt.Key_N)
+    assert st.current_index == 8 and "score" in w.messages[-1]
+    qtbot.keyClick(v, Qt.Key_N)                       # wraps around
+    assert st.current_index == 4
+    qtbot.keyClick(v, Qt.Key_N, Qt.ShiftModifier)
+    assert st.current_index == 8
+    # the timeline draws the orange marks
+    img = w.timeline.bar.grab().toImage()
+    orange = sum(1 for x in range(img.width()) for y in range(img.height())
+                 if (lambda c: c.red() > 230 and 120 < c.green() < 180 and c.blue() < 60)(img.pixelColor(x, y)))
+    assert orange > 4

@@ -155,3 +155,23 @@ def test_step1_follows_the_papers_ga():
     assert step1_tracking_config(cfg, params).stages_for(1) == params.step1_levels
     ga = step1_tracking_config(cfg.with_optimizer("ga"), params)
     assert ga.stages_for(1) == ga.levels and all(lv.optimizer in ("ga", "powell") for lv in ga.levels)
+
+
+def test_combined_drr_cache_equals_rendering_both_bones(phantom, terms):
+    """Steps 2-3 reuse one bone's DRR while the other moves: same image as rendering both."""
+    from core.drr import combined_bbox, render_drr
+    trial = load_trial(phantom / "trial")
+    tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
+    reg = MultibodyRegistrar(tracker, terms, MbmbtParams())
+    cam = trial.camera("cam1").scaled(0.5)
+    Tf = read_tra(phantom / "truth" / "femur.tra")[3]
+    Tt = read_tra(phantom / "truth" / "tibia.tra")[3]
+    roi = combined_bbox(reg.bones, [Tf, Tt], cam, margin_px=4)
+    drr = reg._combined_drr(cam, roi)
+    moved = tf.perturb_about(Tt, [0.5, -0.3, 1.0, 1.0, 0.0, -0.5], tf.apply(Tt, reg.bones[1].centre_model_mm))
+    for a, b in ((Tf, Tt), (Tf, moved), (Tf, Tt)):   # the last one is served from the cache
+        ref = render_drr(reg.bones, [a, b], cam, method="splat", roi=roi)
+        got = drr(a, b)
+        assert got.max() > 0.1
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * ref.max())
+    assert not np.allclose(drr(Tf, moved), drr(Tf, Tt))
