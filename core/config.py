@@ -60,19 +60,22 @@ def tracking_config_from(section: dict, source: str = "config"):
     levels = s.pop("levels", None)
     kf_levels = s.pop("keyframe_levels", None)
     sv_levels = s.pop("single_view_levels", None)
+    mv_levels = s.pop("multi_view_levels", None)
     try:
         lv = tuple(LevelConfig(**d) for d in levels) if levels else TrackingConfig().levels
         kf = tuple(LevelConfig(**d) for d in kf_levels) if kf_levels is not None else TrackingConfig().keyframe_levels
         sv = tuple(LevelConfig(**d) for d in sv_levels) if sv_levels is not None \
             else TrackingConfig().single_view_levels
-        cfg = TrackingConfig(levels=lv, keyframe_levels=kf, single_view_levels=sv, **s)
+        mv = tuple(LevelConfig(**d) for d in mv_levels) if mv_levels is not None \
+            else TrackingConfig().multi_view_levels
+        cfg = TrackingConfig(levels=lv, keyframe_levels=kf, single_view_levels=sv, multi_view_levels=mv, **s)
     except TypeError as exc:
         raise InputError(f"{source}: bad [tracking] table: {exc}") from None
     if cfg.optimizer not in ("cmaes", "ga"):
         raise InputError(f"{source}: tracking.optimizer must be cmaes or ga, not {cfg.optimizer!r}")
     if cfg.similarity not in ("gc", "ncc"):
         raise InputError(f"{source}: tracking.similarity must be gc or ncc, not {cfg.similarity!r}")
-    check_levels(lv + kf + sv, source, cfg.similarity)
+    check_levels(lv + kf + sv + mv, source, cfg.similarity)
     return cfg
 
 

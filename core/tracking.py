@@ -93,9 +93,16 @@ class TrackingConfig:
         ``search_translation_mm`` (out-of-plane is poorly determined).
     keyframe_levels : global stages run first when the initial guess is a
         keyframe or the user's pose (wider search), before the instant's stages.
-    levels : coarse-to-fine stages run at every instant seen by several views
-        (synchronous biplane), and at single-view instants when
-        ``single_view_levels`` is empty (see :class:`LevelConfig`).
+    levels : coarse-to-fine stages (see :class:`LevelConfig`): CMA-ES (or the
+        papers' GA) at 1/4 and 1/2 resolution, Powell at full resolution; run
+        where ``multi_view_levels`` / ``single_view_levels`` are empty, at
+        single-view instants whose pixels are too coarse for a 'ray' stage,
+        and by the papers' GA schedule (``with_optimizer('ga')``).
+    multi_view_levels : stages run at instants seen by several views
+        (synchronous biplane; empty = ``levels``). Default: the CMA-ES stages
+        of ``levels``, then Gauss-Newton ('lm') at full resolution, splatting
+        then ray marching (two views condition every DOF, and Powell's 40
+        evaluations left about 0.5 deg of rotation error).
     single_view_levels : stages run at instants seen by one view (empty =
         ``levels``). Default: the coarse CMA-ES stages of ``levels``, then at
         full resolution twice a 'ray' profile along the viewing ray (the
@@ -119,6 +126,12 @@ class TrackingConfig:
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
         LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
     )
+    multi_view_levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(1.0, "lm", 22, 0.1, "splat"),
+        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
+    )
     single_view_levels: tuple[LevelConfig, ...] = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
@@ -136,8 +149,9 @@ class TrackingConfig:
     def with_optimizer(self, name: str) -> "TrackingConfig":
         """Same config with the global optimiser of the coarse stages replaced.
 
-        'ga' (the papers' schedule) also drops ``single_view_levels``, so that
-        every instant runs the GA stages of ``levels``.
+        'ga' (the papers' schedule) also drops ``single_view_levels`` and
+        ``multi_view_levels``, so that every instant runs the GA stages of
+        ``levels``.
         """
         if name not in ("cmaes", "ga"):
             raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")
@@ -145,12 +159,17 @@ class TrackingConfig:
             return tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
                          if lv.optimizer in ("cmaes", "ga") else lv for lv in levels)
         single = () if name == "ga" else swap(self.single_view_levels)
+        multi = () if name == "ga" else swap(self.multi_view_levels)
         return replace(self, optimizer=name, levels=swap(self.levels), keyframe_levels=swap(self.keyframe_levels),
-                       single_view_levels=single)
+                       single_view_levels=single, multi_view_levels=multi)
 
     def stages_for(self, n_views: int) -> tuple[LevelConfig, ...]:
         """Per-instant stages for an instant seen by ``n_views`` views."""
-        return tuple(self.single_view_levels) if n_views == 1 and self.single_view_levels else tuple(self.levels)
+        if n_views == 1 and self.single_view_levels:
+            return tuple(self.single_view_levels)
+        if n_views > 1 and self.multi_view_levels:
+            return tuple(self.multi_view_levels)
+        return tuple(self.levels)
 
     def box(self, frac: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """Search box (lower, upper) of the 6-vector increment, camera axes."""
@@ -273,7 +292,7 @@ class Tracker:
         self._fixed_cache: dict[tuple[str, int, float], FixedImage] = {}
         self._score_fn = {"gc": gradient_correlation, "ncc": ncc}[self.config.similarity]
         uses_lm = any(lv.optimizer in ("lm", "scan") for lv in self.config.levels + self.config.keyframe_levels
-                      + self.config.single_view_levels)
+                      + self.config.single_view_levels + self.config.multi_view_levels)
         if uses_lm and self.config.similarity != "gc":
             raise InputError("tracking: the 'lm' and 'scan' stages work on gradient correlation only (similarity = 'gc')")
 

@@ -18,6 +18,24 @@ from core.phantom import write_phantom
 from core.tracking import Tracker, predict_initial_pose, tracking_order
 
 
+def test_stages_by_number_of_views(tmp_path):
+    """Biplane instants run multi_view_levels, one view single_view_levels; [] or the GA give levels."""
+    from core.errors import InputError
+
+    cfg = load_tracking_config()
+    assert cfg.stages_for(2) == cfg.multi_view_levels != cfg.levels
+    assert [lv.optimizer for lv in cfg.multi_view_levels][-2:] == ["lm", "lm"]
+    assert cfg.stages_for(1) == cfg.single_view_levels
+    ga = cfg.with_optimizer("ga")
+    assert ga.stages_for(2) == ga.stages_for(1) == ga.levels
+    p = tmp_path / "c.toml"
+    p.write_text("[tracking]\nmulti_view_levels = []\n")
+    assert load_tracking_config(p).stages_for(2) == cfg.levels
+    p.write_text('[[tracking.multi_view_levels]]\nscale = 1.0\noptimizer = "lm"\ndrr_method = "voxels"\n')
+    with pytest.raises(InputError, match="drr_method"):
+        load_tracking_config(p)
+
+
 @pytest.fixture(scope="module")
 def phantoms(tmp_path_factory):
     root = tmp_path_factory.mktemp("track_phantoms")
