@@ -473,7 +473,8 @@ def _splat_kernel(pts, w, P, K, offsets, u0, v0, u1, v1, bufs):
                     py = pts[i, 1]
                     pz = pts[i, 2]
                     z = m20 * px + m21 * py + m22 * pz + m23 + o2
-                    iz = np.float32(1.0) / z
+                    zc = max(z, np.float32(1e-6))          # at or behind the source: weight 0, no inf
+                    iz = np.float32(1.0) / zc
                     U[i - b0] = (m00 * px + m01 * py + m02 * pz + m03 + o0) * iz - fu0
                     V[i - b0] = (m10 * px + m11 * py + m12 * pz + m13 + o1) * iz - fv0
                     Wt[i - b0] = w[i] * fxfy * iz * iz if z > 1e-6 else np.float32(0.0)
