@@ -89,8 +89,12 @@ def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, conf
     s1 = joint(steps["step1"]["femur"], steps["step1"]["tibia"], A, trial.side)
     mb = joint(poses["femur"], poses["tibia"], A, trial.side)
     per_instant = secs["femur"] + secs["tibia"]
+    cam = trial.camera(trial.cameras[0].name)
+    Ttrue = {b: read_tra(d / "truth" / f"{b}.tra") for b in ("femur", "tibia")}
+    depth = {name: {b: depth_error_mm(P[b], Ttrue[b], A[b], cam) for b in ("femur", "tibia")}
+             for name, P in (("SbMBT", Tsb), ("step 1", steps["step1"]), ("MbMBT", poses))}
     return {"sb": agreement_table(sb, ref), "step1": agreement_table(s1, ref), "mb": agreement_table(mb, ref),
-            "floor": flexion_floor(ref),
+            "floor": flexion_floor(ref), "depth": depth,
             "s_per_instant": float(np.median(per_instant)), "wall_per_instant": wall / n}
 
 
@@ -114,6 +118,13 @@ def sbmbt_poses(d: Path, trial, init, cfg, reuse: bool) -> dict:
             out[b][r.index] = r.poses[b]
     np.savez(cache, **out)
     return out
+
+
+def depth_error_mm(T_est: np.ndarray, T_true: np.ndarray, A: np.ndarray, cam) -> float:
+    """Median |error| (mm) along the camera's optical axis of the bone's ACS origin (at the knee)."""
+    o = A[:3, 3]
+    e = np.array([cam.R @ (Te[:3, :3] @ o + Te[:3, 3] - Tt[:3, :3] @ o - Tt[:3, 3]) for Te, Tt in zip(T_est, T_true)])
+    return float(np.median(np.abs(e[:, 2])))
 
 
 def flexion_floor(ref: dict) -> dict:
@@ -157,7 +168,7 @@ def main(argv=None) -> int:
     print(f"phantoms ({a.contact} contact) in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
     all_sb, all_mb, secs = [], [], []
     for motion in a.motions.split(","):
-        sb, s1, mb, floors = [], [], [], []
+        sb, s1, mb, floors, depths = [], [], [], [], []
         for k in range(a.shapes):
             r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config, contact=a.contact,
                           reuse_sbmbt=a.reuse_sbmbt)
@@ -165,6 +176,7 @@ def main(argv=None) -> int:
             s1.append(r["step1"])
             mb.append(r["mb"])
             floors.append(r["floor"])
+            depths.append(r["depth"])
             secs.append(r["wall_per_instant"])
             print(f"  {motion} shape {k}: {r['wall_per_instant']:.2f} s per instant (3 steps, wall); "
                   f"medial precision SbMBT {r['sb']['medial_mm']['precision']:.2f} -> "
@@ -174,6 +186,10 @@ def main(argv=None) -> int:
         for name, tabs in (("SbMBT", sb), ("MbMBT step 1", s1), ("MbMBT", mb)):
             print()
             print(format_table(aggregate_tables(tabs), title=f"{motion}: {name} (mean ± SD over {len(tabs)} trials)"))
+        print(f"{motion}: absolute depth error (median |error| along the optical axis at the knee, mm; "
+              "mean over trials; the kinematics above depend on the relative pose only):")
+        print("  " + "; ".join(f"{name} femur {np.mean([x[name]['femur'] for x in depths]):.2f} tibia "
+                               f"{np.mean([x[name]['tibia'] for x in depths]):.2f}" for name in depths[0]))
         print(f"{motion}: precision of the best cubic in flexion of the planted curve (mean over trials):")
         print("  " + ", ".join(f"{c} {np.mean([f[c] for f in floors]):.2f}" for c in floors[0]))
     print()

@@ -43,7 +43,7 @@ from core.drr import combined_bbox, render_drr
 from core.errors import InputError
 from core.optimize import brent_scalar, least_squares_fd, minimize
 from core.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
-from core.tracking import LevelConfig, gauss_newton_steps
+from core.tracking import LevelConfig, gauss_newton_steps, profile_peak
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
            "mbmbt_params_from_config", "step1_tracking_config"]
@@ -52,6 +52,13 @@ __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar",
 @dataclass(frozen=True)
 class MbmbtParams:
     """Parameters of MbMBT (defaults in resources/kneetrack.toml ``[mbmbt]``).
+
+    ``depth_scan_mm`` / ``depth_scan_step_mm``: after step 3 both bones are
+    moved together along the viewing ray to the peak of the full-resolution
+    similarity of their combined DRR (their relative pose is unchanged):
+    steps 2-3 run at ``scale``, whose depth is biased (1-2.5 mm on the
+    phantom); 0 turns it off, as do pixels larger than ``depth_max_pixel_mm``
+    at the knee.
 
     ``step1_levels``: stages of step 1 (single-body tracking) at every
     instant: a lighter version of the tracking default's single-view
@@ -71,6 +78,9 @@ class MbmbtParams:
     brent_range_mm: float = 15.0
     brent_xtol_mm: float = 0.05
     scale: float = 0.5
+    depth_scan_mm: float = 4.0
+    depth_scan_step_mm: float = 1.0
+    depth_max_pixel_mm: float = 0.8
     step1_levels: tuple = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
         LevelConfig(0.5, "cmaes", 80, 0.25, "splat"),
@@ -276,6 +286,36 @@ class MultibodyRegistrar:
         Tf, Tt = poses(res.x)
         return Tf, Tt, -float(res.fun)
 
+    # --- full-resolution depth of the pair --------------------------------------
+    def depth_profile(self, index: int, Tf: np.ndarray, Tt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Both bones moved by one translation along the viewing ray through the knee.
+
+        The combined splatted DRR is scored at full resolution every
+        ``depth_scan_step_mm`` within +/- ``depth_scan_mm``; the pair goes to
+        the profile's peak (:func:`core.tracking.profile_peak`). The relative
+        pose, hence the kinematics, is unchanged. Returns (Tf, Tt) in the world.
+        """
+        p = self.params
+        tr = self.tracker
+        view = tr.views_at(index)[0]
+        cam = tr.trial.camera(view)
+        c = 0.5 * (tf.apply(Tf, self.bones[0].centre_model_mm) + tf.apply(Tt, self.bones[1].centre_model_mm))
+        c_cam = cam.to_cam(c[None])[0]
+        pixel_mm = float(c_cam[2]) / (float(np.mean(cam.focal_length_px)) * tr.level_scale(view, 1.0))
+        if p.depth_scan_mm <= 0 or pixel_mm > p.depth_max_pixel_mm:
+            return Tf, Tt
+        ray_world = cam.R.T @ (c_cam / np.linalg.norm(c_cam))
+        step = max(float(p.depth_scan_step_mm), 1e-3)
+        offsets = np.arange(-float(p.depth_scan_mm), float(p.depth_scan_mm) + 0.5 * step, step)
+        fixed = tr.fixed_image(view, index, 1.0)
+        roi = combined_bbox(self.bones, [Tf, Tt], cam, margin_px=tr.config.roi_margin_px)
+        if roi is None:
+            return Tf, Tt
+        shifted = [tf.translation_pose(o * ray_world) for o in offsets]
+        scores = np.array([self._gc_sum(cam, fixed, roi, D @ Tf, D @ Tt) for D in shifted])
+        D = tf.translation_pose(profile_peak(offsets, scores, step) * ray_world)
+        return D @ Tf, D @ Tt
+
     # --- step 3 ------------------------------------------------------------------
     def model_residuals(self, T_femur_from_tibia: np.ndarray, F_lig: Sequence[Callable],
                         F_sv: Sequence[Callable]) -> np.ndarray:
@@ -453,6 +493,7 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
         for i in inst:
             t0 = time.perf_counter()
             Tf, Tt, _ = reg.step3_instant(i, step2["femur"][i], step2["tibia"][i], F_lig, F_sv)
+            Tf, Tt = reg.depth_profile(i, Tf, Tt)
             poses["femur"][i], poses["tibia"][i] = Tf, Tt
             scores["femur"][i] = tracker.similarity("femur", Tf, i, scale=params.scale, method="splat")
             scores["tibia"][i] = tracker.similarity("tibia", Tt, i, scale=params.scale, method="splat")

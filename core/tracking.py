@@ -33,7 +33,7 @@ from core.similarity import (FixedImage, gc_fixed_unit_vector, gc_unit_vectors, 
 #: Image size (px) for which the configured pyramid scales hold.
 REFERENCE_SIZE_PX = 512
 
-__all__ = ["TrackingConfig", "InstantResult", "Tracker", "predict_initial_pose",
+__all__ = ["TrackingConfig", "InstantResult", "Tracker", "predict_initial_pose", "profile_peak",
            "tracking_order", "gauss_newton_steps"]
 
 
@@ -228,6 +228,19 @@ def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str 
             T2[:3, 3] -= shift * a
         return T2
     return T1.copy()
+
+
+def profile_peak(offsets_mm: np.ndarray, scores: np.ndarray, step_mm: float) -> float:
+    """Peak (mm) of a sampled similarity profile: the best sample, moved to the vertex of a
+    quadratic through it and up to two neighbours each side (at most one step away)."""
+    k = int(np.argmax(scores))
+    lo, hi = max(k - 2, 0), min(k + 3, len(offsets_mm))
+    best = float(offsets_mm[k])
+    if hi - lo >= 3:
+        a, b, _ = np.polyfit(offsets_mm[lo:hi] - best, scores[lo:hi], 2)
+        if a < 0:
+            best += float(np.clip(-b / (2 * a), -step_mm, step_mm))
+    return best
 
 
 def gauss_newton_steps(camera, centre_world_mm: np.ndarray, box, *, single_view: bool) -> np.ndarray:
@@ -484,13 +497,7 @@ class Tracker:
         cost, _ = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
                                   max_block_px=lv.max_block_px)
         scores = np.array([-cost(np.r_[o * ray_cam, 0.0, 0.0, 0.0]) for o in offsets])
-        k = int(np.argmax(scores))
-        lo, hi = max(k - 2, 0), min(k + 3, len(offsets))
-        best = float(offsets[k])
-        if hi - lo >= 3:
-            a, b, _ = np.polyfit(offsets[lo:hi] - best, scores[lo:hi], 2)
-            if a < 0:
-                best += float(np.clip(-b / (2 * a), -step, step))
+        best = profile_peak(offsets, scores, step)
         return tf.perturb_about(T, np.r_[best * ray_cam, 0.0, 0.0, 0.0], c_world, cam.R.T)
 
     def _viewing_ray(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig):

@@ -175,3 +175,24 @@ def test_combined_drr_cache_equals_rendering_both_bones(phantom, terms):
         assert got.max() > 0.1
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5 * ref.max())
     assert not np.allclose(drr(Tf, moved), drr(Tf, Tt))
+
+
+def test_depth_profile_recovers_a_planted_shift_of_the_pair(tmp_path_factory):
+    """Both bones shifted along the ray by a planted amount come back within 0.8 mm; kinematics untouched."""
+    from dataclasses import replace
+    d = tmp_path_factory.mktemp("depth") / "ph"
+    write_phantom(d, views="ml", n_frames=2, seed=3, image_size_px=384)   # 0.6 mm pixels at the knee
+    trial = load_trial(d / "trial")
+    reg = MultibodyRegistrar(Tracker(trial, ["femur", "tibia"], load_tracking_config()), None, MbmbtParams())
+    cam = trial.camera("cam1")
+    Tf, Tt = read_tra(d / "truth" / "femur.tra")[1], read_tra(d / "truth" / "tibia.tra")[1]
+    c = 0.5 * (tf.apply(Tf, reg.bones[0].centre_model_mm) + tf.apply(Tt, reg.bones[1].centre_model_mm))
+    ray = (c - cam.source_world_mm) / np.linalg.norm(c - cam.source_world_mm)
+    for planted in (-3.0, 2.5):
+        D = tf.translation_pose(planted * ray)
+        f2, t2 = reg.depth_profile(1, D @ Tf, D @ Tt)
+        assert abs(float(ray @ (f2[:3, 3] - Tf[:3, 3]))) < 0.8, planted
+        np.testing.assert_allclose(tf.invert(f2) @ t2, tf.invert(Tf) @ Tt, atol=1e-9)
+    off = MultibodyRegistrar(reg.tracker, None, replace(MbmbtParams(), depth_scan_mm=0.0))
+    D = tf.translation_pose(2.5 * ray)
+    np.testing.assert_array_equal(off.depth_profile(1, D @ Tf, D @ Tt)[0], D @ Tf)
