@@ -73,6 +73,7 @@ class MbmbtParams:
     step2_max_evals: int = 48
     step3_optimizer: str = "lm"
     step3_max_evals: int = 39
+    lm_solver: str = "trf"
     search_translation_mm: float = 3.0
     search_rotation_deg: float = 3.0
     brent_range_mm: float = 15.0
@@ -100,6 +101,8 @@ def mbmbt_params_from_config(cfg: dict) -> MbmbtParams:
     d = dict(cfg)
     if "step1_levels" in d:
         d["step1_levels"] = levels_from(d["step1_levels"], "config: [mbmbt] step1_levels")
+    if d.get("lm_solver", "trf") not in ("trf", "normal"):
+        raise InputError(f"config: [mbmbt] lm_solver must be 'trf' or 'normal', not {d['lm_solver']!r}")
     try:
         return MbmbtParams(**d)
     except TypeError as exc:
@@ -273,7 +276,7 @@ class MultibodyRegistrar:
             h6 = gauss_newton_steps(cam, cf, roi, single_view=True)
             h = np.concatenate([h6, h6[[0, 1, 3, 4, 5]]])
             res = least_squares_fd(lambda x: r(*poses(x)), np.zeros(11), lower, upper, h,
-                                   max_evals=p.step2_max_evals)
+                                   max_evals=p.step2_max_evals, solver=p.lm_solver)
             Tf, Tt = poses(res.x)
             return Tf, Tt, self._gc_sum(cam, fixed, roi, Tf, Tt)
 
@@ -363,7 +366,7 @@ class MultibodyRegistrar:
 
             h6 = gauss_newton_steps(cam, cf, roi, single_view=True)
             res = least_squares_fd(resid, np.zeros(12), lower, upper, np.concatenate([h6, h6]),
-                                   max_evals=p.step3_max_evals)
+                                   max_evals=p.step3_max_evals, solver=p.lm_solver)
             Tf, Tt = poses(res.x)
             E = self.model_deviation(tf.invert(Tf) @ Tt, F_lig, F_sv)
             return Tf, Tt, hybrid_objective(self._gc_sum(cam, fixed, roi, Tf, Tt), E, n_terms, p.delta_mm)

@@ -453,7 +453,8 @@ def local(fun: Callable, x0, lower, upper, *, method: str = "powell", max_evals:
 # ----------------------------------------------------------------------------
 
 def least_squares_fd(residual: Callable[[np.ndarray], np.ndarray], x0, lower, upper, step, *,
-                     max_evals: int | None = 50, xtol: float = 1e-3, ftol: float = 1e-6) -> OptimResult:
+                     max_evals: int | None = 50, xtol: float = 1e-3, ftol: float = 1e-6,
+                     solver: str = "trf") -> OptimResult:
     """Minimise ``||residual(x)||^2`` in a box by trust-region Gauss-Newton.
 
     ``scipy.optimize.least_squares`` (method 'trf', bounded) with a
@@ -469,6 +470,9 @@ def least_squares_fd(residual: Callable[[np.ndarray], np.ndarray], x0, lower, up
     step : (n,) finite-difference steps (> 0), caller's units.
     max_evals : budget of residual evaluations, Jacobian columns included.
     xtol, ftol : scipy's relative tolerances on the step and the cost.
+    solver : 'trf' (scipy; an SVD of the whole Jacobian per iteration) or
+        'normal' (:func:`_levenberg_marquardt_box`: the n x n normal
+        equations, for residuals much longer than n).
 
     Returns
     -------
@@ -511,6 +515,8 @@ def least_squares_fd(residual: Callable[[np.ndarray], np.ndarray], x0, lower, up
         return J
 
     n_iters, message = 0, ""
+    if solver not in ("trf", "normal"):
+        raise ValueError(f"least_squares_fd: solver must be 'trf' or 'normal', not {solver!r}")
     if P.n_free == 0:
         r_of(P.x0[free])
         return P.result(0, "no free dimension")
@@ -519,12 +525,62 @@ def least_squares_fd(residual: Callable[[np.ndarray], np.ndarray], x0, lower, up
     # least_squares needs a strictly interior start
     x0f = np.clip(x0f, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
     try:
-        res = least_squares(r_of, x0f, jac=jac, bounds=(lo, hi), method="trf", x_scale=h[free],
-                            xtol=xtol, ftol=ftol, gtol=1e-12, max_nfev=10_000)
-        n_iters, message = int(res.nfev), f"least_squares: {res.message}"
+        if solver == "normal":
+            n_iters, message = _levenberg_marquardt_box(r_of, jac, x0f, lo, hi, h[free], xtol, ftol)
+        else:
+            res = least_squares(r_of, x0f, jac=jac, bounds=(lo, hi), method="trf", x_scale=h[free],
+                                xtol=xtol, ftol=ftol, gtol=1e-12, max_nfev=10_000)
+            n_iters, message = int(res.nfev), f"least_squares: {res.message}"
     except _Stop:
         message = f"max_evals={P.max_evals} reached"
     return P.result(n_iters, message)
+
+
+def _levenberg_marquardt_box(r_of, jac, x, lo, hi, h, xtol, ftol) -> tuple[int, str]:
+    """Bounded Levenberg-Marquardt on the normal equations, in units of the steps ``h``.
+
+    Damping ``mu`` (Nielsen's update); variables at a bound whose gradient
+    points outwards are held; steps are clipped into the box. Stops on a
+    step below ``xtol * (xtol + |x / h|)`` or a relative cost decrease below
+    ``ftol``; the caller's budget raises out of ``r_of``.
+    """
+    r = r_of(x)
+    f = float(r @ r)
+    mu, nu, it = None, 2.0, 0
+    while True:
+        Js = jac(x) * h[None, :]
+        A = Js.T @ Js
+        g = Js.T @ r
+        if mu is None:
+            mu = 1e-3 * max(float(np.max(np.diag(A))), 1e-300)
+        held = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
+        fr = ~held
+        while True:
+            it += 1
+            dy = np.zeros_like(x)
+            if fr.any():
+                Af = A[np.ix_(fr, fr)] + mu * np.eye(int(fr.sum()))
+                dy[fr] = np.linalg.solve(Af, -g[fr])
+            x_new = np.clip(x + h * dy, lo, hi)
+            dy = (x_new - x) / h
+            if np.linalg.norm(dy) <= xtol * (xtol + np.linalg.norm(x / h)):
+                return it, "normal: step below xtol"
+            pred = -(2.0 * float(g @ dy) + float(dy @ A @ dy))
+            r_new = r_of(x_new)
+            f_new = float(r_new @ r_new)
+            if f_new < f:
+                rho = (f - f_new) / pred if pred > 0 else 0.0
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                converged = (f - f_new) <= ftol * f
+                x, r, f = x_new, r_new, f_new
+                if converged:
+                    return it, "normal: cost decrease below ftol"
+                break
+            mu *= nu
+            nu *= 2.0
+            if not np.isfinite(mu) or mu > 1e30:
+                return it, "normal: no decrease"
 
 
 # ----------------------------------------------------------------------------

@@ -145,6 +145,11 @@ def test_step1_levels_from_config(tmp_path):
     p.write_text('[[mbmbt.step1_levels]]\nscale = 0.5\noptimizer = "simplex"\n')
     with pytest.raises(InputError, match="step1_levels"):
         mbmbt_params_from_config(load_config(p)["mbmbt"])
+    p.write_text('[mbmbt]\nlm_solver = "normal"\n')
+    assert mbmbt_params_from_config(load_config(p)["mbmbt"]).lm_solver == "normal"
+    p.write_text('[mbmbt]\nlm_solver = "svd"\n')
+    with pytest.raises(InputError, match="lm_solver"):
+        mbmbt_params_from_config(load_config(p)["mbmbt"])
 
 
 def test_step1_follows_the_papers_ga():

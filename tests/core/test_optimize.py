@@ -172,8 +172,12 @@ def test_callback_stops_early(method):
     assert all(b >= a for (_, a), (_, b) in zip(seen[1:], seen[:-1]))  # best never worsens
 
 
-def test_least_squares_fd_planted_minimum_and_budget():
-    from core.optimize import least_squares_fd
+@pytest.mark.parametrize("solver", ["trf", "normal"])
+def test_least_squares_fd_planted_minimum_and_budget(solver):
+    from functools import partial
+
+    from core.optimize import least_squares_fd as lsq
+    least_squares_fd = partial(lsq, solver=solver)
 
     A = np.random.default_rng(1).normal(size=(40, 6)) * W      # mixed scales, like mm / deg
     def resid(x):
@@ -192,3 +196,5 @@ def test_least_squares_fd_planted_minimum_and_budget():
     rec3 = Recorder(resid)
     r3 = least_squares_fd(rec3, np.zeros(6), LO, HI, step=np.full(6, 0.1), max_evals=9)
     assert len(rec3.xs) <= 9 and r3.fun <= float(resid(np.zeros(6)) @ resid(np.zeros(6)))
+    with pytest.raises(ValueError, match="solver"):
+        lsq(resid, np.zeros(6), LO, HI, step=np.full(6, 0.1), solver="svd")
