@@ -84,13 +84,13 @@ def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, conf
     Tsb = sbmbt_poses(d, trial, init, cfg, reuse_sbmbt)
     sh = tomllib.loads((d / "truth" / "shape.toml").read_text())
     A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
-    ref = joint(read_tra(d / "truth" / "femur.tra"), read_tra(d / "truth" / "tibia.tra"), A, trial.side)
+    Ttrue = {b: read_tra(d / "truth" / f"{b}.tra") for b in ("femur", "tibia")}
+    ref = joint(Ttrue["femur"], Ttrue["tibia"], A, trial.side)
     sb = joint(Tsb["femur"], Tsb["tibia"], A, trial.side)
     s1 = joint(steps["step1"]["femur"], steps["step1"]["tibia"], A, trial.side)
     mb = joint(poses["femur"], poses["tibia"], A, trial.side)
     per_instant = secs["femur"] + secs["tibia"]
     cam = trial.camera(trial.cameras[0].name)
-    Ttrue = {b: read_tra(d / "truth" / f"{b}.tra") for b in ("femur", "tibia")}
     depth = {name: {b: depth_error_mm(P[b], Ttrue[b], A[b], cam) for b in ("femur", "tibia")}
              for name, P in (("SbMBT", Tsb), ("step 1", steps["step1"]), ("MbMBT", poses))}
     return {"sb": agreement_table(sb, ref), "step1": agreement_table(s1, ref), "mb": agreement_table(mb, ref),

@@ -303,10 +303,9 @@ class MultibodyRegistrar:
         view = tr.views_at(index)[0]
         cam = tr.trial.camera(view)
         c = 0.5 * (tf.apply(Tf, self.bones[0].centre_model_mm) + tf.apply(Tt, self.bones[1].centre_model_mm))
-        c_cam = cam.to_cam(c[None])[0]
-        pixel_mm = float(c_cam[2]) / (float(np.mean(cam.focal_length_px)) * tr.level_scale(view, 1.0))
-        if p.depth_scan_mm <= 0 or pixel_mm > p.depth_max_pixel_mm:
+        if p.depth_scan_mm <= 0 or tr.pixel_mm(view, c, 1.0) > p.depth_max_pixel_mm:
             return Tf, Tt
+        c_cam = cam.to_cam(c[None])[0]
         ray_world = cam.R.T @ (c_cam / np.linalg.norm(c_cam))
         step = max(float(p.depth_scan_step_mm), 1e-3)
         offsets = np.arange(-float(p.depth_scan_mm), float(p.depth_scan_mm) + 0.5 * step, step)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import median_filter
+from scipy.spatial.transform import Rotation
 
 from core import transforms as tf
 
@@ -87,9 +88,9 @@ def _pose_jumps(T: np.ndarray, centre_model_mm: np.ndarray) -> tuple[np.ndarray,
         jm[i] = float(np.linalg.norm(c[i] - 0.5 * (c[i - 1] + c[i + 1])))
         # rotation: half of the step from i-1 to i+1, compared with where i is
         D = T[i + 1][:3, :3] @ T[i - 1][:3, :3].T
-        half = tf.rotation_from_rotvec_rad(0.5 * _rotvec(D))
+        half = tf.rotation_from_rotvec_rad(0.5 * Rotation.from_matrix(D).as_rotvec())
         mid = half @ T[i - 1][:3, :3]
-        jd[i] = float(np.degrees(_angle(T[i][:3, :3] @ mid.T)))
+        jd[i] = tf.rotation_angle_deg(T[i][:3, :3] @ mid.T)
     return jm, jd
 
 
@@ -98,15 +99,6 @@ def _local_max(x: np.ndarray, i: int) -> bool:
     if not np.isfinite(x[i]):
         return False
     return all(not (0 <= j < len(x)) or not np.isfinite(x[j]) or x[i] >= x[j] for j in (i - 1, i + 1))
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-    return Rotation.from_matrix(R).as_rotvec()
-
-
-def _angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def suspect_instants(scores: dict, poses: dict, centres_model_mm: dict | None = None,

@@ -513,8 +513,13 @@ class Tracker:
         c_cam = cam.to_cam(c_world[None])[0]
         step = max(float(lv.scan_step_mm), 1e-3)
         offsets = np.arange(-float(lv.scan_mm), float(lv.scan_mm) + 0.5 * step, step)
-        pixel_mm = float(c_cam[2]) / (float(np.mean(cam.focal_length_px)) * self.level_scale(view, lv.scale))
-        return cam, c_world, c_cam / np.linalg.norm(c_cam), offsets, pixel_mm
+        return cam, c_world, c_cam / np.linalg.norm(c_cam), offsets, self.pixel_mm(view, c_world, lv.scale)
+
+    def pixel_mm(self, view: str, point_world_mm: np.ndarray, scale: float) -> float:
+        """Size (mm) of one pixel of ``view`` at pyramid ``scale``, at the depth of a world point."""
+        cam = self.trial.camera(view)
+        z_mm = float(cam.to_cam(np.asarray(point_world_mm, float)[None])[0, 2])
+        return z_mm / (float(np.mean(cam.focal_length_px)) * self.level_scale(view, scale))
 
     def _hold_axis(self, index: int) -> np.ndarray | None:
         """Optical axis of a single-view instant (not extrapolated), None with several views."""
