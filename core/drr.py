@@ -16,9 +16,10 @@ Two renderers with one signature (:func:`render_drr`):
   its ``mu * voxel_volume`` deposited bilinearly, divided by the pixel footprint
   area at its depth, so the image approximates the same line integral. A coarser
   copy of the point list (2x, 4x blocks) is used when its blocks still project
-  to <= 0.75 px; at full resolution voxel pairs merged along the grid axis nearest
-  to the rays halve the work when the pair projects < 0.5 px apart; voxels
-  projecting larger than 1 px are supersampled (2-4 per in-plane axis).
+  to <= 0.75 px; blocks are then lengthened along the grid axis nearest to the
+  rays (runs of 2-8 voxels, which barely change line integrals) while a run's
+  end voxels project < 0.5 px apart; voxels projecting larger than 1 px are
+  supersampled (2-4 per in-plane axis).
 
 Frames: the bone's volume is in its model frame (``Volume.T_model_from_voxel``);
 a pose is ``T_world_from_model``; the camera maps world to pixels
@@ -51,6 +52,10 @@ DRR_METHODS = ("raymarch", "splat")
 _N_SPLAT_CHUNKS = 4
 #: Splatting supersamples voxels that project to more than this many pixels.
 _SPLAT_MAX_FOOTPRINT_PX = 1.0
+#: Splatting merges voxels along the grid axis nearest to the rays into runs of up to this many
+#: voxels, while a run's end voxels project at most _SPLAT_MAX_RUN_SPREAD_PX apart.
+_SPLAT_MAX_RUN = 16
+_SPLAT_MAX_RUN_SPREAD_PX = 0.5
 #: Splatting (and ray marching) pick the coarsest block level whose blocks project to <= this many pixels.
 _SPLAT_MAX_BLOCK_PX = 0.75
 #: Unit (mm) of the ray marcher's empty-space skip distances (uint16).
@@ -96,8 +101,8 @@ class DrrBone:
     splat_levels : splat point lists of 1x1x1, 2x2x2, 4x4x4 voxel blocks
         (positions = attenuation-weighted centroids in model mm, weights =
         mu * volume in mm^2).
-    splat_pairs : point lists of voxel pairs merged along i, j and k (used when
-        that axis is nearly along the rays).
+    block_cache : point lists of longer blocks (runs along the grid axis
+        nearest to the rays), built on first use by :meth:`block_points`.
     ray_levels : ray-marching volumes: ``mu_per_mm`` itself, then 2x2x2 and
         4x4x4 block means (for coarse pyramid levels), each with its
         empty-space skip field.
@@ -113,7 +118,7 @@ class DrrBone:
     step_mm: float
     n_voxels: int
     splat_levels: list = field(default_factory=list, repr=False)
-    splat_pairs: list = field(default_factory=list, repr=False)
+    block_cache: dict = field(default_factory=dict, repr=False, compare=False)
     ray_levels: list = field(default_factory=list, repr=False)
     _offset_cache: dict = field(default_factory=dict, repr=False, compare=False)
     name: str = ""
@@ -158,14 +163,27 @@ class DrrBone:
         corners_ijk = np.array([[i, j, k] for i in (0, n[0]) for j in (0, n[1]) for k in (0, n[2])], float)
         bbox = corners_ijk @ T[:3, :3].T + T[:3, 3]
 
-        levels, pairs = _build_splat_levels(mu_pad, T, n_splat_levels)
+        levels = _build_splat_levels(mu_pad, T, n_splat_levels)
         w0 = levels[0].weight_mm3.astype(np.float64)
         centre = (levels[0].pts_model_mm.astype(np.float64) * w0[:, None]).sum(0) / w0.sum()
         return cls(mu_per_mm=mu_pad, T_model_from_voxel=T, T_voxel_from_model=np.linalg.inv(T),
                    spacing_mm=spacing, centre_model_mm=centre, bbox_model_mm=bbox,
                    step_mm=0.5 * float(spacing.min()), n_voxels=int(len(nz[0])),
-                   splat_levels=levels, splat_pairs=pairs,
+                   splat_levels=levels,
                    ray_levels=_build_ray_levels(mu_pad, T, n_splat_levels), name=name)
+
+    def block_points(self, f: tuple[int, int, int]) -> "_SplatLevel":
+        """Splat points of ``f[0] x f[1] x f[2]`` voxel blocks (cached; cubic ones are ``splat_levels``)."""
+        f = tuple(int(x) for x in f)
+        if f[0] == f[1] == f[2]:
+            k = int(round(math.log2(f[0])))
+            if 2 ** k == f[0] and k < len(self.splat_levels):
+                return self.splat_levels[k]
+        lev = self.block_cache.get(f)
+        if lev is None:
+            lev = _block_points(self.mu_per_mm, self.T_model_from_voxel, f)
+            self.block_cache[f] = lev
+        return lev
 
 
 def _skip_field(mu_pad: np.ndarray, A_model_from_voxel: np.ndarray) -> np.ndarray:
@@ -256,16 +274,14 @@ def _block_points(mu_pad: np.ndarray, T_model_from_voxel: np.ndarray, f: tuple[i
 
 
 def _build_splat_levels(mu_pad: np.ndarray, T_model_from_voxel: np.ndarray, n_levels: int):
-    """Cubic block levels (factors 1, 2, 4, ...) and pair-merged lists along i, j, k."""
+    """Cubic block levels (factors 1, 2, 4, ...)."""
     levels = [_block_points(mu_pad, T_model_from_voxel, (1, 1, 1))]
     for lev in range(1, max(1, n_levels)):
         f = 2 ** lev
         if min(mu_pad.shape) < 2 * f:
             break
         levels.append(_block_points(mu_pad, T_model_from_voxel, (f, f, f)))
-    pairs = [_block_points(mu_pad, T_model_from_voxel, tuple(2 if b == a else 1 for b in range(3)))
-             for a in range(3)]
-    return levels, pairs
+    return levels
 
 
 # --------------------------------------------------------------------------- boxes
@@ -571,13 +587,14 @@ def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample,
                   max_block_px: float = _SPLAT_MAX_BLOCK_PX):
     """Pick the splat point list and the sub-voxel offsets for this view.
 
-    * The coarsest cubic block level whose blocks project to <=
-      ``_SPLAT_MAX_BLOCK_PX`` (0.75 px: coarser blocks bias the tracking at
-      coarse pyramid levels, measured on the phantom).
-    * At full resolution, voxel pairs merged along the grid axis closest to the
-      viewing direction are used when the two voxel centres of a pair project
-      less than 0.5 px apart (merging along the ray barely changes line
-      integrals): half the points.
+    * The coarsest cubic block size ``c`` (1, 2, 4 voxels) whose blocks project
+      to <= ``max_block_px`` (default 0.75 px: coarser blocks bias the tracking
+      at coarse pyramid levels, measured on the phantom).
+    * The blocks are lengthened along the grid axis closest to the viewing
+      direction to runs of ``g`` voxels (2, 4, 8, 16 >= c) while the run's end
+      voxels project less than ``_SPLAT_MAX_RUN_SPREAD_PX`` (0.5 px) apart
+      anywhere in the bone's box (the run's tilt against the rays plus the
+      rays' divergence): merging along the rays barely changes line integrals.
     * Voxels projecting larger than ``_SPLAT_MAX_FOOTPRINT_PX`` (1 px) are
       supersampled by ``ns x ns`` sub-points over the two grid axes most
       perpendicular to the view.
@@ -595,17 +612,28 @@ def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample,
     sin = float(np.sqrt(max(0.0, 1.0 - float(cos[a]) ** 2)))
 
     levels = bone.splat_levels
-    lev = levels[0]
-    for cand in levels[1:]:
-        if cand.voxel_size_mm * px_per_mm <= max_block_px:
-            lev = cand
-    full_res = lev is levels[0]
-    if full_res and bone.splat_pairs and sp[a] * sin * px_per_mm <= 0.5:
-        lev = bone.splat_pairs[a]
+    k = 0
+    for i in range(1, len(levels)):
+        if levels[i].voxel_size_mm * px_per_mm <= max_block_px:
+            k = i
+    c = 2 ** k
+    corners = bone.bbox_model_mm @ R.T + T_cm[:3, 3]
+    zc = np.maximum(corners[:, 2], 1e-6)
+    rho = float(np.sqrt(corners[:, 0] ** 2 + corners[:, 1] ** 2).max() / zc.min())
+    spread_px_per_voxel = float(sp[a]) * px_per_mm * (sin + rho)
+    g = c
+    while 2 * g <= _SPLAT_MAX_RUN and (2 * g - 1) * spread_px_per_voxel <= _SPLAT_MAX_RUN_SPREAD_PX:
+        g *= 2
+    if g == c:
+        lev = levels[k]
+    else:
+        f = [c, c, c]
+        f[a] = g
+        lev = bone.block_points(tuple(f))
     inplane = (0, 1, 2)[:a] + (0, 1, 2)[a + 1:]
     if supersample is not None:
         ns = int(max(1, supersample))
-    elif full_res:
+    elif k == 0:
         fp_px = float(max(sp[inplane[0]], sp[inplane[1]])) * px_per_mm
         ns = int(min(max(int(np.ceil(fp_px / _SPLAT_MAX_FOOTPRINT_PX - 1e-9)), 1), 4))
     else:
