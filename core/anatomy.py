@@ -42,6 +42,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 from scipy.optimize import least_squares
 
 from core.errors import InputError
@@ -97,6 +98,36 @@ def _width_2d(pts, axis):
     return float(s.max() - s.min())
 
 
+@njit(cache=True)
+def _component_labels(n, pairs):
+    """Connected-component root (n,) of a graph given as an (E, 2) edge list (union-find).
+
+    scipy's ``connected_components`` first sorts the edges into a CSR matrix,
+    which cost 10x the neighbour search on ~400k edges per slice.
+    """
+    parent = np.arange(n)
+    for e in range(pairs.shape[0]):
+        a = pairs[e, 0]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        b = pairs[e, 1]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            if a < b:
+                parent[b] = a
+            else:
+                parent[a] = b
+    for i in range(n):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        parent[i] = r
+    return parent
+
+
 def _main_cluster_centroid(pts, w, ax):
     """Area-weighted centroid of the largest connected cluster of a slice's points.
 
@@ -104,15 +135,12 @@ def _main_cluster_centroid(pts, w, ax):
     ⟂ ``ax``; clusters by single linkage at 5 mm in the slice plane. Returns
     ``(centroid (3,), cluster area)``.
     """
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
     q = pts - (pts @ ax)[:, None] * ax
     pairs = cKDTree(q).query_pairs(5.0, output_type="ndarray")
     if len(pairs) == 0:
         return (w[:, None] * pts).sum(0) / w.sum(), w.sum()
-    import scipy.sparse as sp
-    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(q), len(q)))
-    _, lab = connected_components(G, directed=False)
+    lab = _component_labels(len(q), pairs)
     big = lab == np.argmax(np.bincount(lab, weights=w))
     return (w[big, None] * pts[big]).sum(0) / w[big].sum(), w[big].sum()
 

@@ -66,6 +66,9 @@ class MbmbtParams:
     a full-resolution ray profile for the depth; where pixels are too coarse
     for it, when empty, or with the papers' GA (tracking optimizer 'ga'),
     the tracking config's ``levels`` (the papers' single-body registration).
+
+    ``processes``: 2 (default) lets a helper process take half of the work
+    (:func:`run_mbmbt`); 1 runs everything in this process.
     """
 
     delta_mm: float = 1.0
@@ -82,6 +85,7 @@ class MbmbtParams:
     depth_scan_mm: float = 4.0
     depth_scan_step_mm: float = 1.0
     depth_max_pixel_mm: float = 0.8
+    processes: int = 2
     step1_levels: tuple = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
         LevelConfig(0.5, "cmaes", 80, 0.25, "splat"),
@@ -420,16 +424,90 @@ def step1_tracking_config(cfg, params: MbmbtParams):
     return replace(cfg, single_view_levels=step1)
 
 
+# --- per-step work, run in this process or the helper process -------------------------
+def _track(tracker, emit, *, bones, init, instants, keyframes) -> None:
+    """Step 1 of ``bones``: emit (index, {bone: T}, {bone: seconds}) per instant."""
+    gen = tracker.track({b: init[b] for b in bones}, instants, bones=bones, keyframes=keyframes)
+    try:
+        for r in gen:
+            emit(("step 1", r.index, r.poses, r.seconds))
+    finally:
+        gen.close()
+
+
+def _step2(reg: "MultibodyRegistrar", emit, *, items) -> None:
+    """Step 2 of ``items`` [(index, Tf1, Tt1, L_target)]: emit (index, Tf, Tt, seconds)."""
+    for i, Tf1, Tt1, L in items:
+        t0 = time.perf_counter()
+        Tf, Tt, _ = reg.step2_instant(i, Tf1, Tt1, L)
+        emit(("step 2", i, (Tf, Tt), time.perf_counter() - t0))
+
+
+def _step3(reg: "MultibodyRegistrar", emit, *, items, F_lig, F_sv) -> None:
+    """Step 3 and the depth profile of ``items`` [(index, Tf2, Tt2)]: emit (index, (Tf, Tt, sf, st), s)."""
+    tr, s = reg.tracker, reg.params.scale
+    for i, Tf2, Tt2 in items:
+        t0 = time.perf_counter()
+        Tf, Tt, _ = reg.step3_instant(i, Tf2, Tt2, F_lig, F_sv)
+        Tf, Tt = reg.depth_profile(i, Tf, Tt)
+        sf = tr.similarity("femur", Tf, i, scale=s, method="splat")
+        st = tr.similarity("tibia", Tt, i, scale=s, method="splat")
+        emit(("step 3", i, (Tf, Tt, sf, st), time.perf_counter() - t0))
+
+
+def helper_setup(state: dict, emit, *, trial_path, cfg, params) -> None:
+    """Helper-process task: load the trial and build its step-1 Tracker (see :mod:`core.helper_process`)."""
+    from core.io.trial import load_trial
+    from core.tracking import Tracker
+    state["tracker"] = Tracker(load_trial(trial_path), ["femur", "tibia"], cfg)
+    state["params"] = params
+
+
+def helper_model(state: dict, emit, *, model) -> None:
+    """Helper-process task: the subject's knee model for steps 2-3."""
+    state["reg"] = MultibodyRegistrar(state["tracker"], KneeTerms(model), state["params"])
+
+
+def helper_track(state: dict, emit, **kw) -> None:
+    _track(state["tracker"], emit, **kw)
+
+
+def helper_step2(state: dict, emit, **kw) -> None:
+    _step2(state["reg"], emit, **kw)
+
+
+def helper_step3(state: dict, emit, **kw) -> None:
+    _step3(state["reg"], emit, **kw)
+
+
+def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
+    """A :class:`core.helper_process.HelperProcess` set up for this trial, or None (one process)."""
+    import os
+    if params.processes < 2 or n_instants < 4 or (os.cpu_count() or 1) < 2:
+        return None
+    from core.helper_process import HelperProcess
+    h = HelperProcess()
+    h.submit("core.mbmbt:helper_setup", trial_path=str(trial.path), cfg=cfg, params=params)
+    return h
+
+
 def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None, config_path=None,
               model=None, ratio_model="default"):
     """Run the three MbMBT steps over ``instants`` of a single-plane trial.
 
+    With ``[mbmbt] processes = 2`` (default) a helper process
+    (:mod:`core.helper_process`) takes half of the work: the tibia's step 1
+    while this process tracks the femur, then every other instant of steps 2
+    and 3; each process runs its numba kernels on one thread. The results are
+    the same as in one process (``processes = 1``).
+
     Returns (poses, scores, seconds, steps, interrupted) in the shape
     :func:`core.pipeline.run_tracking` writes: poses[bone] (N, 4, 4), scores
-    (final GC mean per bone), seconds per instant per bone (the three steps'
-    time split evenly between the bones), steps = {'step1': ..., 'step2': ...}.
+    (final GC mean per bone), seconds per instant per bone (steps 2-3's time
+    split evenly between the bones), steps = {'step1': ..., 'step2': ...}.
     """
     from core.config import load_config
+    from core.helper_process import numba_threads
     from core.tracking import Tracker
 
     if len(trial.cameras) != 1:
@@ -442,14 +520,10 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     inst = sorted(set(int(i) for i in instants))
     cfg = step1_tracking_config(cfg, params)
     tracker = Tracker(trial, ["femur", "tibia"], cfg)
-    if model is None:
-        from core.kneemodel import knee_model_for_trial
-        model = knee_model_for_trial(trial)
-    terms = KneeTerms(model)
-    if ratio_model == "default":
-        from core.kneemodel import default_ratio_model
-        ratio_model = default_ratio_model()
-    reg = MultibodyRegistrar(tracker, terms, params)
+    init = {b: np.array(init[b], dtype=float).reshape(-1, 4, 4) for b in ("femur", "tibia")}
+    init = {b: np.concatenate([P, np.full((max(0, n - len(P)), 4, 4), np.nan)])[:n] for b, P in init.items()}
+    keyframes = sorted(set.intersection(*[set(np.flatnonzero(np.all(np.isfinite(P.reshape(n, 16)), axis=1)).tolist())
+                                          for P in init.values()]))
 
     poses = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
     step1 = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
@@ -458,55 +532,87 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     secs = {b: np.full(n, 0.0) for b in ("femur", "tibia")}
     interrupted = False
     bar = progress(3 * len(inst), "mbmbt") if progress else None
+
+    def record(item) -> None:
+        step, i, res, dt = item
+        if step == "step 1":
+            for b in res:
+                step1[b][i] = res[b]
+                secs[b][i] += dt[b]
+        elif step == "step 2":
+            step2["femur"][i], step2["tibia"][i] = res
+        else:
+            poses["femur"][i], poses["tibia"][i], scores["femur"][i], scores["tibia"][i] = res
+        if step != "step 1":
+            for b in ("femur", "tibia"):
+                secs[b][i] += dt / 2
+        if bar:
+            bar.update(f"{step}, instant {i}")
+
+    helper = _start_helper(trial, cfg, params, len(inst))
+    finished = False
     try:
-        gen = tracker.track({b: init[b] for b in ("femur", "tibia")}, inst)
-        try:
-            for r in gen:
-                for b in ("femur", "tibia"):
-                    step1[b][r.index] = r.poses[b]
-                    secs[b][r.index] += r.seconds[b]
-                if bar:
-                    bar.update(f"step 1, instant {r.index}")
-        finally:
-            gen.close()
-        Tf1, Tt1 = step1["femur"][inst], step1["tibia"][inst]
-        T_ft1 = np.array([tf.invert(a) @ b for a, b in zip(Tf1, Tt1)])
-        L_target = predict_target_lengths(terms, ratio_model, T_ft1)
-        flex2, L2s, SV2 = [], [], []
-        for k, i in enumerate(inst):
-            t0 = time.perf_counter()
-            Tf, Tt, _ = reg.step2_instant(i, Tf1[k], Tt1[k], L_target[k])
-            step2["femur"][i], step2["tibia"][i] = Tf, Tt
-            T_ft = tf.invert(Tf) @ Tt
-            L, _, SV = terms.terms(T_ft)
-            flex2.append(terms.flexion_deg(T_ft))
-            L2s.append(L)
-            SV2.append(SV)
-            dt = time.perf_counter() - t0
-            for b in ("femur", "tibia"):
-                secs[b][i] += dt / 2
-            if bar:
-                bar.update(f"step 2, instant {i}")
-        from core.kneemodel import fit_flexion_polynomial
-        flex2, L2s, SV2 = np.array(flex2), np.array(L2s), np.array(SV2)
-        order = 3 if len(inst) >= 6 else max(0, len(inst) - 2)
-        F_lig = [fit_flexion_polynomial(flex2, L2s[:, j], order=order) for j in range(L2s.shape[1])]
-        F_sv = [fit_flexion_polynomial(flex2, SV2[:, j], order=order) for j in range(SV2.shape[1])]
-        for i in inst:
-            t0 = time.perf_counter()
-            Tf, Tt, _ = reg.step3_instant(i, step2["femur"][i], step2["tibia"][i], F_lig, F_sv)
-            Tf, Tt = reg.depth_profile(i, Tf, Tt)
-            poses["femur"][i], poses["tibia"][i] = Tf, Tt
-            scores["femur"][i] = tracker.similarity("femur", Tf, i, scale=params.scale, method="splat")
-            scores["tibia"][i] = tracker.similarity("tibia", Tt, i, scale=params.scale, method="splat")
-            dt = time.perf_counter() - t0
-            for b in ("femur", "tibia"):
-                secs[b][i] += dt / 2
-            if bar:
-                bar.update(f"step 3, instant {i}")
+        with numba_threads(1 if helper else None):
+            pump = helper.pump if helper else (lambda on_item: None)
+
+            def local(item):
+                record(item)
+                pump(record)
+
+            if helper:
+                helper.submit("core.mbmbt:helper_track", bones=["tibia"], init={"tibia": init["tibia"]},
+                              instants=inst, keyframes=keyframes)
+            if model is None:  # built while the helper starts and tracks the tibia
+                from core.kneemodel import knee_model_for_trial
+                model = knee_model_for_trial(trial)
+            if helper:
+                helper.submit("core.mbmbt:helper_model", model=model)
+            _track(tracker, local, bones=["femur"] if helper else ["femur", "tibia"], init=init,
+                   instants=inst, keyframes=keyframes)
+            if helper:
+                helper.wait(on_item=record)
+            terms = KneeTerms(model)
+            if ratio_model == "default":
+                from core.kneemodel import default_ratio_model
+                ratio_model = default_ratio_model()
+            reg = MultibodyRegistrar(tracker, terms, params)
+
+            Tf1, Tt1 = step1["femur"][inst], step1["tibia"][inst]
+            T_ft1 = np.array([tf.invert(a) @ b for a, b in zip(Tf1, Tt1)])
+            L_target = predict_target_lengths(terms, ratio_model, T_ft1)
+            items = [(i, Tf1[k], Tt1[k], L_target[k]) for k, i in enumerate(inst)]
+            mine = items[0::2] if helper else items
+            if helper:
+                helper.submit("core.mbmbt:helper_step2", items=items[1::2])
+            _step2(reg, local, items=mine)
+            if helper:
+                helper.wait(on_item=record)
+
+            from core.kneemodel import fit_flexion_polynomial
+            flex2, L2s, SV2 = [], [], []
+            for i in inst:
+                T_ft = tf.invert(step2["femur"][i]) @ step2["tibia"][i]
+                L, _, SV = terms.terms(T_ft)
+                flex2.append(terms.flexion_deg(T_ft))
+                L2s.append(L)
+                SV2.append(SV)
+            flex2, L2s, SV2 = np.array(flex2), np.array(L2s), np.array(SV2)
+            order = 3 if len(inst) >= 6 else max(0, len(inst) - 2)
+            F_lig = [fit_flexion_polynomial(flex2, L2s[:, j], order=order) for j in range(L2s.shape[1])]
+            F_sv = [fit_flexion_polynomial(flex2, SV2[:, j], order=order) for j in range(SV2.shape[1])]
+            items = [(i, step2["femur"][i], step2["tibia"][i]) for i in inst]
+            mine = items[0::2] if helper else items
+            if helper:
+                helper.submit("core.mbmbt:helper_step3", items=items[1::2], F_lig=F_lig, F_sv=F_sv)
+            _step3(reg, local, items=mine, F_lig=F_lig, F_sv=F_sv)
+            if helper:
+                helper.wait(on_item=record)
+        finished = True
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        if helper:
+            helper.close(kill=not finished)
         if bar:
             bar.close()
     return poses, scores, secs, {"step1": step1, "step2": step2}, interrupted

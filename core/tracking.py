@@ -538,7 +538,8 @@ class Tracker:
         return {b: self.register_bone(b, index, T_init[b]) for b in self.bones if b in T_init}
 
     def track(self, init_poses: dict[str, np.ndarray], instants: Sequence[int] | None = None, *,
-              direction: str = "auto") -> Iterator[InstantResult]:
+              direction: str = "auto", bones: Sequence[str] | None = None,
+              keyframes: Sequence[int] | None = None) -> Iterator[InstantResult]:
         """Track the bones over ``instants`` (default: the whole timeline).
 
         Parameters
@@ -548,6 +549,11 @@ class Tracker:
         direction : 'auto' (forward from the first keyframe, then backward before
             it), 'forward' or 'backward' (from the first / last instant given,
             predicting from the previous instant).
+        bones : the bones to track (default: the tracker's); each bone's chain
+            is independent of the others', so bones can be tracked apart.
+        keyframes : the keyframe instants (default: where every bone tracked
+            has an initial pose); give them to track bones apart with the
+            keyframes of tracking them together.
 
         Yields
         ------
@@ -560,7 +566,11 @@ class Tracker:
                 raise InputError(f"instant {i} outside the timeline (0..{n - 1})")
         work = {}
         key_sets = []
-        for b in self.bones:
+        names = self.bones if bones is None else [str(b) for b in bones]
+        for b in names:
+            if b not in self.bones:
+                raise InputError(f"bone {b!r} is not tracked here (tracker bones: {', '.join(self.bones)})")
+        for b in names:
             if b not in init_poses:
                 raise InputError(f"no initial guess for bone {b}")
             P = np.array(init_poses[b], dtype=float).reshape(-1, 4, 4)
@@ -568,7 +578,10 @@ class Tracker:
                 P = np.concatenate([P, np.full((n - len(P), 4, 4), np.nan)])
             work[b] = P
             key_sets.append(set(np.flatnonzero(np.all(np.isfinite(P.reshape(n, 16)), axis=1)).tolist()))
-        keyframes = sorted(set.intersection(*key_sets)) if key_sets else []
+        if keyframes is None:
+            keyframes = sorted(set.intersection(*key_sets)) if key_sets else []
+        else:
+            keyframes = sorted(set(int(k) for k in keyframes))
         if direction == "auto":
             order = tracking_order(n, keyframes, instants)
         elif direction == "forward":
@@ -578,13 +591,15 @@ class Tracker:
         else:
             raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
         keyset = set(keyframes)
-        est = {b: np.full((n, 4, 4), np.nan) for b in self.bones}
+        est = {b: np.full((n, 4, 4), np.nan) for b in names}
         for k, (index, step) in enumerate(order):
             first = k == 0 or order[k - 1][1] != step
             poses, scores, secs = {}, {}, {}
-            for b in self.bones:
+            for b in names:
                 if index in keyset:
                     guess = work[b][index]
+                    if not np.all(np.isfinite(guess)):
+                        raise InputError(f"keyframe {index}: no initial pose for {b}")
                 else:
                     guess = predict_initial_pose(est[b], index, step, mode=self.config.prediction,
                                                  hold_axis_world=self._hold_axis(index),

@@ -132,3 +132,19 @@ def test_landmark_frames_toml_and_csv(tmp_path):
     bad.write_text("bone,landmark,x_mm,y_mm,z_mm\nfemur,proximal,1,2,3\n")
     with pytest.raises(InputError, match="missing"):
         load_landmark_frames(bad, side="right")
+
+
+def test_component_labels_match_scipy():
+    # union-find components of a random edge list equal scipy's connected components
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+    from core.anatomy import _component_labels
+    rng = np.random.default_rng(3)
+    n = 400
+    pairs = rng.integers(0, n, size=(300, 2))
+    lab = _component_labels(n, pairs)
+    k, ref = connected_components(sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)),
+                                  directed=False)
+    assert len(np.unique(lab)) == k
+    # same partition: a bijection between the two labelings
+    assert len(set(zip(lab.tolist(), ref.tolist()))) == k

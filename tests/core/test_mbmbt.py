@@ -69,11 +69,20 @@ def test_inner_brent_recovers_planted_offset(phantom, terms):
         assert cost < 0.05
 
 
-def test_mbmbt_reduces_out_of_plane_error(phantom):
+def _run(phantom, config_path=None):
     trial = load_trial(phantom / "trial")
     n = trial.timeline().n_instants
     init = read_init_poses(phantom / "init", ["femur", "tibia"], n)
-    poses, scores, secs, steps, interrupted = run_mbmbt(trial, init, range(n), load_tracking_config())
+    return run_mbmbt(trial, init, range(n), load_tracking_config(), config_path=config_path)
+
+
+@pytest.fixture(scope="module")
+def mbmbt_run(phantom):
+    return _run(phantom)   # default: with the helper process
+
+
+def test_mbmbt_reduces_out_of_plane_error(phantom, mbmbt_run):
+    poses, scores, secs, steps, interrupted = mbmbt_run
     assert not interrupted
     sh = tomllib.loads((phantom / "truth" / "shape.toml").read_text())
     A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
@@ -89,6 +98,17 @@ def test_mbmbt_reduces_out_of_plane_error(phantom):
     assert e_mb < 3.0  # 192 px images, 8 frames of a fast flexion
     assert all(np.all(np.isfinite(poses[b])) for b in poses)
     assert np.all(np.isfinite(scores["tibia"]))
+
+
+def test_one_process_gives_the_same_poses(phantom, mbmbt_run, tmp_path):
+    cfg = tmp_path / "p1.toml"
+    cfg.write_text("[mbmbt]\nprocesses = 1\n")
+    poses, scores, _secs, steps, _ = _run(phantom, cfg)
+    for b in ("femur", "tibia"):
+        np.testing.assert_array_equal(poses[b], mbmbt_run[0][b])
+        np.testing.assert_array_equal(steps["step1"][b], mbmbt_run[3]["step1"][b])
+        np.testing.assert_array_equal(steps["step2"][b], mbmbt_run[3]["step2"][b])
+        np.testing.assert_array_equal(scores[b], mbmbt_run[1][b])
 
 
 def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
