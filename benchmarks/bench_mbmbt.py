@@ -81,6 +81,8 @@ def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, conf
     t0 = time.perf_counter()
     poses, _scores, secs, steps, _ = run_mbmbt(trial, init, range(n), cfg, config_path=config_path)
     wall = time.perf_counter() - t0
+    np.savez(d / "mbmbt_last.npz", **{f"{k}_{b}": P[b] for k, P in (("final", poses), ("step1", steps["step1"]),
+                                                                   ("step2", steps["step2"])) for b in P})
     Tsb = sbmbt_poses(d, trial, init, cfg, reuse_sbmbt)
     sh = tomllib.loads((d / "truth" / "shape.toml").read_text())
     A = {b: np.array(sh["anatomical_frames"][b], float).reshape(4, 4) for b in ("femur", "tibia")}
@@ -180,7 +182,8 @@ def main(argv=None) -> int:
             secs.append(r["wall_per_instant"])
             print(f"  {motion} shape {k}: {r['wall_per_instant']:.2f} s per instant (3 steps, wall); "
                   f"medial precision SbMBT {r['sb']['medial_mm']['precision']:.2f} -> "
-                  f"MbMBT {r['mb']['medial_mm']['precision']:.2f} mm", flush=True)
+                  f"MbMBT {r['mb']['medial_mm']['precision']:.2f} mm; MbMBT precision "
+                  + " ".join(f"{r['mb'][c]['precision']:.2f}" for c in JC_NAMES), flush=True)
         all_sb += sb
         all_mb += mb
         for name, tabs in (("SbMBT", sb), ("MbMBT step 1", s1), ("MbMBT", mb)):
@@ -203,7 +206,8 @@ def main(argv=None) -> int:
     print(f"medial/lateral precision: SbMBT {ps.mean():.2f} mm -> MbMBT {pm.mean():.2f} mm "
           f"({100 * (1 - pm.mean() / ps.mean()):.0f} % better); MAD MbMBT "
           f"{np.mean([t['medial_mm']['MAD'] for t in all_mb]):.2f} mm")
-    print(f"seconds per instant, three steps: median {np.median(secs):.2f} (over trials)")
+    print(f"seconds per instant, three steps (wall, with the knee model and helper start): median "
+          f"{np.median(secs):.2f} (over trials)")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -121,7 +121,7 @@ def test_coarse_splat_level_agrees_with_full_resolution(bone, monkeypatch):
     import core.drr as drr_mod
     cam = _camera(64, 300.0)                               # 1 mm voxels project to 0.3 px
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
-    lev, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
+    lev, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
     # 2x2x2 blocks, lengthened along the view axis (runs)
     assert len(lev.weight_mm3) <= len(bone.splat_levels[1].weight_mm3) < bone.n_voxels / 5
     coarse = render_drr([bone], [T], cam, method="splat")
@@ -311,11 +311,11 @@ def test_runs_along_the_rays_keep_the_image(bone, W, f_px, monkeypatch):
     import core.drr as drr_mod
     cam = _camera(W, f_px)
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 2, 3, 20], [3, -4, 1000.0])
-    lev, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
+    lev, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
     assert any(lev is v for v in bone.block_cache.values())        # a run list is used here
     runs = render_drr([bone], [T], cam, method="splat")
     monkeypatch.setattr(drr_mod, "_SPLAT_MAX_RUN", 1)
-    lev1, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
+    lev1, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
     assert len(lev1.weight_mm3) > len(lev.weight_mm3)
     plain = render_drr([bone], [T], cam, method="splat")
     m = plain > 0.1 * plain.max()
