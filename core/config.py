@@ -13,7 +13,7 @@ from core.errors import InputError
 __all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from", "levels_from",
            "check_levels"]
 
-_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray")
+_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt")
 
 
 def default_config_path() -> Path:
@@ -104,6 +104,8 @@ def check_levels(levels, source: str, similarity: str = "gc") -> None:
             raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")
         if v.optimizer in ("scan", "ray") and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
             raise InputError(f"{source}: a {v.optimizer!r} stage needs scan_mm >= 0 and scan_step_mm > 0")
+        if v.optimizer == "tilt" and not (v.scan_deg >= 0 and v.scan_step_deg > 0):
+            raise InputError(f"{source}: a 'tilt' stage needs scan_deg >= 0 and scan_step_deg > 0")
         if v.optimizer == "ray" and not v.max_pixel_mm > 0:
             raise InputError(f"{source}: a 'ray' stage needs max_pixel_mm > 0")
 

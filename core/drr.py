@@ -18,7 +18,7 @@ Two renderers with one signature (:func:`render_drr`):
   copy of the point list (2x, 4x blocks) is used when its blocks still project
   to <= 0.75 px; blocks are then lengthened along the grid axis nearest to the
   rays (runs of 2-8 voxels, which barely change line integrals) while a run's
-  end voxels project < 0.5 px apart; where voxels project larger than 1 px the
+  end voxels project < 0.75 px apart; where voxels project larger than 1 px the
   image is filtered with a binomial kernel ([1 2 1] / 4 per axis up to 2 px,
   [1 4 6 4 1] / 16 above), which removes the voxel grid's moire as 2x2-4x4
   sub-points per voxel did, at a third of the cost.
@@ -62,7 +62,7 @@ _BINOMIAL_5 = np.array([1, 4, 6, 4, 1], np.float32) / np.float32(16)
 #: Splatting merges voxels along the grid axis nearest to the rays into runs of up to this many
 #: voxels, while a run's end voxels project at most _SPLAT_MAX_RUN_SPREAD_PX apart.
 _SPLAT_MAX_RUN = 16
-_SPLAT_MAX_RUN_SPREAD_PX = 0.5
+_SPLAT_MAX_RUN_SPREAD_PX = 0.75
 #: Splatting (and ray marching) pick the coarsest block level whose blocks project to <= this many pixels.
 _SPLAT_MAX_BLOCK_PX = 0.75
 #: Unit (mm) of the ray marcher's empty-space skip distances (uint16).
@@ -599,7 +599,7 @@ def _choose_splat(bone: DrrBone, T_cm: np.ndarray, camera: Camera, supersample,
       at coarse pyramid levels, measured on the phantom).
     * The blocks are lengthened along the grid axis closest to the viewing
       direction to runs of ``g`` voxels (2, 4, 8, 16 >= c) while the run's end
-      voxels project less than ``_SPLAT_MAX_RUN_SPREAD_PX`` (0.5 px) apart
+      voxels project less than ``_SPLAT_MAX_RUN_SPREAD_PX`` (0.75 px: images within 0.7 %) apart
       anywhere in the bone's box (the run's tilt against the rays plus the
       rays' divergence): merging along the rays barely changes line integrals.
     * Voxels projecting larger than ``_SPLAT_MAX_FOOTPRINT_PX`` (1 px) would be

@@ -62,8 +62,10 @@ class MbmbtParams:
 
     ``step1_levels``: stages of step 1 (single-body tracking) at every
     instant: a lighter version of the tracking default's single-view
-    schedule (steps 2-3 refine the poses, so step 1 needs less), including
-    a full-resolution ray profile for the depth; where pixels are too coarse
+    schedule (steps 2-3 refine the poses, so step 1 needs less): CMA-ES at
+    1/4 resolution, Gauss-Newton at 1/2, profiles of the two out-of-plane
+    rotations ('tilt'; steps 2-3 are local and cannot undo 2-3 deg there)
+    and a full-resolution ray profile for the depth; where pixels are too coarse
     for it, when empty, or with the papers' GA (tracking optimizer 'ga'),
     the tracking config's ``levels`` (the papers' single-body registration).
 
@@ -88,7 +90,8 @@ class MbmbtParams:
     processes: int = 2
     step1_levels: tuple = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
-        LevelConfig(0.5, "cmaes", 80, 0.25, "splat"),
+        LevelConfig(0.5, "lm", 22, 0.25, "splat"),
+        LevelConfig(0.5, "tilt", box_frac=0.25, drr_method="splat", scan_deg=4.0, scan_step_deg=1.0),
         LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
     )
 

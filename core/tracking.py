@@ -49,7 +49,8 @@ class LevelConfig:
     optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead' | 'lm' (trust-region
         Gauss-Newton on the gradient-correlation residual, forward-difference
         Jacobian with steps of about half a pixel of this level: few
-        evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``).
+        evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``) |
+        'tilt' (see ``scan_deg``).
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
@@ -62,6 +63,12 @@ class LevelConfig:
         similarity; 'ray' scores them as they are (other DOF fixed, no budget)
         and moves the bone to the vertex of a parabola through the best
         samples.
+    scan_deg, scan_step_deg : optimizer 'tilt': rotations every
+        ``scan_step_deg`` within +/- ``scan_deg`` about the camera's vertical,
+        then horizontal image axis through the bone's centre (the two
+        out-of-plane rotations, which one view fixes poorly and a local search
+        leaves 2-3 deg off where the similarity has a clear peak); the bone
+        turns to the vertex of a parabola through the best samples, per axis.
     max_pixel_mm : optimizer 'ray' only: the stage is skipped when a pixel of
         its level spans more than this at the bone's depth (coarse images: the
         profile is too flat to place the depth, and it wanders); when every
@@ -76,6 +83,8 @@ class LevelConfig:
     max_block_px: float = 0.75
     scan_mm: float = 8.0
     scan_step_mm: float = 2.0
+    scan_deg: float = 4.0
+    scan_step_deg: float = 1.0
     max_pixel_mm: float = 0.8
 
 
@@ -443,6 +452,9 @@ class Tracker:
             if lv.optimizer == "ray":
                 T = self._ray_profile(bone, T, index, lv, pad)
                 continue
+            if lv.optimizer == "tilt":
+                T = self._tilt_profile(bone, T, index, lv, pad)
+                continue
             cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
                                          max_block_px=lv.max_block_px)
             res = minimize(cost, np.zeros(6), lower, upper, method=lv.optimizer,
@@ -500,6 +512,27 @@ class Tracker:
         best = profile_peak(offsets, scores, step)
         return tf.perturb_about(T, np.r_[best * ray_cam, 0.0, 0.0, 0.0], c_world, cam.R.T)
 
+    def _tilt_profile(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig, pad: int) -> np.ndarray:
+        """A 'tilt' stage: similarity profiles of the rotation about the camera's y, then x axis.
+
+        Rotations about the image axes (through the bone's centre) turn the
+        bone out of the image plane: its silhouette changes little, and a
+        local search stops short of the similarity's peak. Each profile moves
+        the bone to its peak (:func:`profile_peak`); the result is kept only
+        if it scores at least as well as ``T``.
+        """
+        cost, pose = self._make_cost(bone, T, index, lv.scale, lv.drr_method, roi_pad_px=pad,
+                                     max_block_px=lv.max_block_px)
+        step = max(float(lv.scan_step_deg), 1e-3)
+        offsets = np.arange(-float(lv.scan_deg), float(lv.scan_deg) + 0.5 * step, step)
+        x = np.zeros(6)
+        for axis in (4, 3):
+            e = np.zeros(6)
+            e[axis] = 1.0
+            scores = np.array([-cost(x + o * e) for o in offsets])
+            x[axis] += profile_peak(offsets, scores, step)
+        return pose(x) if cost(x) <= cost(np.zeros(6)) else T
+
     def _viewing_ray(self, bone: str, T: np.ndarray, index: int, lv: LevelConfig):
         """(camera, centre_world, ray_cam (3,), offsets_mm, pixel_mm) of a 'scan' / 'ray' stage.
 
@@ -532,6 +565,22 @@ class Tracker:
         f = 0.5 * sum(cam.focal_length_px)
         d = np.linalg.norm(cam.source_world_mm) or 1000.0
         return self.config.search_translation_mm * box_frac * f / d * 1.5
+
+    def _better_guess(self, bone: str, index: int, guess: np.ndarray, est: np.ndarray, step: int) -> np.ndarray:
+        """The constant-velocity ``guess`` or the previous instant's pose, whichever scores higher.
+
+        Where the motion turns (the end of a flexion), constant velocity
+        overshoots by two frames' motion; at fast motion or low frame rates
+        that is beyond the per-instant search box and the bone is lost. One
+        coarse-level similarity per candidate (the first stage's level) decides.
+        """
+        prev = predict_initial_pose(est, index, step, mode="previous")
+        if self.config.prediction != "velocity" or prev is None or np.allclose(prev, guess, atol=1e-9):
+            return guess
+        lv = self.config.stages_for(len(self.views_at(index)))[0]
+        s_guess = self.similarity(bone, guess, index, scale=lv.scale, method=lv.drr_method)
+        s_prev = self.similarity(bone, prev, index, scale=lv.scale, method=lv.drr_method)
+        return prev if s_prev > s_guess else guess
 
     def register_instant(self, index: int, T_init: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float]]:
         """Register each bone at ``index`` from the given poses (the user's or a prediction)."""
@@ -609,6 +658,7 @@ class Tracker:
                             predict_initial_pose(work[b], index, step, mode="previous")
                     if guess is None:
                         raise InputError(f"no initial pose for {b} at instant {index}: add a keyframe")
+                    guess = self._better_guess(b, index, guess, est[b], step)
                 t0 = time.perf_counter()
                 T, s = self.register_bone(b, index, guess, wide=index in keyset or first)
                 secs[b] = time.perf_counter() - t0

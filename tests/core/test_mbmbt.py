@@ -77,11 +77,21 @@ def _run(phantom, config_path=None):
 
 
 @pytest.fixture(scope="module")
-def mbmbt_run(phantom):
-    return _run(phantom)   # default: with the helper process
+def phantom384(tmp_path_factory):
+    # 0.6 mm pixels at the knee: the default schedule runs (on 192 px, 1.25 mm pixels, step 1
+    # falls back to tracking.levels)
+    d = tmp_path_factory.mktemp("mbmbt384") / "ph"
+    write_phantom(d, views="ml", n_frames=16, seed=7, image_size_px=384)
+    return d
 
 
-def test_mbmbt_reduces_out_of_plane_error(phantom, mbmbt_run):
+@pytest.fixture(scope="module")
+def mbmbt_run(phantom384):
+    return _run(phantom384)   # default: with the helper process
+
+
+def test_mbmbt_reduces_out_of_plane_error(phantom384, mbmbt_run):
+    phantom = phantom384
     poses, scores, secs, steps, interrupted = mbmbt_run
     assert not interrupted
     sh = tomllib.loads((phantom / "truth" / "shape.toml").read_text())
@@ -94,16 +104,17 @@ def test_mbmbt_reduces_out_of_plane_error(phantom, mbmbt_run):
     e_sb = np.mean(np.abs(medial(steps["step1"]["femur"], steps["step1"]["tibia"]) - ref))
     e_mb = np.mean(np.abs(medial(poses["femur"], poses["tibia"]) - ref))
     # the medial/lateral (out-of-plane in a mediolateral view) error drops by at least 40 %
+    print(f"medial mean |error|: step 1 {e_sb:.2f} mm, MbMBT {e_mb:.2f} mm")
     assert e_mb < 0.6 * e_sb, (e_sb, e_mb)
-    assert e_mb < 3.0  # 192 px images, 8 frames of a fast flexion
+    assert e_mb < 1.0  # 384 px images, 16 frames of a 0-70-0 deg flexion
     assert all(np.all(np.isfinite(poses[b])) for b in poses)
     assert np.all(np.isfinite(scores["tibia"]))
 
 
-def test_one_process_gives_the_same_poses(phantom, mbmbt_run, tmp_path):
+def test_one_process_gives_the_same_poses(phantom384, mbmbt_run, tmp_path):
     cfg = tmp_path / "p1.toml"
     cfg.write_text("[mbmbt]\nprocesses = 1\n")
-    poses, scores, _secs, steps, _ = _run(phantom, cfg)
+    poses, scores, _secs, steps, _ = _run(phantom384, cfg)
     for b in ("femur", "tibia"):
         np.testing.assert_array_equal(poses[b], mbmbt_run[0][b])
         np.testing.assert_array_equal(steps["step1"][b], mbmbt_run[3]["step1"][b])

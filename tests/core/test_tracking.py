@@ -148,6 +148,9 @@ def test_lm_needs_gradient_correlation(tmp_path):
     p.write_text('[tracking]\n[[tracking.levels]]\nscale = 0.5\noptimizer = "simplex"\n')
     with pytest.raises(InputError, match="optimizer"):
         load_tracking_config(p)
+    p.write_text('[tracking]\n[[tracking.levels]]\nscale = 0.5\noptimizer = "tilt"\nscan_step_deg = 0\n')
+    with pytest.raises(InputError, match="'tilt' stage needs"):
+        load_tracking_config(p)
 
 
 @pytest.fixture(scope="module")
@@ -239,3 +242,38 @@ def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
         start = _offset(truth, tracker.drr_bones["tibia"].centre_model_mm, [0.0, 0.0, 2.0, 0.0, 0.0, 0.0], cam)
         T = tracker._ray_profile("tibia", start, 1, lv, pad=4)
         assert (not np.allclose(T, start)) == moved
+
+
+@pytest.mark.parametrize("bone", ["femur", "tibia"])
+def test_tilt_profile_recovers_planted_out_of_plane_rotations(ml512, bone):
+    """2.5 deg about the image's vertical axis and -2 deg about its horizontal axis: back within 0.8 deg."""
+    from core.tracking import LevelConfig
+
+    trial = load_trial(ml512 / "trial")
+    cam = trial.camera("cam1")
+    truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
+    tracker = Tracker(trial, [bone], load_tracking_config())
+    db = tracker.drr_bones[bone]
+    c = tf.apply(truth, db.centre_model_mm)
+    start = tf.perturb_about(truth, [0, 0, 0, -2.0, 2.5, 0], c, cam.R.T)
+    lv = LevelConfig(0.5, "tilt", box_frac=0.25, drr_method="splat", scan_deg=4.0, scan_step_deg=1.0)
+    T = tracker._tilt_profile(bone, start, 1, lv, pad=4)
+    e0 = pose_errors_camera(start, truth, cam, db.centre_model_mm)["rotation_deg"][0]
+    e = pose_errors_camera(T, truth, cam, db.centre_model_mm)
+    assert e0 > 3.0 and e["rotation_deg"][0] < 0.8, (e0, e)     # measured 0.67 (femur), 1/2 resolution
+    assert e["in_plane_mm"][0] < 0.1                     # turned about the bone's centre only
+
+
+def test_a_turning_motion_starts_from_the_previous_pose(ml512):
+    """Constant velocity overshooting where the motion turns: the previous pose is taken if it scores higher."""
+    trial = load_trial(ml512 / "trial")
+    truth = read_tra(ml512 / "truth" / "femur.tra")
+    tracker = Tracker(trial, ["femur"], load_tracking_config())
+    c = tracker.drr_bones["femur"].centre_model_mm
+    est = np.full((3, 4, 4), np.nan)
+    est[1] = truth[1]
+    est[0] = tf.perturb_about(truth[1], [0, 0, 0, 0, 0, -8.0], tf.apply(truth[1], c), np.eye(3))  # came from 8 deg away
+    guess = predict_initial_pose(est, 2, +1, mode="velocity")   # 8 deg further: overshoots the truth
+    assert np.allclose(tracker._better_guess("femur", 2, guess, est, +1), est[1])
+    # a guess that scores higher than the previous pose is kept
+    assert np.allclose(tracker._better_guess("femur", 2, truth[2], est, +1), truth[2])
