@@ -31,7 +31,7 @@ from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
 from core.pipeline import read_init_poses  # noqa: E402
-from core.tracking import Tracker  # noqa: E402
+from core.tracking import Tracker, track_bones  # noqa: E402
 
 BONES = ("femur", "tibia")
 
@@ -49,13 +49,15 @@ def run_case(root: Path, views: str, frames: int, size: int, seed: int, cfg) -> 
     tracker.register_instant(0, {b: init[b][0] for b in BONES})
     est = {b: np.full((n, 4, 4), np.nan) for b in BONES}
     secs = []
-    for r in tracker.track(init):
+    t0 = time.perf_counter()
+    for r in track_bones(tracker, init, range(n)):    # as `kneetrack track`: tibia in a helper process
         for b in BONES:
             est[b][r.index] = r.poses[b]
         secs.append(sum(r.seconds.values()))
+    wall = time.perf_counter() - t0
     cam = trial.camera(trial.cameras[0].name)
     res = {"views": views, "n": n, "s_per_instant_median": float(np.median(secs)),
-           "s_per_instant_max": float(np.max(secs))}
+           "s_per_instant_max": float(np.max(secs)), "wall_per_instant": wall / n}
     for b in BONES:
         mesh = trial.load_mesh(b)
         pts = surface_points_model_mm(mesh, 2000)
@@ -88,7 +90,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         r = run_case(root, views, a.frames, a.size, a.seed, cfg)
         print(f"\n== {views}: {r['n']} instants at {a.size}^2, optimiser {cfg.optimizer}; "
-              f"{r['s_per_instant_median']:.3f} s per instant (median, both bones; max {r['s_per_instant_max']:.3f}); "
+              f"{r['wall_per_instant']:.3f} s per instant (wall, two processes); per-instant time of both bones "
+              f"{r['s_per_instant_median']:.3f} (median; max {r['s_per_instant_max']:.3f}); "
               f"run {time.perf_counter() - t0:.1f} s")
         print(f"{'bone':6s} {'mmTRE':>7s} {'peak':>7s} {'succ%':>6s} {'x_mm':>6s} {'y_mm':>6s} {'z_mm':>6s} "
               f"{'rx_deg':>6s} {'ry_deg':>6s} {'rz_deg':>6s} {'inpl_mm':>8s}   (MAD, camera axes)")

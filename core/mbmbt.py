@@ -43,7 +43,7 @@ from core.drr import combined_bbox, render_drr
 from core.errors import InputError
 from core.optimize import brent_scalar, least_squares_fd, minimize
 from core.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
-from core.tracking import LevelConfig, gauss_newton_steps, profile_peak
+from core.tracking import LevelConfig, common_keyframes, gauss_newton_steps, profile_peak
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
            "mbmbt_params_from_config", "step1_tracking_config"]
@@ -525,8 +525,7 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     tracker = Tracker(trial, ["femur", "tibia"], cfg)
     init = {b: np.array(init[b], dtype=float).reshape(-1, 4, 4) for b in ("femur", "tibia")}
     init = {b: np.concatenate([P, np.full((max(0, n - len(P)), 4, 4), np.nan)])[:n] for b, P in init.items()}
-    keyframes = sorted(set.intersection(*[set(np.flatnonzero(np.all(np.isfinite(P.reshape(n, 16)), axis=1)).tolist())
-                                          for P in init.values()]))
+    keyframes = common_keyframes(init, n)
 
     poses = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
     step1 = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}

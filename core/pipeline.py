@@ -95,7 +95,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
     progress : optional factory ``progress(total, label)`` returning an object
         with ``update(text)`` and ``close()``.
     """
-    from core.tracking import Tracker
+    from core.tracking import Tracker, track_bones
 
     names = [b.name for b in trial.bones]
     bones = list(bones) if bones else names
@@ -129,7 +129,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
         secs = {b: np.full(n, np.nan) for b in bones}
         bar = progress(len(instants), "track") if progress else None
         interrupted = False
-        gen = tracker.track(init, instants)
+        gen = track_bones(tracker, init, instants)
         try:
             for res in gen:
                 for b in bones:

@@ -17,6 +17,7 @@ Long runs are generators (:meth:`Tracker.track`) yielding one
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field, replace
 from typing import Iterator, Sequence
@@ -123,6 +124,8 @@ class TrackingConfig:
         extrapolation) or 'previous'.
     roi_margin_px : margin (full-resolution px) added around the projected box.
     seed : random seed of the stochastic optimisers.
+    processes : 2 (default): :func:`track_bones` (the CLI's ``track``) tracks
+        half of the bones in a helper process; 1: all in this process.
     """
 
     optimizer: str = "cmaes"
@@ -154,6 +157,7 @@ class TrackingConfig:
     prediction: str = "velocity"
     roi_margin_px: int = 12
     seed: int = 0
+    processes: int = 2
 
     def with_optimizer(self, name: str) -> "TrackingConfig":
         """Same config with the global optimiser of the coarse stages replaced.
@@ -665,3 +669,88 @@ class Tracker:
                 est[b][index] = T
                 poses[b], scores[b] = T, s
             yield InstantResult(index, poses, scores, secs)
+
+
+# --- two processes ----------------------------------------------------------------
+def helper_setup(state: dict, emit, *, trial_path, cfg, bones) -> None:
+    """Helper-process task (:mod:`core.helper_process`): this trial's Tracker of ``bones``."""
+    from core.io.trial import load_trial
+    state["tracker"] = Tracker(load_trial(trial_path), bones, cfg)
+
+
+def helper_track(state: dict, emit, *, init, instants, bones, keyframes) -> None:
+    """Helper-process task: track ``bones``, emitting each :class:`InstantResult`."""
+    gen = state["tracker"].track(init, instants, bones=bones, keyframes=keyframes)
+    try:
+        for r in gen:
+            emit(r)
+    finally:
+        gen.close()
+
+
+def common_keyframes(init_poses: dict[str, np.ndarray], n_instants: int) -> list[int]:
+    """Instants where every bone of ``init_poses`` (bone -> (N, 4, 4), NaN = none) has a pose."""
+    sets = []
+    for P in init_poses.values():
+        P = np.asarray(P, float).reshape(-1, 4, 4)[:n_instants]
+        sets.append(set(np.flatnonzero(np.all(np.isfinite(P.reshape(len(P), 16)), axis=1)).tolist()))
+    return sorted(set.intersection(*sets)) if sets else []
+
+
+def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: Sequence[int]) -> Iterator[InstantResult]:
+    """:meth:`Tracker.track` of all the tracker's bones, in two processes where that pays.
+
+    With ``config.processes >= 2``, two or more bones and at least 4
+    instants, a helper process (:mod:`core.helper_process`, one numba thread)
+    tracks the second half of the bones while this process (one thread)
+    tracks the first half: each bone's chain is independent, and two
+    processes use the two cores better than two numba threads on one bone.
+    The poses are identical to one process. Yields one :class:`InstantResult`
+    per instant, with every bone, in this process's tracking order; closing
+    the generator (a cancel) stops the helper.
+    """
+    bones = list(tracker.bones)
+    instants = [int(i) for i in instants]
+    if tracker.config.processes < 2 or len(bones) < 2 or len(instants) < 4 or (os.cpu_count() or 1) < 2:
+        yield from tracker.track(init_poses, instants)
+        return
+    from core.helper_process import HelperProcess, numba_threads
+    n = tracker.timeline.n_instants
+    keyframes = common_keyframes({b: init_poses[b] for b in bones}, n)
+    mine, theirs = bones[:(len(bones) + 1) // 2], bones[(len(bones) + 1) // 2:]
+    got: dict[int, InstantResult] = {}
+
+    def merge(r: InstantResult) -> None:
+        g = got.setdefault(r.index, InstantResult(r.index, {}, {}, {}))
+        g.poses.update(r.poses)
+        g.scores.update(r.scores)
+        g.seconds.update(r.seconds)
+
+    def complete(i: int) -> bool:
+        return i in got and all(b in got[i].poses for b in bones)
+
+    order: list[int] = []
+    finished = False
+    h = HelperProcess()
+    try:
+        with numba_threads(1):
+            h.submit("core.tracking:helper_setup", trial_path=str(tracker.trial.path), cfg=tracker.config,
+                     bones=theirs)
+            task = h.submit("core.tracking:helper_track", init={b: init_poses[b] for b in theirs},
+                            instants=instants, bones=theirs, keyframes=keyframes)
+            gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes)
+            try:
+                for r in gen:
+                    merge(r)
+                    order.append(r.index)
+                    h.pump(merge)
+                    while order and complete(order[0]):
+                        yield got.pop(order.pop(0))
+            finally:
+                gen.close()
+            h.wait(task, on_item=merge)
+            for i in order:
+                yield got.pop(i)
+        finished = True
+    finally:
+        h.close(kill=not finished)
