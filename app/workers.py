@@ -192,8 +192,9 @@ class RegistrationRunner(QObject):
         keyframes = set(st.keyframes)
 
         def gen():
+            from core.tracking import track_bones
             tr = self.tracker()
-            for r in tr.track(init, instants, direction=direction):
+            for r in track_bones(tr, init, instants, direction=direction):   # half of the bones in a helper process
                 yield ("instant", r.index, r.poses, r.scores, r.index in keyframes)
 
         self._start(gen, len(instants), f"tracking {direction} from instant {s}")

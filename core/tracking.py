@@ -678,9 +678,9 @@ def helper_setup(state: dict, emit, *, trial_path, cfg, bones) -> None:
     state["tracker"] = Tracker(load_trial(trial_path), bones, cfg)
 
 
-def helper_track(state: dict, emit, *, init, instants, bones, keyframes) -> None:
+def helper_track(state: dict, emit, *, init, instants, bones, keyframes, direction="auto") -> None:
     """Helper-process task: track ``bones``, emitting each :class:`InstantResult`."""
-    gen = state["tracker"].track(init, instants, bones=bones, keyframes=keyframes)
+    gen = state["tracker"].track(init, instants, bones=bones, keyframes=keyframes, direction=direction)
     try:
         for r in gen:
             emit(r)
@@ -697,7 +697,8 @@ def common_keyframes(init_poses: dict[str, np.ndarray], n_instants: int) -> list
     return sorted(set.intersection(*sets)) if sets else []
 
 
-def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: Sequence[int]) -> Iterator[InstantResult]:
+def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: Sequence[int], *,
+                direction: str = "auto") -> Iterator[InstantResult]:
     """:meth:`Tracker.track` of all the tracker's bones, in two processes where that pays.
 
     With ``config.processes >= 2``, two or more bones and at least 4
@@ -705,14 +706,18 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
     tracks the second half of the bones while this process (one thread)
     tracks the first half: each bone's chain is independent, and two
     processes use the two cores better than two numba threads on one bone.
-    The poses are identical to one process. Yields one :class:`InstantResult`
+    The poses are identical to one process (``direction`` as in
+    :meth:`Tracker.track`; a trial without a file on disk stays in this
+    process: the helper loads it itself). Yields one :class:`InstantResult`
     per instant, with every bone, in this process's tracking order; closing
     the generator (a cancel) stops the helper.
     """
     bones = list(tracker.bones)
     instants = [int(i) for i in instants]
-    if tracker.config.processes < 2 or len(bones) < 2 or len(instants) < 4 or (os.cpu_count() or 1) < 2:
-        yield from tracker.track(init_poses, instants)
+    path = getattr(tracker.trial, "path", None)
+    if (tracker.config.processes < 2 or len(bones) < 2 or len(instants) < 4 or (os.cpu_count() or 1) < 2
+            or path is None or not os.path.isfile(path)):
+        yield from tracker.track(init_poses, instants, direction=direction)
         return
     from core.helper_process import HelperProcess, numba_threads
     n = tracker.timeline.n_instants
@@ -737,8 +742,8 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
             h.submit("core.tracking:helper_setup", trial_path=str(tracker.trial.path), cfg=tracker.config,
                      bones=theirs)
             task = h.submit("core.tracking:helper_track", init={b: init_poses[b] for b in theirs},
-                            instants=instants, bones=theirs, keyframes=keyframes)
-            gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes)
+                            instants=instants, bones=theirs, keyframes=keyframes, direction=direction)
+            gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes, direction=direction)
             try:
                 for r in gen:
                     merge(r)
