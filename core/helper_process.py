@@ -148,23 +148,35 @@ class HelperProcess:
         return self._results.pop(task_id)
 
     def close(self, kill: bool = False) -> None:
-        """Stop the helper: ask it to exit (or kill it), wait at most a few seconds."""
+        """Stop the helper: ask it to exit (or kill it); does not wait for its interpreter to end.
+
+        A background thread reaps it (killing it if it has not ended within
+        a few seconds): the helper's shutdown (~0.5 s) is not the caller's time.
+        """
         p = self._proc
         if p.poll() is None and not kill:
             try:
                 pickle.dump(None, p.stdin)
                 p.stdin.flush()
-                p.wait(timeout=5)
-            except (BrokenPipeError, OSError, subprocess.TimeoutExpired):
-                pass
-        if p.poll() is None:
+            except (BrokenPipeError, OSError):
+                kill = True
+        elif p.poll() is None:
+            kill = True
+        if kill and p.poll() is None:
             p.kill()
-            p.wait()
-        for f in (p.stdin, p.stdout):
+
+        def reap():
             try:
-                f.close()
-            except OSError:
-                pass
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            for f in (p.stdin, p.stdout):
+                try:
+                    f.close()
+                except OSError:
+                    pass
+        threading.Thread(target=reap, name="kneetrack-helper-reaper", daemon=True).start()
 
     def __enter__(self) -> "HelperProcess":
         return self

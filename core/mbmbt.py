@@ -522,6 +522,7 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     n = trial.timeline().n_instants
     inst = sorted(set(int(i) for i in instants))
     cfg = step1_tracking_config(cfg, params)
+    helper = _start_helper(trial, cfg, params, len(inst))   # starts while this process prepares its bones
     tracker = Tracker(trial, ["femur", "tibia"], cfg)
     init = {b: np.array(init[b], dtype=float).reshape(-1, 4, 4) for b in ("femur", "tibia")}
     init = {b: np.concatenate([P, np.full((max(0, n - len(P)), 4, 4), np.nan)])[:n] for b, P in init.items()}
@@ -551,7 +552,6 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
         if bar:
             bar.update(f"{step}, instant {i}")
 
-    helper = _start_helper(trial, cfg, params, len(inst))
     finished = False
     try:
         with numba_threads(1 if helper else None):
@@ -564,14 +564,13 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
             if helper:
                 helper.submit("core.mbmbt:helper_track", bones=["tibia"], init={"tibia": init["tibia"]},
                               instants=inst, keyframes=keyframes)
-            if model is None:  # built while the helper starts and tracks the tibia
+            _track(tracker, local, bones=["femur"] if helper else ["femur", "tibia"], init=init,
+                   instants=inst, keyframes=keyframes)
+            if model is None:  # built while the helper (started later) finishes the tibia
                 from core.kneemodel import knee_model_for_trial
                 model = knee_model_for_trial(trial)
             if helper:
                 helper.submit("core.mbmbt:helper_model", model=model)
-            _track(tracker, local, bones=["femur"] if helper else ["femur", "tibia"], init=init,
-                   instants=inst, keyframes=keyframes)
-            if helper:
                 helper.wait(on_item=record)
             terms = KneeTerms(model)
             if ratio_model == "default":

@@ -60,7 +60,14 @@ def test_leaving_on_an_exception_kills_the_helper():
             h.submit(f"{MOD}:task_store", value=[0.0])
             proc = h._proc
             raise KeyboardInterrupt
-    assert proc.poll() is not None
+    proc.wait(timeout=5)                 # killed, not waited for in close()
+    assert proc.returncode is not None
+
+
+def test_close_lets_the_helper_exit():
+    with HelperProcess() as h:
+        proc = h._proc
+    assert proc.wait(timeout=10) == 0
 
 
 def test_numba_threads_is_restored():
