@@ -10,6 +10,7 @@ atomically; existing outputs are only replaced with ``force``.
 from __future__ import annotations
 
 import io
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -30,14 +31,14 @@ class RunSummary:
     out_dir: Path
     bones: list[str]
     n_tracked: int
-    seconds_per_instant: float
+    seconds_per_instant: float        # wall time of the run over the instants tracked
     mean_score: dict[str, float]
     files: list[Path] = field(default_factory=list)
     interrupted: bool = False
 
     def lines(self) -> list[str]:
         out = [f"tracked {self.n_tracked} instant(s) of {', '.join(self.bones)} "
-               f"in {self.seconds_per_instant:.3f} s per instant"
+               f"in {self.seconds_per_instant:.3f} s per instant (wall)"
                + (" (interrupted: partial results written)" if self.interrupted else "")]
         for b, s in self.mean_score.items():
             out.append(f"  {b}: mean similarity {s:.4f}")
@@ -119,6 +120,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
     init = read_init_poses(init_dir, bones, n)
     cfg = _load_config(config_path, optimizer)
 
+    t_start = time.perf_counter()
     if method == "single":
         views = {len(tl.cameras_at(i)) for i in instants}
         if len(trial.cameras) > 1 and not tl.is_synchronous and max(views) > 1:
@@ -156,6 +158,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
     else:
         raise InputError(f"unknown method {method!r}")
 
+    wall_s = time.perf_counter() - t_start
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
     for step, step_poses in extra_steps.items():
@@ -178,7 +181,6 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
             written = export_kinematics_for_trial(trial, {b: poses[b] for b in ("femur", "tibia")}, out_dir, force=force)
             files += [Path(p) for p in (written or [])]
     tracked = [i for i in instants if all(np.isfinite(scores[b][i]) for b in bones)]
-    total_s = sum(float(np.nansum(secs[b][tracked])) for b in bones) if tracked else 0.0
-    return RunSummary(out_dir, bones, len(tracked), total_s / max(len(tracked), 1),
+    return RunSummary(out_dir, bones, len(tracked), wall_s / max(len(tracked), 1),
                       {b: float(np.nanmean(scores[b])) if tracked else float("nan") for b in bones},
                       files, interrupted)
