@@ -17,7 +17,7 @@ Two renderers with one signature (:func:`render_drr`):
   area at its depth, so the image approximates the same line integral. A coarser
   copy of the point list (2x, 4x blocks) is used when its blocks still project
   to <= 0.75 px; blocks are then lengthened along the grid axis nearest to the
-  rays (runs of 2-8 voxels, which barely change line integrals) while a run's
+  rays (runs of 2-16 voxels, which barely change line integrals) while a run's
   end voxels project < 0.75 px apart; where voxels project larger than 1 px the
   image is filtered with a binomial kernel ([1 2 1] / 4 per axis up to 2 px,
   [1 4 6 4 1] / 16 above), which removes the voxel grid's moire as 2x2-4x4
@@ -36,6 +36,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
+import cv2
 import numpy as np
 from numba import njit, prange
 
@@ -52,10 +53,10 @@ DEFAULT_THRESHOLD_HU = 150.0
 DRR_METHODS = ("raymarch", "splat")
 #: Fixed number of voxel chunks (per-chunk image buffers) used by splatting.
 _N_SPLAT_CHUNKS = 4
-#: Splatting supersamples voxels that project to more than this many pixels.
+#: Splatting treats voxels that project to more than this many pixels specially: with
+#: _SPLAT_FOOTPRINT_FILTER each is splatted once and the image filtered with a binomial kernel
+#: (3x faster at full resolution, as close to ray marching); without, supersampled.
 _SPLAT_MAX_FOOTPRINT_PX = 1.0
-#: ... instead of supersampling, splat each voxel once and filter the image with a binomial kernel
-#: (3x faster at full resolution, as close to ray marching).
 _SPLAT_FOOTPRINT_FILTER = True
 _BINOMIAL_3 = np.array([0.25, 0.5, 0.25], np.float32)
 _BINOMIAL_5 = np.array([1, 4, 6, 4, 1], np.float32) / np.float32(16)
@@ -682,15 +683,13 @@ def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, s
                       offs, u0, v0, u1, v1, bufs)
         _sum_chunks(bufs, out, u0, v0, camera.K_inv)
         return
-    import cv2
-    kx = ky = filter_taps
-    mx, my = len(kx) // 2, len(ky) // 2                      # splat a margin the filter reaches into
-    U0, V0 = max(u0 - mx, 0), max(v0 - my, 0)
-    U1, V1 = min(u1 + mx, camera.width_px), min(v1 + my, camera.height_px)
+    m = len(filter_taps) // 2                                # splat a margin the filter reaches into
+    U0, V0 = max(u0 - m, 0), max(v0 - m, 0)
+    U1, V1 = min(u1 + m, camera.width_px), min(v1 + m, camera.height_px)
     bufs = np.zeros((_N_SPLAT_CHUNKS, V1 - V0, U1 - U0), np.float32)
     _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
                   offs, U0, V0, U1, V1, bufs)
-    img = cv2.sepFilter2D(bufs.sum(axis=0), -1, kx, ky, borderType=cv2.BORDER_CONSTANT)
+    img = cv2.sepFilter2D(bufs.sum(axis=0), -1, filter_taps, filter_taps, borderType=cv2.BORDER_CONSTANT)
     inner = img[v0 - V0:v1 - V0, u0 - U0:u1 - U0]
     _sum_chunks(np.ascontiguousarray(inner)[None], out, u0, v0, camera.K_inv)
 

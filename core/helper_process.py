@@ -2,8 +2,8 @@
 
 One view's registration is a chain of small numba kernels and Python glue:
 on the 2-core reference machine two numba threads make it only 1.33x faster
-than one (``bench_mbmbt``: MbMBT 1.10 s per instant with one thread, 0.83 s
-with two). Two processes of one thread each split the work instead, where it
+than one (MbMBT on the lunge phantom: 1.10 s per instant with one thread,
+0.83 s with two). Two processes of one thread each split the work instead, where it
 is independent: the two bones' single-body chains, or different instants.
 
 The helper is started with :mod:`subprocess` (``python -m core.helper_process``),
@@ -80,7 +80,7 @@ class HelperProcess:
         env["OPENBLAS_NUM_THREADS"] = env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = "1"
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
         self._proc = subprocess.Popen([sys.executable, "-m", "core.helper_process"], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, env=env, cwd=str(_ROOT))
+                                      stdout=subprocess.PIPE, env=env)
         self._inbox: queue.Queue = queue.Queue()
         self._reader = threading.Thread(target=self._read, name="kneetrack-helper-reader", daemon=True)
         self._reader.start()

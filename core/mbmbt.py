@@ -33,6 +33,7 @@ scan (shared scanner frame) unless ``T_femur_from_tibia_ct`` is given.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -429,7 +430,7 @@ def step1_tracking_config(cfg, params: MbmbtParams):
 
 # --- per-step work, run in this process or the helper process -------------------------
 def _track(tracker, emit, *, bones, init, instants, keyframes) -> None:
-    """Step 1 of ``bones``: emit (index, {bone: T}, {bone: seconds}) per instant."""
+    """Step 1 of ``bones``: emit ('step 1', index, {bone: T}, {bone: seconds}) per instant."""
     gen = tracker.track({b: init[b] for b in bones}, instants, bones=bones, keyframes=keyframes)
     try:
         for r in gen:
@@ -439,7 +440,7 @@ def _track(tracker, emit, *, bones, init, instants, keyframes) -> None:
 
 
 def _step2(reg: "MultibodyRegistrar", emit, *, items) -> None:
-    """Step 2 of ``items`` [(index, Tf1, Tt1, L_target)]: emit (index, Tf, Tt, seconds)."""
+    """Step 2 of ``items`` [(index, Tf1, Tt1, L_target)]: emit ('step 2', index, (Tf, Tt), seconds)."""
     for i, Tf1, Tt1, L in items:
         t0 = time.perf_counter()
         Tf, Tt, _ = reg.step2_instant(i, Tf1, Tt1, L)
@@ -447,7 +448,8 @@ def _step2(reg: "MultibodyRegistrar", emit, *, items) -> None:
 
 
 def _step3(reg: "MultibodyRegistrar", emit, *, items, F_lig, F_sv) -> None:
-    """Step 3 and the depth profile of ``items`` [(index, Tf2, Tt2)]: emit (index, (Tf, Tt, sf, st), s)."""
+    """Step 3 and the depth profile of ``items`` [(index, Tf2, Tt2)]: emit ('step 3', index, (Tf, Tt, GC femur,
+    GC tibia), seconds)."""
     tr, s = reg.tracker, reg.params.scale
     for i, Tf2, Tt2 in items:
         t0 = time.perf_counter()
@@ -490,7 +492,7 @@ def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
         return None
     from core.helper_process import HelperProcess
     h = HelperProcess()
-    h.submit("core.mbmbt:helper_setup", trial_path=str(trial.path), cfg=cfg, params=params)
+    h.submit("core.mbmbt:helper_setup", trial_path=str(Path(trial.path).resolve()), cfg=cfg, params=params)
     return h
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 from dataclasses import dataclass, field, replace
 from typing import Iterator, Sequence
 
@@ -618,7 +619,6 @@ class Tracker:
             if not 0 <= i < n:
                 raise InputError(f"instant {i} outside the timeline (0..{n - 1})")
         work = {}
-        key_sets = []
         names = self.bones if bones is None else [str(b) for b in bones]
         for b in names:
             if b not in self.bones:
@@ -630,9 +630,8 @@ class Tracker:
             if len(P) < n:
                 P = np.concatenate([P, np.full((n - len(P), 4, 4), np.nan)])
             work[b] = P
-            key_sets.append(set(np.flatnonzero(np.all(np.isfinite(P.reshape(n, 16)), axis=1)).tolist()))
         if keyframes is None:
-            keyframes = sorted(set.intersection(*key_sets)) if key_sets else []
+            keyframes = common_keyframes(work, n)
         else:
             keyframes = sorted(set(int(k) for k in keyframes))
         if direction == "auto":
@@ -739,8 +738,8 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
     h = HelperProcess()
     try:
         with numba_threads(1):
-            h.submit("core.tracking:helper_setup", trial_path=str(tracker.trial.path), cfg=tracker.config,
-                     bones=theirs)
+            h.submit("core.tracking:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),
+                     cfg=tracker.config, bones=theirs)
             task = h.submit("core.tracking:helper_track", init={b: init_poses[b] for b in theirs},
                             instants=instants, bones=theirs, keyframes=keyframes, direction=direction)
             gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes, direction=direction)
