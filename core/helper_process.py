@@ -125,14 +125,23 @@ class HelperProcess:
         code = self._proc.wait()
         raise HelperError(f"helper process ended unexpectedly (exit code {code})")
 
-    def pump(self, on_item: Callable[[Any], None] | None = None) -> None:
-        """Handle the messages that have arrived (items go to ``on_item``), without waiting."""
+    def pump(self, on_item: Callable[[Any], None] | None = None, timeout_s: float = 0.0) -> None:
+        """Handle the messages that have arrived (items go to ``on_item``).
+
+        With ``timeout_s`` > 0, waits that long for the first message if none is there.
+        """
+        block = timeout_s > 0
         while True:
             try:
-                msg = self._inbox.get_nowait()
+                msg = self._inbox.get(timeout=timeout_s) if block else self._inbox.get_nowait()
             except queue.Empty:
                 return
+            block = False
             self._handle(msg, on_item)
+
+    def done(self, task_id: int) -> bool:
+        """Whether task ``task_id`` has finished (its result waits for :meth:`wait`)."""
+        return task_id in self._results
 
     def wait(self, task_id: int | None = None, on_item: Callable[[Any], None] | None = None):
         """Block until task ``task_id`` (default: the last submitted) is done; its result.

@@ -752,7 +752,11 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
                         yield got.pop(order.pop(0))
             finally:
                 gen.close()
-            h.wait(task, on_item=merge)
+            while not h.done(task):              # the helper's bones: yield each instant as it completes,
+                h.pump(merge, timeout_s=0.2)     # so that a consumer can cancel between them
+                while order and complete(order[0]):
+                    yield got.pop(order.pop(0))
+            h.wait(task)
             for i in order:
                 yield got.pop(i)
         finished = True

@@ -76,3 +76,14 @@ def test_numba_threads_is_restored():
     with numba_threads(1):
         assert numba.get_num_threads() == 1
     assert numba.get_num_threads() == before
+
+
+def test_pump_waits_for_a_message_and_done_reports_the_task():
+    got = []
+    with HelperProcess() as h:
+        h.submit(f"{MOD}:task_store", value=[1.0])
+        t = h.submit(f"{MOD}:task_scaled", factors=[7])
+        while not h.done(t):
+            h.pump(got.append, timeout_s=0.5)
+        assert h.wait(t)["n"] == 1
+    assert [f for f, _ in got] == [7]
