@@ -28,6 +28,11 @@ def task_crash(state, emit):
     raise ZeroDivisionError("planted")
 
 
+def task_die(state, emit):
+    import os
+    os._exit(9)
+
+
 MOD = "tests.core.test_helper_process"
 
 
@@ -87,3 +92,10 @@ def test_pump_waits_for_a_message_and_done_reports_the_task():
             h.pump(got.append, timeout_s=0.5)
         assert h.wait(t)["n"] == 1
     assert [f for f, _ in got] == [7]
+
+
+def test_a_helper_that_dies_is_reported_not_waited_for_forever():
+    with HelperProcess() as h:
+        t = h.submit(f"{MOD}:task_die")
+        with pytest.raises(HelperError, match="ended unexpectedly .exit code 9"):
+            h.wait(t)
