@@ -491,7 +491,10 @@ def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
     if params.processes < 2 or n_instants < 4 or (os.cpu_count() or 1) < 2:
         return None
     from core.helper_process import HelperProcess
-    h = HelperProcess()
+    try:
+        h = HelperProcess()
+    except OSError:              # no second interpreter to start here: one process
+        return None
     h.submit("core.mbmbt:helper_setup", trial_path=str(Path(trial.path).resolve()), cfg=cfg, params=params)
     return h
 

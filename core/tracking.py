@@ -735,7 +735,11 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
 
     order: list[int] = []
     finished = False
-    h = HelperProcess()
+    try:
+        h = HelperProcess()
+    except OSError:              # no second interpreter to start here: one process
+        yield from tracker.track(init_poses, instants, direction=direction)
+        return
     try:
         with numba_threads(1):
             h.submit("core.tracking:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),

@@ -99,3 +99,28 @@ def test_a_helper_that_dies_is_reported_not_waited_for_forever():
         t = h.submit(f"{MOD}:task_die")
         with pytest.raises(HelperError, match="ended unexpectedly .exit code 9"):
             h.wait(t)
+
+
+def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, monkeypatch):
+    # HelperProcess cannot start (OSError): track_bones falls back to this process, same poses
+    import core.helper_process as hp
+    from core.config import load_tracking_config
+    from core.io.trial import load_trial
+    from core.phantom import write_phantom
+    from core.pipeline import read_init_poses
+    from core.tracking import Tracker, track_bones
+    d = tmp_path / "ph"
+    write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
+    trial = load_trial(d / "trial")
+    init = read_init_poses(d / "init", ["femur", "tibia"], 4)
+    ref = {r.index: r.poses for r in Tracker(trial, ["femur", "tibia"], load_tracking_config()).track(init)}
+
+    def no_process(*a, **k):
+        raise OSError("no interpreter")
+    monkeypatch.setattr(hp.HelperProcess, "__init__", no_process)
+    got = {r.index: r.poses for r in track_bones(Tracker(trial, ["femur", "tibia"], load_tracking_config()),
+                                                  init, range(4))}
+    assert sorted(got) == [0, 1, 2, 3]
+    for i in got:
+        for b in ("femur", "tibia"):
+            np.testing.assert_array_equal(got[i][b], ref[i][b])
