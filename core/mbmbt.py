@@ -32,6 +32,7 @@ scan (shared scanner frame) unless ``T_femur_from_tibia_ct`` is given.
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from dataclasses import dataclass
@@ -487,7 +488,6 @@ def helper_step3(state: dict, emit, **kw) -> None:
 
 def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
     """A :class:`core.helper_process.HelperProcess` set up for this trial, or None (one process)."""
-    import os
     if params.processes < 2 or n_instants < 4 or (os.cpu_count() or 1) < 2:
         return None
     from core.helper_process import HelperProcess
@@ -527,8 +527,6 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     n = trial.timeline().n_instants
     inst = sorted(set(int(i) for i in instants))
     cfg = step1_tracking_config(cfg, params)
-    helper = _start_helper(trial, cfg, params, len(inst))   # starts while this process prepares its bones
-    tracker = Tracker(trial, ["femur", "tibia"], cfg)
     init = {b: np.array(init[b], dtype=float).reshape(-1, 4, 4) for b in ("femur", "tibia")}
     init = {b: np.concatenate([P, np.full((max(0, n - len(P)), 4, 4), np.nan)])[:n] for b, P in init.items()}
     keyframes = common_keyframes(init, n)
@@ -557,8 +555,10 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
         if bar:
             bar.update(f"{step}, instant {i}")
 
+    helper = _start_helper(trial, cfg, params, len(inst))   # starts while this process prepares its bones
     finished = False
     try:
+        tracker = Tracker(trial, ["femur", "tibia"], cfg)
         with numba_threads(1 if helper else None):
             pump = helper.pump if helper else (lambda on_item: None)
 
