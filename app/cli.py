@@ -13,6 +13,7 @@ import os
 import sys
 
 from core.errors import InputError
+from core.threads import limit_blas_threads
 
 #: Subcommands in the order ``--help`` lists them.
 COMMANDS = ["demo", "phantom", "info", "track", "evaluate", "kinematics", "gui"]
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    limit_blas_threads()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

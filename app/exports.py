@@ -46,13 +46,13 @@ def _need_knee(state):
 
 def export_kinematics(state, resources, out_dir, *, force: bool = False, ligaments: bool = False) -> list[Path]:
     """kinematics.csv and kinematics.mot (and ligaments.csv when ``ligaments``)
-    through ``core.io.exports.export_kinematics_for_trial``, the function the
+    through ``core.knee.export.export_kinematics_for_trial``, the function the
     ``kneetrack kinematics`` / ``track`` commands call, so the files are the same."""
     r = feature_reason("exports")
     if r:
         raise InputError(f"kinematics export not available yet: {r}")
     _need_knee(state)
-    from core.io.exports import export_kinematics_for_trial, read_kinematics_csv, write_mot
+    from core.knee.export import export_kinematics_for_trial, read_kinematics_csv, write_mot
     out = Path(out_dir)
     names = ["kinematics.csv", "kinematics.mot"] + (["ligaments.csv"] if ligaments else [])
     _check(out, names, force)

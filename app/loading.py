@@ -31,15 +31,15 @@ def _probe(module: str, *names: str) -> str | None:
 
 
 _FEATURES = {
-    "drr": ("core.drr", "DrrBone", "render_drr", "projected_bbox"),
-    "similarity": ("core.similarity", "prepare_fixed"),
-    "tracking": ("core.tracking", "Tracker", "TrackingConfig"),
-    "mbmbt": ("core.mbmbt", "run_mbmbt"),
-    "mbmbt_model": ("core.kneemodel", "knee_model_for_trial", "default_ratio_model"),
-    "kinematics": ("core.kinematics", "grood_suntay", "relative_pose_from_joint"),
-    "anatomy": ("core.anatomy", "femur_acs", "tibia_acs"),
-    "kneemodel": ("core.kneemodel", "build_knee_model", "ligament_lengths_mm"),
-    "exports": ("core.io.exports", "write_kinematics_csv", "write_ligaments_csv", "write_mot"),
+    "drr": ("core.render.drr", "DrrBone", "render_drr", "projected_bbox"),
+    "similarity": ("core.registration.similarity", "prepare_fixed"),
+    "tracking": ("core.registration.tracking", "Tracker", "TrackingConfig"),
+    "mbmbt": ("core.registration.mbmbt", "run_mbmbt"),
+    "mbmbt_model": ("core.knee.model", "knee_model_for_trial", "default_ratio_model"),
+    "kinematics": ("core.knee.kinematics", "grood_suntay", "relative_pose_from_joint"),
+    "anatomy": ("core.knee.anatomy", "femur_acs", "tibia_acs"),
+    "kneemodel": ("core.knee.model", "build_knee_model", "ligament_lengths_mm"),
+    "exports": ("core.knee.export", "write_kinematics_csv", "write_ligaments_csv", "write_mot"),
     "demo": ("app.commands.demo", "generate_demo"),
     "autoscoper_cfg": ("core.io.autoscoper_cfg", "read_autoscoper_cfg", "cfg_to_trial_dict"),
     "trial_writer": ("core.io.trial", "write_trial_toml"),
@@ -62,7 +62,7 @@ def features() -> dict[str, bool]:
 @dataclass
 class Resources:
     """Per-trial render resources (built once at load)."""
-    drr_bones: dict = field(default_factory=dict)     # bone -> core.drr.DrrBone
+    drr_bones: dict = field(default_factory=dict)     # bone -> core.render.drr.DrrBone
     meshes: dict = field(default_factory=dict)        # bone -> trimesh.Trimesh
     acs: dict = field(default_factory=dict)           # bone -> T_model_from_acs (4, 4)
     messages: list = field(default_factory=list)      # non-fatal problems (shown in the status bar)
@@ -70,7 +70,7 @@ class Resources:
 
     @property
     def knee_model(self):
-        """core.kneemodel.KneeModel once built (in the background), else None."""
+        """core.knee.model.KneeModel once built (in the background), else None."""
         return self.shared.get("knee_model")
 
 
@@ -163,7 +163,7 @@ def _build_resources(trial) -> tuple[Resources, dict]:
         except InputError as exc:
             res.messages.append(str(exc))
         if vol is not None and feature_reason("drr") is None:
-            from core.drr import DrrBone
+            from core.render.drr import DrrBone
             try:
                 db = DrrBone.from_volume(vol, name=b)
                 res.drr_bones[b] = db
@@ -182,7 +182,7 @@ def _build_resources(trial) -> tuple[Resources, dict]:
             else:
                 centres[b] = np.zeros(3)
     if feature_reason("anatomy") is None:
-        import core.anatomy as anatomy
+        import core.knee.anatomy as anatomy
         for b, fn in (("femur", "femur_acs"), ("tibia", "tibia_acs")):
             if b in res.meshes:
                 try:
@@ -204,11 +204,11 @@ def knee_model_reason(state: SessionState, res: Resources) -> str | None:
 
 def reference_pose(res: Resources, side: str, poses: dict | None) -> np.ndarray:
     """Reference (CT) relative pose ``T_femur_from_tibia`` for strains, chosen as
-    ``core.io.exports`` (and so ligaments.csv) chooses it; identity if unavailable."""
+    ``core.knee.export`` (and so ligaments.csv) chooses it; identity if unavailable."""
     if poses is None or feature_reason("exports"):
         return np.eye(4)
-    from core.io.exports import reference_pose_for
-    from core.transforms import invert
+    from core.knee.export import reference_pose_for
+    from core.geometry.transforms import invert
     Tf, Tt = np.asarray(poses["femur"], float), np.asarray(poses["tibia"], float)
     T_ft = np.array([invert(a) @ b if np.all(np.isfinite(a)) and np.all(np.isfinite(b)) else np.full((4, 4), np.nan)
                      for a, b in zip(Tf, Tt)])
@@ -225,7 +225,7 @@ def build_knee_model_for(trial, res: Resources, poses: dict | None = None):
     chooses it (:func:`reference_pose`), so the 3D strain colours and the
     exported strains agree.
     """
-    import core.kneemodel as km
+    import core.knee.model as km
     T_ref = reference_pose(res, trial.side, poses)
     return km.build_knee_model(res.meshes["femur"], res.meshes["tibia"], trial.side, T_ref,
                                T_femur_from_facs=res.acs["femur"], T_tibia_from_tacs=res.acs["tibia"])

@@ -131,7 +131,7 @@ class MainWindow(QMainWindow):
         self.journal: Journal | None = None
         self.session_path: Path | None = None
         self.runner = None
-        self.config_override = None  # a core.tracking.TrackingConfig used instead of the panel's (scripts, tests)
+        self.config_override = None  # a core.registration.tracking.TrackingConfig used instead of the panel's (scripts, tests)
         self.scene_view = None
         self.plots = None
         self._docks: list[QDockWidget] = []
@@ -395,7 +395,7 @@ class MainWindow(QMainWindow):
 
     def joint_nudge(self, dof: str, sign: int, *, coarse: bool = False) -> None:
         """Nudge the tibia by one step of a Grood–Suntay coordinate (femur fixed)."""
-        from core.kinematics import JointCoordinates, grood_suntay, relative_pose_from_joint
+        from core.knee.kinematics import JointCoordinates, grood_suntay, relative_pose_from_joint
         st = self.state
         acs_f, acs_t = self.resources.acs["femur"], self.resources.acs["tibia"]
         Tf = st.display_pose("femur")
@@ -694,7 +694,7 @@ class MainWindow(QMainWindow):
 
     # ================================================================= registration
     def _tracking_config(self):
-        from core.tracking import TrackingConfig
+        from core.registration.tracking import TrackingConfig
         cfg = TrackingConfig()
         opt = self.reg_panel.optimizer.currentText()
         if opt != cfg.optimizer:

@@ -1,7 +1,7 @@
 """Qt-free overlay compositing: radiograph + per-bone DRR (or a labelled mesh
 fallback) -> an (H, W, 3) uint8 RGB image at the view's resolution.
 
-The DRR is rendered by ``core.drr.render_drr`` for each bone separately (so
+The DRR is rendered by ``core.render.drr.render_drr`` for each bone separately (so
 each bone gets its colour), restricted to the bone's projected box. While the
 user nudges, the fast ``'splat'`` renderer is used; the view re-renders with
 ``'raymarch'`` once the pose has been still for a moment.
@@ -97,7 +97,7 @@ class OverlayRenderer:
 
     Attributes
     ----------
-    fallback_label : '' when DRRs are rendered by core.drr; otherwise the text
+    fallback_label : '' when DRRs are rendered by core.render.drr; otherwise the text
         the view shows to say what is drawn instead.
     """
 
@@ -136,7 +136,7 @@ class OverlayRenderer:
         if img is None:
             img = np.asarray(self.state.trial.frames(cam)[f], np.float32)
             if filt == "similarity":
-                from core.similarity import prepare_fixed
+                from core.registration.similarity import prepare_fixed
                 fx = prepare_fixed(img)
                 im = np.asarray(fx.image, np.float32)
                 lo, hi = np.percentile(im, [0.5, 99.5])
@@ -173,7 +173,7 @@ class OverlayRenderer:
     def _bone_weight(self, cam: str, bone: str, T: np.ndarray, shape_hw, *, method: str = "splat") -> np.ndarray:
         camera = self.camera_for(cam, shape_hw)
         if self.has_drr and bone in self.res.drr_bones:
-            from core.drr import render_drr
+            from core.render.drr import render_drr
             H, W = shape_hw
             if method == "splat" and self.preview_scale < 1.0 and max(H, W) * self.preview_scale >= 128:
                 # interactive preview: splat at reduced resolution (no holes, ~4x

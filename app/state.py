@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.transforms import invert, perturb_about
+from core.geometry.transforms import invert, perturb_about
 
 __all__ = ["Signal", "InstantStatus", "RunStatus", "ViewSettings", "StepSizes",
            "SessionState", "BONE_COLOURS_RGB"]
@@ -81,7 +81,7 @@ class ViewSettings:
 
     overlay_mode : 'blend' (DRR tinted in the bone colour) | 'edges' (DRR edges only) | 'off'.
     image_filter : 'raw' (the radiograph as stored) | 'similarity' (the image the
-        similarity metric scores: ``core.similarity.prepare_fixed(...).image``).
+        similarity metric scores: ``core.registration.similarity.prepare_fixed(...).image``).
     """
     overlay_mode: str = "blend"
     overlay_opacity: float = 0.5
@@ -102,7 +102,7 @@ class SessionState:
     trial : optional loaded ``core.io.trial.Trial`` (duck-typed; the state only
         stores it so that views, workers and exports can reach it).
     centres_model_mm : bone name -> (3,) rotation centre for nudges, model mm.
-    cameras : camera name -> ``core.camera.Camera``.
+    cameras : camera name -> ``core.geometry.camera.Camera``.
     camera_frames : camera name -> (N,) frame index or -1.
     side : 'right' | 'left'.
     """
@@ -156,7 +156,7 @@ class SessionState:
         self.recorded = Signal()             # (record dict) for the autosave journal
         self.dirty_changed = Signal()        # (bool)
         self.suspects_changed = Signal()     # ()
-        self.suspects: list = []             # core.review.Suspect, sorted by instant
+        self.suspects: list = []             # core.analysis.review.Suspect, sorted by instant
 
     # ------------------------------------------------------------------ basics
     @property
@@ -361,8 +361,8 @@ class SessionState:
 
     # ------------------------------------------------------------------ suspects
     def update_suspects(self, config=None) -> list:
-        """Recompute :attr:`suspects` (:func:`core.review.suspect_instants`) from the stored poses and scores."""
-        from core.review import suspect_instants
+        """Recompute :attr:`suspects` (:func:`core.analysis.review.suspect_instants`) from the stored poses and scores."""
+        from core.analysis.review import suspect_instants
         self.suspects = suspect_instants(self.scores, self.poses, self.centres_model_mm, config)
         self.suspects_changed.emit()
         return self.suspects

@@ -7,7 +7,7 @@ generator's ``finally`` runs in the thread that ran it). Results are applied
 to the state only in the GUI thread, item by item, so a cancelled run leaves
 every instant either fully updated or untouched.
 
-:class:`RegistrationRunner` wires a :class:`core.tracking.Tracker` run
+:class:`RegistrationRunner` wires a :class:`core.registration.tracking.Tracker` run
 (``register_instant`` or ``track``) to a :class:`app.state.SessionState`.
 """
 from __future__ import annotations
@@ -134,7 +134,7 @@ class RegistrationRunner(QObject):
 
     # ---------------------------------------------------------------- tracker
     def tracker(self):
-        from core.tracking import Tracker, TrackingConfig
+        from core.registration.tracking import Tracker, TrackingConfig
         cfg = self.config or TrackingConfig()
         key = id(cfg)
         if self._tracker is None or self._tracker_key != key:
@@ -192,7 +192,7 @@ class RegistrationRunner(QObject):
         keyframes = set(st.keyframes)
 
         def gen():
-            from core.tracking import track_bones
+            from core.registration.tracking import track_bones
             tr = self.tracker()
             for r in track_bones(tr, init, instants, direction=direction):   # half of the bones in a helper process
                 yield ("instant", r.index, r.poses, r.scores, r.index in keyframes)
@@ -204,7 +204,7 @@ class RegistrationRunner(QObject):
 
         Progress arrives per step and instant; the poses are applied when the
         run ends. Cancel interrupts it between instants; what was finished by
-        then is applied (core.mbmbt returns it), the rest stays untouched.
+        then is applied (core.registration.mbmbt returns it), the rest stays untouched.
         """
         st = self.state
         init = {}
@@ -228,15 +228,15 @@ class RegistrationRunner(QObject):
                 self.done += 1
                 runner.progress.emit(self.done, runner._total, text)  # queued to the GUI thread
                 if runner.worker is not None and runner.worker._cancel.is_set():
-                    raise KeyboardInterrupt  # core.mbmbt stops and returns what it finished
+                    raise KeyboardInterrupt  # core.registration.mbmbt stops and returns what it finished
 
             def close(self):
                 pass
 
         def gen():
             from core.io.trial import load_trial
-            from core.mbmbt import run_mbmbt
-            from core.tracking import TrackingConfig
+            from core.registration.mbmbt import run_mbmbt
+            from core.registration.tracking import TrackingConfig
             trial = load_trial(st.trial_path)
             poses, scores, _secs, _steps, interrupted = run_mbmbt(
                 trial, init, instants, self.config or TrackingConfig(), progress=_Bar)

@@ -24,13 +24,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from timing import median_ms  # noqa: E402
-from core import transforms as tf  # noqa: E402
-from core.camera import Camera  # noqa: E402
-from core.drr import DrrBone, projected_bbox, render_drr  # noqa: E402
-from core.volume import Volume  # noqa: E402
+from core.geometry import transforms as tf  # noqa: E402
+from core.geometry.camera import Camera  # noqa: E402
+from core.render.drr import DrrBone, projected_bbox, render_drr  # noqa: E402
+from core.geometry.volume import Volume  # noqa: E402
 
 
 def bone_like_volume(spacing_mm: float = 0.8) -> Volume:

@@ -24,6 +24,10 @@ import numpy as np
 os.environ.setdefault("QT_QPA_PLATFORM", "xcb" if os.environ.get("DISPLAY") else "offscreen")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
 sys.path.insert(0, str(REPO / "tests" / "app"))
 
 
@@ -71,7 +75,7 @@ def main(n: int = 60) -> int:
     ms_ray = [uncached("raymarch") for _ in range(5)]
     ms_splat = [uncached("splat") for _ in range(10)]
     print(f"image 512x512, {len(w.state.bone_names)} bones, DRR renderer: "
-          f"{'core.drr' if v.renderer.has_drr else 'fallback'}; {os.cpu_count()} CPUs, "
+          f"{'core.render.drr' if v.renderer.has_drr else 'fallback'}; {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.2f}")
     print(f"nudge -> overlay redrawn and painted: median {np.median(lat):.1f} ms, "
           f"p90 {np.percentile(lat, 90):.1f} ms, max {np.max(lat):.1f} ms over {n} nudges")

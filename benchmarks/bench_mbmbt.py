@@ -51,16 +51,20 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.config import load_tracking_config  # noqa: E402
-from core.evaluation import agreement_table, aggregate_tables, compare_methods, format_table  # noqa: E402
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
+
+from core.runs.config import load_tracking_config  # noqa: E402
+from core.analysis.evaluation import agreement_table, aggregate_tables, compare_methods, format_table  # noqa: E402
 from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
-from core.kinematics import JC_NAMES, grood_suntay  # noqa: E402
-from core.mbmbt import run_mbmbt  # noqa: E402
+from core.knee.kinematics import JC_NAMES, grood_suntay  # noqa: E402
+from core.registration.mbmbt import run_mbmbt  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
 from core.phantom.shapes import KneeShape  # noqa: E402
-from core.pipeline import read_init_poses  # noqa: E402
-from core.tracking import Tracker  # noqa: E402
+from core.runs.pipeline import read_init_poses  # noqa: E402
+from core.registration.tracking import Tracker  # noqa: E402
 
 
 def joint(Tf, Tt, A, side):

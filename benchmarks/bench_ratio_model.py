@@ -30,7 +30,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.kneemodel.ratio_model import phantom_population, train_leave_one_subject_out  # noqa: E402
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
+
+from core.knee.ratio_model import phantom_population, train_leave_one_subject_out  # noqa: E402
 
 
 def evaluate(subjects, **forest_kw):

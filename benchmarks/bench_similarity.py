@@ -15,10 +15,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from timing import median_ms  # noqa: E402
-from core.similarity import footprint_mask, gradient_correlation, ncc, prepare_fixed  # noqa: E402
+from core.registration.similarity import footprint_mask, gradient_correlation, ncc, prepare_fixed  # noqa: E402
 
 
 def main(argv=None):

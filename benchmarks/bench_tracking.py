@@ -25,13 +25,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.config import load_tracking_config  # noqa: E402
-from core.evaluation import mtre_mm, pose_errors_camera, summary_tre, surface_points_model_mm  # noqa: E402
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
+
+from core.runs.config import load_tracking_config  # noqa: E402
+from core.analysis.evaluation import mtre_mm, pose_errors_camera, summary_tre, surface_points_model_mm  # noqa: E402
 from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
-from core.pipeline import read_init_poses  # noqa: E402
-from core.tracking import Tracker, track_bones  # noqa: E402
+from core.runs.pipeline import read_init_poses  # noqa: E402
+from core.registration.tracking import Tracker, track_bones  # noqa: E402
 
 BONES = ("femur", "tibia")
 

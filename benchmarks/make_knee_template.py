@@ -8,7 +8,7 @@ attachment points of the default phantom knee, right side, model frames = ACS,
 mm; the phantom places them from published anatomy, core.phantom.shapes) and
 ``ratio_training.csv`` (features and phi of 6 phantom subjects x 2 motions x 40
 instants, seed 1000, disjoint from the benchmark's subjects: the training set
-of ``core.kneemodel.default_ratio_model``).
+of ``core.knee.model.default_ratio_model``).
 """
 from __future__ import annotations
 
@@ -19,9 +19,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from core.threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads()
+
 from core.io.atomic import atomic_write_text  # noqa: E402
-from core.kneemodel import TEMPLATE_DIR  # noqa: E402
-from core.kneemodel.ligaments import save_ligament_endpoints  # noqa: E402
+from core.knee.model import TEMPLATE_DIR  # noqa: E402
+from core.knee.ligaments import save_ligament_endpoints  # noqa: E402
 from core.phantom.shapes import KneeShape, make_knee  # noqa: E402
 
 VOXEL_MM = 1.5
@@ -42,8 +46,8 @@ def main(argv=None) -> int:
     lines += [f"{k} = {float(v)!r}" for k, v in dataclasses.asdict(shape).items()]
     atomic_write_text(TEMPLATE_DIR / "template.toml", "\n".join(lines) + "\n", overwrite=args.force)
     save_ligament_endpoints(TEMPLATE_DIR / "ligament_endpoints.csv", lig, overwrite=args.force)
-    # training set of the default ratio model (core.kneemodel.default_ratio_model)
-    from core.kneemodel.ratio_model import TRAINING_FILE, phantom_population, save_training_set
+    # training set of the default ratio model (core.knee.model.default_ratio_model)
+    from core.knee.ratio_model import TRAINING_FILE, phantom_population, save_training_set
     subjects = phantom_population(6, 40, seed=1000, progress=print)
     save_training_set(TEMPLATE_DIR / TRAINING_FILE, subjects, overwrite=args.force)
     print(f"wrote {TEMPLATE_DIR}/template.toml, ligament_endpoints.csv and {TRAINING_FILE}")

@@ -1,15 +1,17 @@
-"""kneetrack core: pure computation and file formats (no Qt, no VTK).
+"""kneetrack core: pure computation and file formats (no Qt, no VTK), in layers.
 
-BLAS is limited to one thread on import: the numba kernels (DRRs) own the
-cores, and OpenBLAS workers spinning after the optimisers' small BLAS calls
-slowed every DRR that followed by up to 4x on the 2-core reference machine.
+Each layer imports only the layers below it (checked by the import-linter
+contract in ``pyproject.toml``, run by the test suite)::
+
+    runs          the one run path (CLI, GUI, benchmarks): RunConfig, run_trial
+    analysis      accuracy against a truth, review of suspect instants
+    registration  similarity, optimisers, single-body tracking, MbMBT
+    knee          anatomical frames, Grood-Suntay, knee model, ratio model
+    render        DRRs
+    io            readers and writers of files (trial, calibrations, volumes, .tra, CSV)
+    geometry      transforms, cameras, volume grids
+    errors, threads
+
+``phantom`` (test data) sits outside the stack: only tests, benchmarks and the
+demo/phantom commands import it.
 """
-import os as _os
-
-_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # for BLAS libraries loaded later
-
-import numpy as _np  # noqa: E402,F401
-import scipy.linalg as _sl  # noqa: E402,F401  (loads scipy's BLAS so that the limit below reaches it)
-from threadpoolctl import threadpool_limits as _threadpool_limits  # noqa: E402
-
-_threadpool_limits(limits=1, user_api="blas")

@@ -5,6 +5,10 @@ from pathlib import Path
 
 import pytest
 
+from core.threads import limit_blas_threads
+
+limit_blas_threads()   # as every entry point does (core.threads)
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = (REPO / ".." / "shared" / "data").resolve()
 

@@ -35,9 +35,9 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.commands.track import Progress
-    from core.evaluation import evaluate_output, format_evaluation
+    from core.analysis.evaluation import evaluate_output, format_evaluation
     from core.io.trial import load_trial
-    from core.pipeline import run_tracking
+    from core.runs.pipeline import run_tracking
 
     tty = sys.stderr.isatty()
     prog = (lambda msg: print(f"\r  {msg:<40s}", end="", file=sys.stderr, flush=True)) if tty else None  # noqa: E731

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from core.evaluation import dumps_json, evaluate_output, format_evaluation
+from core.analysis.evaluation import dumps_json, evaluate_output, format_evaluation
 from core.io.atomic import atomic_write_text
 
 

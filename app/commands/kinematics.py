@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from core.io.exports import export_kinematics_for_trial, read_kinematics_csv, write_mot
+    from core.knee.export import export_kinematics_for_trial, read_kinematics_csv, write_mot
     from core.io.trial import load_trial
 
     out = Path(args.out)
@@ -45,11 +45,11 @@ def run(args) -> int:
             raise InputError(f"{Path(args.poses) / (b + '.tra')}: pose file not found")
     acs = None
     if args.landmarks:
-        from core.anatomy import load_landmark_frames
+        from core.knee.anatomy import load_landmark_frames
         acs = load_landmark_frames(args.landmarks, side=trial.side)
     endpoints = None
     if args.endpoints:
-        from core.kneemodel.ligaments import load_ligament_endpoints
+        from core.knee.ligaments import load_ligament_endpoints
         endpoints = load_ligament_endpoints(args.endpoints)
     lig = Path(args.ligaments) if args.ligaments else None
     # absolute names: written where asked (Path(out_dir) / absolute = absolute)

@@ -75,7 +75,7 @@ class Progress:
 
 def run(args: argparse.Namespace) -> int:
     from core.io.trial import load_trial
-    from core.pipeline import run_tracking
+    from core.runs.pipeline import run_tracking
 
     trial = load_trial(args.trial)
     bones = [b.strip() for b in args.bones.split(",")] if args.bones else None

@@ -38,7 +38,7 @@ def compute_kinematics(state: SessionState, res: Resources) -> np.ndarray | None
     """(N, 6) joint coordinates (JC order, NaN where a pose is missing) or None."""
     if kinematics_reason(state, res):
         return None
-    from core.kinematics import grood_suntay
+    from core.knee.kinematics import grood_suntay
     jc = grood_suntay(state.poses["femur"], state.poses["tibia"], res.acs["femur"], res.acs["tibia"], state.side)
     return np.atleast_2d(jc.as_array())
 
@@ -57,8 +57,8 @@ def compute_ligaments(state, res) -> dict | None:
     """name -> (N,) lengths in mm, or None."""
     if ligaments_reason(state, res):
         return None
-    from core.kneemodel import ligament_lengths_mm
-    from core.transforms import invert
+    from core.knee.model import ligament_lengths_mm
+    from core.geometry.transforms import invert
     out = {n: np.full(state.n_instants, np.nan) for n in res.knee_model.names}
     for i in range(state.n_instants):
         if not (state.has_pose("femur", i) and state.has_pose("tibia", i)):

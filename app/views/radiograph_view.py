@@ -22,7 +22,7 @@ from qtpy.QtWidgets import QGraphicsPixmapItem, QGraphicsScene, QGraphicsView
 
 from app.overlay import OverlayRenderer
 from app.state import InstantStatus, SessionState
-from core.transforms import perturb_about
+from core.geometry.transforms import perturb_about
 
 __all__ = ["RadiographView"]
 

@@ -119,7 +119,7 @@ class SceneView(QWidget):
         m = self.res.knee_model
         if m is None:
             return {}
-        from core.kneemodel import ligament_lengths_mm
+        from core.knee.model import ligament_lengths_mm
         T = np.linalg.inv(self.state.display_pose("femur")) @ self.state.display_pose("tibia")
         out = {}
         for n, L in ligament_lengths_mm(m, T).items():

@@ -2,7 +2,7 @@
 
 Status colours: untracked = grey, automatic = green, edited by hand = blue,
 flagged as suspect = red. Keyframes are marked by a yellow triangle, automatic
-suspects (:mod:`core.review`: score drops, pose jumps) by an orange bar above
+suspects (:mod:`core.analysis.review`: score drops, pose jumps) by an orange bar above
 the strip; the score
 (mean over bones, 0..1) is drawn as a white line above the status strip.
 Click or drag to scrub.

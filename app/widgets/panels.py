@@ -9,7 +9,7 @@ from qtpy.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, Q
                             QHBoxLayout, QLabel, QProgressBar, QPushButton, QSlider, QVBoxLayout, QWidget)
 
 from app.state import InstantStatus, RunStatus, SessionState
-from core.transforms import params_from_pose
+from core.geometry.transforms import params_from_pose
 
 __all__ = ["PosePanel", "DisplayPanel", "RegistrationPanel"]
 

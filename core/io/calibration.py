@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from core.camera import Camera
+from core.geometry.camera import Camera
 from core.errors import InputError
 from core.io.atomic import atomic_write_text
 

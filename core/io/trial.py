@@ -22,12 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from core.camera import Camera
+from core.geometry.camera import Camera
 from core.errors import InputError
 from core.io.atomic import atomic_write_text
 from core.io.calibration import read_calibration
 from core.io.radiographs import FrameSequence, open_frames
-from core.timeline import Timeline, build_timeline
+from core.io.timeline import Timeline, build_timeline
 
 __all__ = ["FORMAT", "CameraSpec", "BoneSpec", "Trial", "load_trial", "write_trial_toml", "problems"]
 
@@ -138,7 +138,7 @@ class Trial:
         return self._timeline
 
     def load_volume(self, bone_name: str):
-        """The bone's CT volume (core.volume.Volume, HU); cached."""
+        """The bone's CT volume (core.geometry.volume.Volume, HU); cached."""
         b = self.bone(bone_name)
         if bone_name not in self._volumes:
             from core.io.volumes import read_volume

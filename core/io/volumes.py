@@ -1,6 +1,6 @@
 """CT volumes from NIfTI, NRRD, MHA/MHD, a DICOM series folder or a multi-page TIFF.
 
-All readers return :class:`core.volume.Volume` with ``voxels_hu[i, j, k]`` and
+All readers return :class:`core.geometry.volume.Volume` with ``voxels_hu[i, j, k]`` and
 ``T_model_from_voxel`` (voxel index -> model mm):
 
 - NIfTI (.nii, .nii.gz): nibabel; the affine exactly as ``nibabel.load(p).affine``
@@ -25,7 +25,7 @@ import numpy as np
 
 from core.errors import InputError
 from core.io.atomic import atomic_path
-from core.volume import Volume
+from core.geometry.volume import Volume
 
 __all__ = ["read_volume", "write_volume_nifti", "volume_kind", "VOLUME_SUFFIXES"]
 

@@ -10,7 +10,7 @@ the first instant (the cartilage keeps its thickness).
 
 The gap of a compartment is the smallest signed distance of the tibia's SDF
 (:meth:`core.phantom.shapes.Knee.sdf`, the phantom's own geometry, not the
-fitted knee model of :mod:`core.kneemodel`) over femoral surface points on
+fitted knee model of :mod:`core.knee.model`) over femoral surface points on
 that condyle's load-bearing (distal and posterior) part.
 """
 from __future__ import annotations

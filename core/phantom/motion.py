@@ -15,7 +15,7 @@ rotated y): the Grood-Suntay Cardan z-x-y sequence. ``t`` is the tibial origin
 (plateau centre) in the femur frame; ``proximal`` is therefore negative (about
 -(condyle radius + joint space)). Positive values mean knee flexion, tibial
 adduction (varus), tibial internal rotation and anterior / proximal / medial
-displacement of the tibia, identical to :mod:`core.kinematics`.
+displacement of the tibia, identical to :mod:`core.knee.kinematics`.
 
 A left knee is the mirror image ``M = diag(1, 1, -1)``:
 ``T_left = M @ T_right @ M``, i.e. ``Rz(-flexion) Rx(-adduction) Ry(-internal)``
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from core.transforms import make_pose
+from core.geometry.transforms import make_pose
 
 __all__ = ["WALKER_FLEXION_DEG", "WALKER_ROTATION_DEG", "walker_internal_rotation_deg",
            "Motion", "make_motion", "relative_pose", "rotx", "roty", "rotz", "MOTIONS"]

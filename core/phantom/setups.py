@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.camera import Camera
+from core.geometry.camera import Camera
 
 __all__ = ["look_at_camera", "CameraSetup", "make_setup", "VIEWS"]
 
@@ -60,7 +60,7 @@ class CameraSetup:
 
     Attributes
     ----------
-    cameras : list of :class:`core.camera.Camera` (names cam1, cam2, ...).
+    cameras : list of :class:`core.geometry.camera.Camera` (names cam1, cam2, ...).
     frame_rate_hz : list, per camera.
     first_frame_time_s : list, per camera.
     views : 'ml' | 'biplane' | 'interleaved'.

@@ -36,7 +36,7 @@ import numpy as np
 import trimesh
 from scipy.ndimage import gaussian_filter
 
-from core.volume import Volume
+from core.geometry.volume import Volume
 
 __all__ = ["KneeShape", "Knee", "make_knee", "femur_sdf", "tibia_sdf", "BONES",
            "AIR_HU", "CORTICAL_HU", "SURFACE_HU", "project_to_surface"]
@@ -391,7 +391,7 @@ class Knee:
     ----------
     shape : the parameters it was built from.
     side : 'right' | 'left'.
-    volumes : bone -> :class:`core.volume.Volume` (HU, model frame = anatomical frame).
+    volumes : bone -> :class:`core.geometry.volume.Volume` (HU, model frame = anatomical frame).
     meshes : bone -> closed ``trimesh.Trimesh`` (mm, model frame).
     ligaments : name -> (pt_femur_mm (3,), pt_tibia_mm (3,)), each in its bone's model frame.
     geometry : truths for tests (condyle centres / radii in the femur frame, ...).

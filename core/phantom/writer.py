@@ -31,8 +31,8 @@ from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_path, atomic_write_text
 from core.io.calibration import write_mayacam2
 from core.io.tra import write_tra
-from core.timeline import build_timeline
-from core.transforms import perturb_about
+from core.io.timeline import build_timeline
+from core.geometry.transforms import perturb_about
 from core.phantom.contact import seat_condyles
 from core.phantom.motion import MOTIONS, Motion, make_motion
 from core.phantom.setups import VIEWS, CameraSetup, make_setup

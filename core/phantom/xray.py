@@ -17,7 +17,7 @@ Deliberately *not* the registration's DRR (no inverse crime):
   optional circular image-intensifier field (black outside), 8-bit.
 
 Frames: poses are ``T_world_from_model`` (4, 4) per bone, the camera maps world
-to pixels (:class:`core.camera.Camera`); images are (H, W), row 0 at the top.
+to pixels (:class:`core.geometry.camera.Camera`); images are (H, W), row 0 at the top.
 """
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ import numpy as np
 from numba import njit, prange
 from scipy.ndimage import gaussian_filter
 
-from core.camera import Camera
-from core.volume import MU_WATER_PER_MM, hu_to_mu_per_mm
+from core.geometry.camera import Camera
+from core.geometry.volume import MU_WATER_PER_MM, hu_to_mu_per_mm
 
 __all__ = ["simulate_radiograph", "line_integrals", "MU_SOFT_PER_MM"]
 

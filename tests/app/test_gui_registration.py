@@ -8,12 +8,12 @@ from app.loading import feature_reason
 from app.state import InstantStatus, RunStatus
 
 pytestmark = pytest.mark.skipif(feature_reason("tracking") is not None,
-                                reason=f"core.tracking not available: {feature_reason('tracking')}")
+                                reason=f"core.registration.tracking not available: {feature_reason('tracking')}")
 
 
 def _quick(w):
     """A tiny budget: these tests check the GUI wiring, not registration accuracy."""
-    from core.tracking import LevelConfig, TrackingConfig
+    from core.registration.tracking import LevelConfig, TrackingConfig
     w.reg_panel.speed.setCurrentText("quick")
     w.config_override = TrackingConfig(levels=(LevelConfig(0.25, "cmaes", 40, 1.0, "splat"),
                                                LevelConfig(0.5, "powell", 30, 0.3, "splat")))

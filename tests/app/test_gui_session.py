@@ -124,7 +124,7 @@ def test_export_overlay_png_and_mp4(make_window, small_trial, tmp_path):
 
 
 @pytest.mark.skipif(feature_reason("exports") is not None,
-                    reason=f"core.io.exports not available: {feature_reason('exports')}")
+                    reason=f"core.knee.export not available: {feature_reason('exports')}")
 def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, qtbot):
     """The GUI's kinematics.csv equals `kneetrack kinematics` on the same poses."""
     import subprocess

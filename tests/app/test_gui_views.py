@@ -96,7 +96,7 @@ def test_knee_model_in_background_feeds_ligament_plot_and_3d(make_window, small_
     from app import loading
     if loading.knee_model_reason is None or loading.feature_reason("kneemodel"):
         pytest.skip(f"knee model not available: {loading.feature_reason('kneemodel')}")
-    import core.kneemodel as km
+    import core.knee.model as km
 
     def quick_build(trial, res, poses=None):
         lig = km.load_ligament_endpoints(small_trial / "truth" / "ligaments.csv")

@@ -22,7 +22,7 @@ def test_open_trial_shows_views(make_window, small_trial):
     # the overlay is really drawn: coloured pixels where the bones are
     img = v.last_image.astype(int)
     assert (np.abs(img[:, :, 0] - img[:, :, 2]) > 40).sum() > 200
-    assert v.renderer.fallback_label == ""  # core.drr renders the DRR
+    assert v.renderer.fallback_label == ""  # core.render.drr renders the DRR
 
 
 def test_scrub_with_keys_and_timeline(make_window, small_trial, qtbot):
@@ -141,7 +141,7 @@ def test_joint_mode_nudges_tibia_in_grood_suntay(make_window, small_trial, qtbot
     w = make_window(small_trial)
     if w.joint_reason():
         pytest.skip(f"joint coordinates not available: {w.joint_reason()}")
-    from core.kinematics import grood_suntay
+    from core.knee.kinematics import grood_suntay
     st = w.state
     acs_f, acs_t = w.resources.acs["femur"], w.resources.acs["tibia"]
     jc0 = grood_suntay(st.pose("femur"), st.pose("tibia"), acs_f, acs_t, st.side).as_array()
@@ -260,7 +260,7 @@ def longer_trial(tmp_path_factory):
 
 def test_automatic_suspects_are_marked_and_reached_with_n(make_window, longer_trial, qtbot):
     """Planted faults (a femur jump, a tibia score drop) become suspects; N / Shift+N visit them."""
-    from core import transforms as tf
+    from core.geometry import transforms as tf
     from core.io.tra import read_tra
     w = make_window(longer_trial)
     st = w.state

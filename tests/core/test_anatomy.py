@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.anatomy import femur_acs, fit_cylinder, frames_from_landmarks, load_landmark_frames, tibia_acs
+from core.knee.anatomy import femur_acs, fit_cylinder, frames_from_landmarks, load_landmark_frames, tibia_acs
 from core.errors import InputError
-from core.transforms import apply, invert, make_pose
+from core.geometry.transforms import apply, invert, make_pose
 from tests.conftest import shared_data_dir
 
 phantom = pytest.importorskip("core.phantom.shapes", reason="core.phantom not available")
@@ -138,7 +138,7 @@ def test_component_labels_match_scipy():
     # union-find components of a random edge list equal scipy's connected components
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
-    from core.anatomy import _component_labels
+    from core.knee.anatomy import _component_labels
     rng = np.random.default_rng(3)
     n = 400
     pairs = rng.integers(0, n, size=(300, 2))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.camera import Camera
+from core.geometry.camera import Camera
 from core.errors import InputError
 from core.io.calibration import (read_calibration, read_mayacam1, read_mayacam2, write_mayacam1,
                                  write_mayacam2)

@@ -60,7 +60,7 @@ def test_demo_tracks_and_reports(tmp_path, capsys):
 def test_two_processes_track_the_same_poses(tmp_path):
     # femur in this process, tibia in the helper process: identical to one process
     from core.io.trial import load_trial
-    from core.pipeline import run_tracking
+    from core.runs.pipeline import run_tracking
     d = tmp_path / "ph"
     write_phantom(d, views="ml", n_frames=5, seed=2, image_size_px=128)
     trial = load_trial(d / "trial")

@@ -6,10 +6,10 @@ import functools
 import numpy as np
 import pytest
 
-from core.kinematics import JointCoordinates, relative_pose_from_joint
-from core.kneemodel.contact import (Torus, Tube, contact_sphere_centres, fit_torus, fit_tube,
+from core.knee.kinematics import JointCoordinates, relative_pose_from_joint
+from core.knee.contact import (Torus, Tube, contact_sphere_centres, fit_torus, fit_tube,
                                     torus_distance_mm, tube_offsets)
-from core.transforms import make_pose
+from core.geometry.transforms import make_pose
 
 
 def _torus_patch(c, a, R, r, rng, n=1500, noise=0.05):
@@ -94,7 +94,7 @@ phantom = pytest.importorskip("core.phantom.shapes", reason="core.phantom not av
 
 @functools.lru_cache(maxsize=None)
 def _model():
-    from core.kneemodel import build_knee_model
+    from core.knee.model import build_knee_model
     from core.phantom.motion import relative_pose
     shape = phantom.KneeShape()
     knee = phantom.make_knee(shape, voxel_size_mm=1.5)
@@ -105,7 +105,7 @@ def _model():
 
 
 def test_phantom_model_contact():
-    from core.kneemodel import contact_shifts
+    from core.knee.model import contact_shifts
     knee, model, T_ct = _model()
     g = knee.geometry
     for comp in ("medial", "lateral"):
@@ -128,7 +128,7 @@ def test_phantom_model_contact():
 
 def test_left_knee_compartments_mirror():
     """A left knee (mirror image in z): the medial condyle is at +z, S = 0 at the CT pose."""
-    from core.kneemodel import build_knee_model, contact_shifts
+    from core.knee.model import build_knee_model, contact_shifts
     from core.phantom.motion import relative_pose
     knee, model_r, _ = _model()
     M = np.diag([1.0, 1.0, -1.0, 1.0])

@@ -5,10 +5,10 @@ import cv2
 import numpy as np
 import pytest
 
-from core import transforms as tf
-from core.camera import Camera
-from core.drr import DrrBone, combined_bbox, projected_bbox, render_drr
-from core.volume import MU_WATER_PER_MM, Volume
+from core.geometry import transforms as tf
+from core.geometry.camera import Camera
+from core.render.drr import DrrBone, combined_bbox, projected_bbox, render_drr
+from core.geometry.volume import MU_WATER_PER_MM, Volume
 
 MU_BONE = 2.0 * MU_WATER_PER_MM          # HU = +1000
 METHODS = ("raymarch", "splat")
@@ -118,7 +118,7 @@ def test_splat_agrees_with_raymarch(bone, W, f_px):
 
 
 def test_coarse_splat_level_agrees_with_full_resolution(bone, monkeypatch):
-    import core.drr as drr_mod
+    import core.render.drr as drr_mod
     cam = _camera(64, 300.0)                               # 1 mm voxels project to 0.3 px
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
     lev, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
@@ -291,7 +291,7 @@ def test_empty_space_skipping_changes_nothing(bone):
 
 @pytest.mark.parametrize("block_px,level", [(1.5, 1), (3.0, 2)])
 def test_block_mean_ray_levels_agree_with_full_resolution(bone, block_px, level):
-    import core.drr as drr_mod
+    import core.render.drr as drr_mod
     cam = _camera(64, 450.0)                               # 1 mm voxels project to 0.45 px
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
     lev = drr_mod._choose_ray_level(bone, drr_mod._T_cam_from_model(T, cam), cam, block_px)
@@ -308,7 +308,7 @@ def test_block_mean_ray_levels_agree_with_full_resolution(bone, block_px, level)
 @pytest.mark.parametrize("W,f_px", [(128, 853.0), (256, 1707.0)])
 def test_runs_along_the_rays_keep_the_image(bone, W, f_px, monkeypatch):
     # voxels merged along the grid axis nearest the rays: same line integrals within 1 %
-    import core.drr as drr_mod
+    import core.render.drr as drr_mod
     cam = _camera(W, f_px)
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 2, 3, 20], [3, -4, 1000.0])
     lev, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)

@@ -8,13 +8,13 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from core.camera import Camera
-from core.evaluation import (
+from core.geometry.camera import Camera
+from core.analysis.evaluation import (
     KINEMATICS_COLUMNS, agreement, agreement_table, aggregate_tables, evaluate_output, evaluate_poses,
     format_evaluation, format_table, mtre_mm, pose_errors_camera, summary_tre, surface_points_model_mm,
     wilcoxon_compare,
 )
-from core.transforms import make_pose, perturb_about, translation_pose
+from core.geometry.transforms import make_pose, perturb_about, translation_pose
 
 
 def _camera() -> Camera:
@@ -150,7 +150,7 @@ def test_wilcoxon():
 
 
 def test_compare_methods_across_trials():
-    from core.evaluation import compare_methods
+    from core.analysis.evaluation import compare_methods
 
     rng = np.random.default_rng(2)
     ref = np.linspace(0, 50, 100)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from core.errors import InputError, OutputExistsError
-from core.io.exports import (KINEMATICS_COLUMNS, read_kinematics_csv, write_kinematics_csv,
+from core.knee.export import (KINEMATICS_COLUMNS, read_kinematics_csv, write_kinematics_csv,
                              write_ligaments_csv, write_mot)
-from core.kinematics import JointCoordinates
+from core.knee.kinematics import JointCoordinates
 
 
 def _jc(n=5):
@@ -83,7 +83,7 @@ def test_trial_export_and_cli(tmp_path):
     import shutil
 
     from core.io.trial import load_trial
-    from core.kneemodel import knee_model_for_trial, load_ligament_endpoints
+    from core.knee.model import knee_model_for_trial, load_ligament_endpoints
     shutil.copy(tmp_path / "ph" / "truth" / "ligaments.csv", r.trial_toml.parent / "ligament_endpoints.csv")
     model = knee_model_for_trial(load_trial(r.trial_toml))
     truth_lig = load_ligament_endpoints(tmp_path / "ph" / "truth" / "ligaments.csv")
@@ -95,10 +95,10 @@ def test_trial_export_and_cli(tmp_path):
 
 def test_export_for_trial_with_missing_pose(tmp_path):
     writer = pytest.importorskip("core.phantom.writer", reason="core.phantom not available")
-    from core.io.exports import export_kinematics_for_trial
+    from core.knee.export import export_kinematics_for_trial
     from core.io.tra import read_tra
     from core.io.trial import load_trial
-    from core.kneemodel import load_ligament_endpoints
+    from core.knee.model import load_ligament_endpoints
     r = writer.write_phantom(tmp_path / "ph", n_frames=3, image_size_px=64, voxel_size_mm=1.5)
     trial = load_trial(r.trial_toml)
     truth = tmp_path / "ph" / "truth"

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from core.errors import InputError
-from core.helper_process import HelperError, HelperProcess, numba_threads
+from core.registration.helper_process import HelperError, HelperProcess, numba_threads
 
 
 def task_store(state, emit, *, value):
@@ -103,12 +103,12 @@ def test_a_helper_that_dies_is_reported_not_waited_for_forever():
 
 def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, monkeypatch):
     # HelperProcess cannot start (OSError): track_bones falls back to this process, same poses
-    import core.helper_process as hp
-    from core.config import load_tracking_config
+    import core.registration.helper_process as hp
+    from core.runs.config import load_tracking_config
     from core.io.trial import load_trial
     from core.phantom import write_phantom
-    from core.pipeline import read_init_poses
-    from core.tracking import Tracker, track_bones
+    from core.runs.pipeline import read_init_poses
+    from core.registration.tracking import Tracker, track_bones
     d = tmp_path / "ph"
     write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
     trial = load_trial(d / "trial")

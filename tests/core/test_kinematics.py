@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core.kinematics import (JointCoordinates, grood_suntay, joint_from_relative_pose,
+from core.knee.kinematics import (JointCoordinates, grood_suntay, joint_from_relative_pose,
                              relative_pose_from_joint)
-from core.transforms import invert, make_pose
+from core.geometry.transforms import invert, make_pose
 
 
 def _rand_pose(rng, t_scale=50.0):

@@ -8,11 +8,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from core.errors import InputError
-from core.kinematics import JointCoordinates, relative_pose_from_joint
-from core.kneemodel import KneeModel, ligament_lengths_2d_mm, ligament_lengths_mm, ligament_ratios
-from core.kneemodel.ligaments import (cpd_deformable, lengths_3d_mm, load_ligament_endpoints,
+from core.knee.kinematics import JointCoordinates, relative_pose_from_joint
+from core.knee.model import KneeModel, ligament_lengths_2d_mm, ligament_lengths_mm, ligament_ratios
+from core.knee.ligaments import (cpd_deformable, lengths_3d_mm, load_ligament_endpoints,
                                       save_ligament_endpoints)
-from core.transforms import make_pose
+from core.geometry.transforms import make_pose
 
 LIG = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
        "PCL": (np.array([1.0, -3.0, -11.0]), np.array([-18.0, -11.0, 0.0])),
@@ -110,7 +110,7 @@ def test_template_transfer_to_another_phantom_shape():
     """Template (default phantom) -> another phantom shape: within 3 mm of its own endpoints."""
     import trimesh
 
-    from core.kneemodel import build_knee_model, load_template
+    from core.knee.model import build_knee_model, load_template
     tpl = load_template("right")
     assert set(tpl.ligaments) == {"ACL", "PCL", "MCL"}
     left = load_template("left")
@@ -139,9 +139,9 @@ def test_template_transfer_to_real_femur_dm_knee():
 
     import trimesh
 
-    from core.anatomy import femur_acs
-    from core.kneemodel import load_template
-    from core.kneemodel.ligaments import transfer_endpoints
+    from core.knee.anatomy import femur_acs
+    from core.knee.model import load_template
+    from core.knee.ligaments import transfer_endpoints
     from tests.conftest import shared_data_dir
 
     d = shared_data_dir("dm_knee")

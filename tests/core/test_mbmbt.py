@@ -6,15 +6,15 @@ import tomllib
 import numpy as np
 import pytest
 
-from core import transforms as tf
-from core.config import load_tracking_config
+from core.geometry import transforms as tf
+from core.runs.config import load_tracking_config
 from core.io.tra import read_tra
 from core.io.trial import load_trial
-from core.kinematics import grood_suntay
-from core.mbmbt import KneeTerms, MbmbtParams, MultibodyRegistrar, hybrid_objective, run_mbmbt
+from core.knee.kinematics import grood_suntay
+from core.registration.mbmbt import KneeTerms, MbmbtParams, MultibodyRegistrar, hybrid_objective, run_mbmbt
 from core.phantom import write_phantom
-from core.pipeline import read_init_poses
-from core.tracking import Tracker
+from core.runs.pipeline import read_init_poses
+from core.registration.tracking import Tracker
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def phantom(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def terms(phantom):
-    from core.kneemodel import knee_model_for_trial
+    from core.knee.model import knee_model_for_trial
     return KneeTerms(knee_model_for_trial(load_trial(phantom / "trial")))
 
 
@@ -164,9 +164,9 @@ def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
 
 
 def test_step1_levels_from_config(tmp_path):
-    from core.config import load_config
+    from core.runs.config import load_config
     from core.errors import InputError
-    from core.mbmbt import mbmbt_params_from_config
+    from core.registration.mbmbt import mbmbt_params_from_config
 
     default = mbmbt_params_from_config(load_config()["mbmbt"])
     assert default == MbmbtParams() and any(lv.optimizer == "ray" for lv in default.step1_levels)
@@ -184,7 +184,7 @@ def test_step1_levels_from_config(tmp_path):
 
 
 def test_step1_follows_the_papers_ga():
-    from core.mbmbt import step1_tracking_config
+    from core.registration.mbmbt import step1_tracking_config
 
     cfg = load_tracking_config()
     params = MbmbtParams()
@@ -195,7 +195,7 @@ def test_step1_follows_the_papers_ga():
 
 def test_combined_drr_cache_equals_rendering_both_bones(phantom, terms):
     """Steps 2-3 reuse one bone's DRR while the other moves: same image as rendering both."""
-    from core.drr import combined_bbox, render_drr
+    from core.render.drr import combined_bbox, render_drr
     trial = load_trial(phantom / "trial")
     tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
     reg = MultibodyRegistrar(tracker, terms, MbmbtParams())

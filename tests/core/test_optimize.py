@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.optimize import OptimResult, brent_scalar, cmaes, genetic, local, minimize
+from core.registration.optimize import OptimResult, brent_scalar, cmaes, genetic, local, minimize
 
 # 6-DOF increment with mixed scales: translations (mm) and rotations (deg).
 X_TRUE = np.array([3.0, -2.0, 1.0, 4.0, -5.0, 2.0])
@@ -176,7 +176,7 @@ def test_callback_stops_early(method):
 def test_least_squares_fd_planted_minimum_and_budget(solver):
     from functools import partial
 
-    from core.optimize import least_squares_fd as lsq
+    from core.registration.optimize import least_squares_fd as lsq
     least_squares_fd = partial(lsq, solver=solver)
 
     A = np.random.default_rng(1).normal(size=(40, 6)) * W      # mixed scales, like mm / deg

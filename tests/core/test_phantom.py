@@ -10,13 +10,13 @@ import pytest
 import trimesh
 from scipy.ndimage import map_coordinates
 
-from core.camera import Camera
+from core.geometry.camera import Camera
 from core.errors import OutputExistsError
 from core.io.tra import read_tra
 from core.phantom import (BONES, SURFACE_HU, KneeShape, make_knee, make_motion, make_setup, relative_pose,
                           simulate_radiograph, walker_internal_rotation_deg, write_phantom)
 from core.phantom.motion import rotx, roty, rotz
-from core.transforms import invert, rotation_angle_deg
+from core.geometry.transforms import invert, rotation_angle_deg
 
 VOX = 1.0
 
@@ -179,7 +179,7 @@ def test_motion_profile_coupling_and_construction():
 
 
 def test_motion_agrees_with_core_kinematics():
-    kin = pytest.importorskip("core.kinematics")
+    kin = pytest.importorskip("core.knee.kinematics")
     t = np.arange(21) / 20.0
     for side in ("right", "left"):
         m = make_motion(t, profile="lunge", side=side)

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.kinematics import JointCoordinates
-from core.kneemodel.ratio_model import (FEATURES, RatioModel, fit_flexion_polynomial, ratio_features,
+from core.knee.kinematics import JointCoordinates
+from core.knee.ratio_model import (FEATURES, RatioModel, fit_flexion_polynomial, ratio_features,
                                         train_leave_one_subject_out)
 
 
@@ -65,10 +65,10 @@ def test_flexion_polynomial_known_cubic():
 
 def test_predict_lengths_wiring():
     """Forest trained on one knee's own (pose, phi) pairs predicts its L3D at new poses."""
-    from core.kinematics import relative_pose_from_joint
-    from core.kneemodel import KneeModel, ligament_lengths_mm, ligament_ratios
-    from core.kneemodel.ratio_model import predict_ligament_lengths_mm, train_ratio_models
-    from core.transforms import make_pose
+    from core.knee.kinematics import relative_pose_from_joint
+    from core.knee.model import KneeModel, ligament_lengths_mm, ligament_ratios
+    from core.knee.ratio_model import predict_ligament_lengths_mm, train_ratio_models
+    from core.geometry.transforms import make_pose
 
     lig = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
            "MCL": (np.array([2.0, 7.0, -38.0]), np.array([0.0, -10.0, -38.0]))}
@@ -94,7 +94,7 @@ def test_predict_lengths_wiring():
 
 
 def test_default_ratio_model_shipped_training_set():
-    from core.kneemodel import default_ratio_model
+    from core.knee.model import default_ratio_model
     rm = default_ratio_model()
     assert set(rm) == {"ACL", "PCL", "MCL"}
     phi = rm.predict_phi("ACL", 1.08, np.array([[0, 0, 0, 0, 0], [60.0, 1.0, 10.0, 4.0, -0.5]]))

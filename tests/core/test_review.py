@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core import transforms as tf
+from core.geometry import transforms as tf
 from core.phantom.motion import make_motion
-from core.review import ReviewConfig, suspect_instants
+from core.analysis.review import ReviewConfig, suspect_instants
 
 
 def _trial(n=40, seed=0):

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from core.similarity import (SIMILARITY, FixedImage, detect_fov_mask, footprint_mask,
+from core.registration.similarity import (SIMILARITY, FixedImage, detect_fov_mask, footprint_mask,
                              gradient_correlation, ncc, prepare_fixed)
 
 MEASURES = list(SIMILARITY.items())
@@ -180,7 +180,7 @@ def test_polarity_auto_when_soft_tissue_fills_most_of_the_field():
 
 
 def test_gc_unit_vectors_give_gc_and_residual():
-    from core.similarity import gc_unit_vectors
+    from core.registration.similarity import gc_unit_vectors
 
     rng = np.random.default_rng(5)
     img = _drr_like()

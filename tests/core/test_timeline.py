@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.timeline import Timeline, build_timeline
+from core.io.timeline import Timeline, build_timeline
 
 
 def test_single_plane():

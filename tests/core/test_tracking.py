@@ -9,13 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core import transforms as tf
-from core.config import load_tracking_config
-from core.evaluation import mtre_mm, pose_errors_camera, surface_points_model_mm
+from core.geometry import transforms as tf
+from core.runs.config import load_tracking_config
+from core.analysis.evaluation import mtre_mm, pose_errors_camera, surface_points_model_mm
 from core.io.tra import read_tra
 from core.io.trial import load_trial
 from core.phantom import write_phantom
-from core.tracking import Tracker, predict_initial_pose, tracking_order
+from core.registration.tracking import Tracker, predict_initial_pose, tracking_order
 
 
 def test_stages_by_number_of_views(tmp_path):
@@ -165,7 +165,7 @@ def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
     """6 mm off along the viewing ray: a local search stays far, the scan comes back."""
     from dataclasses import replace
 
-    from core.tracking import LevelConfig
+    from core.registration.tracking import LevelConfig
 
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")
@@ -231,7 +231,7 @@ def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
     """The 'ray' stage moves a bone only where a pixel spans <= max_pixel_mm at its depth."""
     from dataclasses import replace
 
-    from core.tracking import LevelConfig
+    from core.registration.tracking import LevelConfig
 
     lv = LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0)
     for d, moved in ((ml512, True), (phantoms["ml"], False)):   # 0.47 mm and ~1.5 mm pixels at the knee
@@ -247,7 +247,7 @@ def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
 @pytest.mark.parametrize("bone", ["femur", "tibia"])
 def test_tilt_profile_recovers_planted_out_of_plane_rotations(ml512, bone):
     """2.5 deg about the image's vertical axis and -2 deg about its horizontal axis: back within 0.8 deg."""
-    from core.tracking import LevelConfig
+    from core.registration.tracking import LevelConfig
 
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")

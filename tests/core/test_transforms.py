@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from core import transforms as tf
+from core.geometry import transforms as tf
 
 
 def random_pose(rng):

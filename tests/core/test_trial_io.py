@@ -12,7 +12,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from app.cli import main
-from core.camera import Camera
+from core.geometry.camera import Camera
 from core.errors import InputError, OutputExistsError
 from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg
 from core.io.calibration import write_mayacam1, write_mayacam2
@@ -20,7 +20,7 @@ from core.io.meshes import write_mesh
 from core.io.radiographs import write_frames_png
 from core.io.trial import load_trial, problems, write_trial_toml
 from core.io.volumes import write_volume_nifti
-from core.volume import Volume
+from core.geometry.volume import Volume
 
 W, H = 40, 30
 N_FRAMES = 4

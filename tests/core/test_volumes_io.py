@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from core.errors import InputError, OutputExistsError
 from core.io.meshes import read_mesh, write_mesh
 from core.io.volumes import read_volume, write_volume_nifti
-from core.volume import Volume
+from core.geometry.volume import Volume
 
 
 def _voxels(shape=(7, 5, 4), seed=0) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 The tracking code minimises a cost ``f(x) -> float`` of an increment vector
 ``x`` (6 DOF per bone, ``[t_mm(3), rotvec_deg(3)]`` as in
-:mod:`core.transforms`, typically ``x0 = 0``) inside a box
+:mod:`core.geometry.transforms`, typically ``x0 = 0``) inside a box
 ``lower <= x <= upper``. Every method here
 
 * works internally in *unit coordinates* ``z = (x - lower) / (upper - lower)``

@@ -54,8 +54,8 @@ def load_config(path=None) -> dict:
 
 
 def tracking_config_from(section: dict, source: str = "config"):
-    """Build a :class:`core.tracking.TrackingConfig` from a ``[tracking]`` table."""
-    from core.tracking import LevelConfig, TrackingConfig
+    """Build a :class:`core.registration.tracking.TrackingConfig` from a ``[tracking]`` table."""
+    from core.registration.tracking import LevelConfig, TrackingConfig
     s = dict(section)
     levels = s.pop("levels", None)
     kf_levels = s.pop("keyframe_levels", None)
@@ -80,8 +80,8 @@ def tracking_config_from(section: dict, source: str = "config"):
 
 
 def levels_from(tables, source: str, similarity: str = "gc") -> tuple:
-    """Validated :class:`core.tracking.LevelConfig` stages from a list of TOML tables."""
-    from core.tracking import LevelConfig
+    """Validated :class:`core.registration.tracking.LevelConfig` stages from a list of TOML tables."""
+    from core.registration.tracking import LevelConfig
     try:
         levels = tuple(LevelConfig(**d) for d in tables)
     except TypeError as exc:

@@ -5,7 +5,7 @@ All writers are atomic and refuse to replace an existing file unless
 
 * ``kinematics.csv``: ``index,time_s,flexion_deg,adduction_deg,
   internal_rotation_deg,anterior_mm,proximal_mm,medial_mm`` — Grood–Suntay
-  coordinates of the tibia relative to the femur (signs: :mod:`core.kinematics`);
+  coordinates of the tibia relative to the femur (signs: :mod:`core.knee.kinematics`);
   empty fields (NaN) where a bone has no pose.
 * ``ligaments.csv``: ``index,time_s`` then ``<name>_length_mm,<name>_strain`` per
   ligament; strain = (L − L_ref) / L_ref with L_ref the length at the reference
@@ -24,7 +24,7 @@ import numpy as np
 
 from core.errors import InputError
 from core.io.atomic import atomic_write_text
-from core.kinematics import JC_NAMES, JointCoordinates
+from core.knee.kinematics import JC_NAMES, JointCoordinates
 
 __all__ = ["write_kinematics_csv", "read_kinematics_csv", "write_ligaments_csv", "write_mot",
            "export_kinematics_for_trial", "reference_pose_for", "KINEMATICS_COLUMNS"]
@@ -144,7 +144,7 @@ def reference_pose_for(T_femur_from_tibia, T_femur_from_facs, T_tibia_from_tacs,
 
     Returns ``(T (4, 4), "ct" | "most_extended_instant")``.
     """
-    from core.kinematics import grood_suntay
+    from core.knee.kinematics import grood_suntay
 
     jc0 = grood_suntay(np.eye(4), np.eye(4), T_femur_from_facs, T_tibia_from_tacs, side)
     if -60.0 < jc0.proximal_mm < -5.0 and abs(jc0.flexion_deg) < 60.0:
@@ -180,8 +180,8 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     -------
     list of written paths.
     """
-    from core.anatomy import trial_acs
-    from core.kinematics import grood_suntay
+    from core.knee.anatomy import trial_acs
+    from core.knee.kinematics import grood_suntay
 
     n = trial.timeline().n_instants
     if not isinstance(poses, dict):
@@ -207,8 +207,8 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     write_kinematics_csv(p, times, jc, overwrite=force)
     written.append(p)
     if ligaments:
-        from core.kinematics import _inv_stack
-        from core.kneemodel import ENDPOINTS_FILE, build_knee_model, ligament_lengths_mm, load_ligament_endpoints
+        from core.knee.kinematics import _inv_stack
+        from core.knee.model import ENDPOINTS_FILE, build_knee_model, ligament_lengths_mm, load_ligament_endpoints
         if endpoints is None and (Path(trial.root) / ENDPOINTS_FILE).is_file():
             endpoints = load_ligament_endpoints(Path(trial.root) / ENDPOINTS_FILE)
         T_ft = _inv_stack(Twf) @ Twt

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from core.anatomy import _perp_basis, _unit, fit_cylinder
+from core.knee.anatomy import _perp_basis, _unit, fit_cylinder
 from core.errors import InputError
 
 __all__ = ["Torus", "Tube", "fit_torus", "fit_tube", "torus_distance_mm", "condyle_points",
@@ -145,7 +145,7 @@ def _fit_torus(pts_mm, axis0, centre0, major0, minor0, *, free_axis: bool) -> To
 
 
 def fit_tube(pts_mm, *, axis0, point0, radius0: float) -> Tube:
-    """Least-squares cylinder through (N, 3) points (see :func:`core.anatomy.fit_cylinder`)."""
+    """Least-squares cylinder through (N, 3) points (see :func:`core.knee.anatomy.fit_cylinder`)."""
     p, a, r, rms = fit_cylinder(pts_mm, axis0, point0, radius0)
     if a @ _unit(axis0) < 0:
         a = -a

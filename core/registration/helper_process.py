@@ -6,7 +6,7 @@ than one (MbMBT on the lunge phantom: 1.10 s per instant with one thread,
 0.83 s with two). Two processes of one thread each split the work instead, where it
 is independent: the two bones' single-body chains, or different instants.
 
-The helper is started with :mod:`subprocess` (``python -m core.helper_process``),
+The helper is started with :mod:`subprocess` (``python -m core.registration.helper_process``),
 not :mod:`multiprocessing`, so a user's script is never re-imported in the
 child. It runs *tasks* in order: a task names a function ``module:function``
 called as ``function(state, emit, **kwargs)``, where ``state`` is a dict the
@@ -17,8 +17,8 @@ frames on the helper's stdin / stdout (the helper's own prints go to stderr).
 Main-process use::
 
     with HelperProcess() as h:
-        h.submit("core.mbmbt:helper_setup", trial_path=..., ...)
-        h.submit("core.mbmbt:helper_track", ...)
+        h.submit("core.registration.mbmbt:helper_setup", trial_path=..., ...)
+        h.submit("core.registration.mbmbt:helper_track", ...)
         ...                          # own work; h.pump(on_item) between steps
         h.wait(on_item=on_item)      # until the last submitted task is done
 
@@ -79,7 +79,7 @@ class HelperProcess:
         env["NUMBA_NUM_THREADS"] = str(int(threads))
         env["OPENBLAS_NUM_THREADS"] = env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = "1"
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-        self._proc = subprocess.Popen([sys.executable, "-m", "core.helper_process"], stdin=subprocess.PIPE,
+        self._proc = subprocess.Popen([sys.executable, "-m", "core.registration.helper_process"], stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, env=env)
         self._inbox: queue.Queue = queue.Queue()
         self._reader = threading.Thread(target=self._read, name="kneetrack-helper-reader", daemon=True)
@@ -232,6 +232,8 @@ def _serve(inp, out) -> None:
 
 def main() -> None:
     import signal
+    from core.threads import limit_blas_threads
+    limit_blas_threads()
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C reaches the main process, which stops the helper
     inp = sys.stdin.buffer
     out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")

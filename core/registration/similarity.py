@@ -177,7 +177,7 @@ def prepare_fixed(image, *, polarity: str = "auto", fov_mask="auto", level_facto
         (H, W) array at full or at the level's resolution (True = inside).
     level_factor : resampling factor (0.5 = half resolution); the image is resized
         with cv2.INTER_AREA to ``(round(W f), round(H f))``, consistent with
-        :meth:`core.camera.Camera.scaled`.
+        :meth:`core.geometry.camera.Camera.scaled`.
 
     Returns
     -------

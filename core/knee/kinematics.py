@@ -2,7 +2,7 @@
 
 Frames
 ------
-Both anatomical coordinate systems (ACS, see :mod:`core.anatomy`) are
+Both anatomical coordinate systems (ACS, see :mod:`core.knee.anatomy`) are
 right-handed with **x anterior, y proximal (superior), z to the subject's
 right**. So z is *lateral* for a right knee and *medial* for a left knee.
 
@@ -163,7 +163,7 @@ def grood_suntay(T_world_from_femur, T_world_from_tibia, T_femur_from_facs,
     T_world_from_femur, T_world_from_tibia : (4, 4) or (N, 4, 4) bone (model
         frame) poses in any common frame (mm); NaN poses give NaN coordinates.
     T_femur_from_facs, T_tibia_from_tacs : (4, 4) ACS of each bone in its model
-        frame (from :mod:`core.anatomy`).
+        frame (from :mod:`core.knee.anatomy`).
     side : 'right' or 'left' (signs: module docstring).
 
     Returns

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation
 
-from core import transforms as tf
+from core.geometry import transforms as tf
 
 __all__ = ["ReviewConfig", "Suspect", "suspect_instants"]
 

@@ -25,7 +25,7 @@ Two renderers with one signature (:func:`render_drr`):
 
 Frames: the bone's volume is in its model frame (``Volume.T_model_from_voxel``);
 a pose is ``T_world_from_model``; the camera maps world to pixels
-(:class:`core.camera.Camera`). Only pixels inside the bone's projected bounding
+(:class:`core.geometry.camera.Camera`). Only pixels inside the bone's projected bounding
 box (:func:`projected_bbox`) are computed, others are 0. Outputs are
 deterministic: each pixel (ray marching) or each fixed chunk of voxels
 (splatting, summed in a fixed order) is computed by one thread.
@@ -40,8 +40,8 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from core.camera import Camera
-from core.volume import MU_WATER_PER_MM, Volume, hu_to_mu_per_mm
+from core.geometry.camera import Camera
+from core.geometry.volume import MU_WATER_PER_MM, Volume, hu_to_mu_per_mm
 
 __all__ = [
     "DrrBone", "projected_bbox", "combined_bbox", "render_drr",

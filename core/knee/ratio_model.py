@@ -155,7 +155,7 @@ def predict_ligament_lengths_mm(model, ratio_models: dict, T_femur_from_tibia) -
 
     Parameters
     ----------
-    model : :class:`core.kneemodel.KneeModel` of the subject.
+    model : :class:`core.knee.model.KneeModel` of the subject.
     ratio_models : ``{name: RatioModel}`` trained on other subjects.
     T_femur_from_tibia : (4, 4) or (N, 4, 4) relative poses (e.g. single-body tracking).
 
@@ -163,8 +163,8 @@ def predict_ligament_lengths_mm(model, ratio_models: dict, T_femur_from_tibia) -
     -------
     ``{name: float or (N,)}`` (mm).
     """
-    from core.kinematics import grood_suntay
-    from core.kneemodel import ligament_lengths_2d_mm
+    from core.knee.kinematics import grood_suntay
+    from core.knee.model import ligament_lengths_2d_mm
 
     T = np.asarray(T_femur_from_tibia, float)
     single = T.ndim == 2
@@ -222,8 +222,8 @@ def phantom_population(n_subjects: int = 6, n_frames: int = 60, seed: int = 0, *
     """
     import time
 
-    from core.kinematics import grood_suntay
-    from core.kneemodel import build_knee_model, ligament_lengths_2d_mm, ligament_lengths_mm, load_template
+    from core.knee.kinematics import grood_suntay
+    from core.knee.model import build_knee_model, ligament_lengths_2d_mm, ligament_lengths_mm, load_template
     from core.phantom.motion import relative_pose
     from core.phantom.shapes import KneeShape, make_knee, neutral_proximal_mm
 
@@ -312,7 +312,7 @@ def default_ratio_model(path=None, **model_kw) -> RatioModelSet:
 
     ``path`` defaults to ``resources/knee_template/ratio_training.csv``.
     """
-    from core.kneemodel import TEMPLATE_DIR
+    from core.knee.model import TEMPLATE_DIR
 
     key = (str(path or TEMPLATE_DIR / TRAINING_FILE), tuple(sorted(model_kw.items())))
     if key not in _DEFAULT:

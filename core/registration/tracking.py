@@ -5,7 +5,7 @@ DRR is compared with the radiograph(s) of the instant inside the bone's
 projected bounding box; with several synchronous views the similarity is the
 mean over the views. The pose is searched as a 6-vector increment
 ``[t_mm(3), rotvec_deg(3)]`` applied about the bone's attenuation centroid in
-the axes of the instant's first camera (:func:`core.transforms.perturb_about`),
+the axes of the instant's first camera (:func:`core.geometry.transforms.perturb_about`),
 so that rotations and translations do not couple and x, y are in-plane and z
 is along the optical axis. Search is coarse-to-fine over image-pyramid levels
 (global optimiser, CMA-ES by default or the papers' GA), then a local
@@ -25,11 +25,11 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from core import transforms as tf
-from core.drr import DrrBone, projected_bbox, render_drr
+from core.geometry import transforms as tf
+from core.render.drr import DrrBone, projected_bbox, render_drr
 from core.errors import InputError
-from core.optimize import least_squares_fd, minimize
-from core.similarity import (FixedImage, gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation, ncc,
+from core.registration.optimize import least_squares_fd, minimize
+from core.registration.similarity import (FixedImage, gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation, ncc,
                              prepare_fixed)
 
 #: Image size (px) for which the configured pyramid scales hold.
@@ -57,7 +57,7 @@ class LevelConfig:
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
     max_block_px : pooled-voxel-block limit of both DRR methods (see
-        :func:`core.drr.render_drr`); larger is faster and coarser (coarse levels only).
+        :func:`core.render.drr.render_drr`); larger is faster and coarser (coarse levels only).
     scan_mm, scan_step_mm : optimizers 'scan' and 'ray': poses every
         ``scan_step_mm`` within +/- ``scan_mm`` along the viewing ray through
         the bone's centre (the direction one view fixes worst). 'scan' refines
@@ -672,7 +672,7 @@ class Tracker:
 
 # --- two processes ----------------------------------------------------------------
 def helper_setup(state: dict, emit, *, trial_path, cfg, bones) -> None:
-    """Helper-process task (:mod:`core.helper_process`): this trial's Tracker of ``bones``."""
+    """Helper-process task (:mod:`core.registration.helper_process`): this trial's Tracker of ``bones``."""
     from core.io.trial import load_trial
     state["tracker"] = Tracker(load_trial(trial_path), bones, cfg)
 
@@ -701,7 +701,7 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
     """:meth:`Tracker.track` of all the tracker's bones, in two processes where that pays.
 
     With ``config.processes >= 2``, two or more bones and at least 4
-    instants, a helper process (:mod:`core.helper_process`, one numba thread)
+    instants, a helper process (:mod:`core.registration.helper_process`, one numba thread)
     tracks the second half of the bones while this process (one thread)
     tracks the first half: each bone's chain is independent, and two
     processes use the two cores better than two numba threads on one bone.
@@ -718,7 +718,7 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
             or path is None or not os.path.isfile(path)):
         yield from tracker.track(init_poses, instants, direction=direction)
         return
-    from core.helper_process import HelperProcess, numba_threads
+    from core.registration.helper_process import HelperProcess, numba_threads
     n = tracker.timeline.n_instants
     keyframes = common_keyframes({b: init_poses[b] for b in bones}, n)
     mine, theirs = bones[:(len(bones) + 1) // 2], bones[(len(bones) + 1) // 2:]
@@ -742,9 +742,9 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
         return
     try:
         with numba_threads(1):
-            h.submit("core.tracking:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),
+            h.submit("core.registration.tracking:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),
                      cfg=tracker.config, bones=theirs)
-            task = h.submit("core.tracking:helper_track", init={b: init_poses[b] for b in theirs},
+            task = h.submit("core.registration.tracking:helper_track", init={b: init_poses[b] for b in theirs},
                             instants=instants, bones=theirs, keyframes=keyframes, direction=direction)
             gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes, direction=direction)
             try:

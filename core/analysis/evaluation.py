@@ -149,7 +149,7 @@ def pose_errors_camera(T_est, T_true, camera, centre_model_mm) -> dict:
     Parameters
     ----------
     T_est, T_true : (N, 4, 4) or (4, 4) ``T_world_from_model``; NaN = no pose.
-    camera : :class:`core.camera.Camera` (uses ``R``, ``t_mm``: ``x_cam = R X + t``).
+    camera : :class:`core.geometry.camera.Camera` (uses ``R``, ``t_mm``: ``x_cam = R X + t``).
     centre_model_mm : (3,) bone centre in the model frame (e.g. mesh centroid).
 
     Returns

@@ -1,7 +1,7 @@
 """Whole-trial tracking run: read initial guesses, track, write the output folder.
 
 Used by ``kneetrack track`` and ``kneetrack demo``; the GUI drives
-:class:`core.tracking.Tracker` directly. Output folder (spec
+:class:`core.registration.tracking.Tracker` directly. Output folder (spec
 ``kneetrack-trial/1``): ``<bone>.tra`` per tracked bone, ``timeline.csv``
 (index, time_s, score_<bone>, seconds_<bone>) and, when femur and tibia are
 both tracked, ``kinematics.csv`` and ``ligaments.csv``. Every file is written
@@ -76,7 +76,7 @@ def write_timeline_csv(path: Path, times_s: np.ndarray, scores: dict[str, np.nda
 
 
 def _load_config(config_path, optimizer: str):
-    from core.config import load_tracking_config
+    from core.runs.config import load_tracking_config
     cfg = load_tracking_config(config_path)
     return cfg if optimizer is None else cfg.with_optimizer(optimizer)
 
@@ -96,7 +96,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
     progress : optional factory ``progress(total, label)`` returning an object
         with ``update(text)`` and ``close()``.
     """
-    from core.tracking import Tracker, track_bones
+    from core.registration.tracking import Tracker, track_bones
 
     names = [b.name for b in trial.bones]
     bones = list(bones) if bones else names
@@ -149,7 +149,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
         extra_steps = {}
     elif method == "mbmbt":
         try:
-            from core.mbmbt import run_mbmbt
+            from core.registration.mbmbt import run_mbmbt
         except ImportError:
             raise InputError("method mbmbt is not available in this version yet") from None
         poses, scores, secs, extra_steps, interrupted = run_mbmbt(trial, init, instants, cfg, progress=progress)
@@ -174,7 +174,7 @@ def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single"
     files.append(out_dir / "timeline.csv")
     if both:
         try:
-            from core.io.exports import export_kinematics_for_trial
+            from core.knee.export import export_kinematics_for_trial
         except ImportError:
             export_kinematics_for_trial = None
         if export_kinematics_for_trial is not None:

@@ -2,7 +2,7 @@
 
 Method of ../shared/papers/000 §2.3 (Eq. 1-3), three steps:
 
-1. **Single-body tracking** of femur and tibia (:class:`core.tracking.Tracker`).
+1. **Single-body tracking** of femur and tibia (:class:`core.registration.tracking.Tracker`).
    The ligament-ratio model predicts ``phi = L3D / L2D`` per ligament from the
    step-1 joint coordinates (deviations from the CT pose) and gives the target
    lengths ``L3D = phi * L2D`` (``L2D`` measured on the step-1 poses: the
@@ -22,12 +22,12 @@ Method of ../shared/papers/000 §2.3 (Eq. 1-3), three steps:
        E = sum_l (L*_l - F_l(theta_F))^2 + sum_c (S*_V,c - F_c(theta_F))^2
 
    where GC is the *sum* of the horizontal and vertical gradient NCCs (range
-   [-2, 2], as in the papers' Eq. 1; :func:`core.similarity.gradient_correlation`
+   [-2, 2], as in the papers' Eq. 1; :func:`core.registration.similarity.gradient_correlation`
    returns their mean, so GC = 2 * mean).
 
 Poses are searched as increments about each bone's attenuation centroid in the
 camera axes (x, y in-plane, z along the optical axis), as in
-:mod:`core.tracking`. Femur and tibia volumes are assumed to come from one CT
+:mod:`core.registration.tracking`. Femur and tibia volumes are assumed to come from one CT
 scan (shared scanner frame) unless ``T_femur_from_tibia_ct`` is given.
 """
 from __future__ import annotations
@@ -40,12 +40,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from core import transforms as tf
-from core.drr import combined_bbox, render_drr
+from core.geometry import transforms as tf
+from core.render.drr import combined_bbox, render_drr
 from core.errors import InputError
-from core.optimize import brent_scalar, least_squares_fd, minimize
-from core.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
-from core.tracking import LevelConfig, common_keyframes, gauss_newton_steps, profile_peak
+from core.registration.optimize import brent_scalar, least_squares_fd, minimize
+from core.registration.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
+from core.registration.tracking import LevelConfig, common_keyframes, gauss_newton_steps, profile_peak
 
 __all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
            "mbmbt_params_from_config", "step1_tracking_config"]
@@ -105,8 +105,8 @@ class MbmbtParams:
 
 
 def mbmbt_params_from_config(cfg: dict) -> MbmbtParams:
-    """MbmbtParams from the ``[mbmbt]`` table of :func:`core.config.load_config`."""
-    from core.config import levels_from
+    """MbmbtParams from the ``[mbmbt]`` table of :func:`core.runs.config.load_config`."""
+    from core.runs.config import levels_from
     d = dict(cfg)
     if "step1_levels" in d:
         d["step1_levels"] = levels_from(d["step1_levels"], "config: [mbmbt] step1_levels")
@@ -134,13 +134,13 @@ def hybrid_objective(gc_sum: float, E: float, n_terms: int, delta_mm: float) -> 
 class KneeTerms:
     """Fast evaluation of the knee-model quantities for one relative pose.
 
-    Wraps :mod:`core.kneemodel` so the optimisers call one method:
+    Wraps :mod:`core.knee.model` so the optimisers call one method:
     :meth:`terms` -> (L3D per ligament (n_l,), S per compartment (n_c,),
     S_V per compartment (n_c,)) for ``T_femur_from_tibia`` in model frames.
     """
 
     def __init__(self, model):
-        from core import kneemodel as km
+        from core.knee import model as km
         self.model = model
         self._km = km
         self.ligaments = list(model.ligaments)
@@ -162,7 +162,7 @@ class KneeTerms:
         return L, S, SV
 
     def flexion_deg(self, T_femur_from_tibia: np.ndarray) -> float:
-        from core.kinematics import joint_from_relative_pose, relative_acs_pose
+        from core.knee.kinematics import joint_from_relative_pose, relative_acs_pose
         T = relative_acs_pose(T_femur_from_tibia, self.model.T_femur_from_acs, self.model.T_tibia_from_acs)
         return float(np.asarray(joint_from_relative_pose(T, self.model.side).flexion_deg).reshape(-1)[0])
 
@@ -172,7 +172,7 @@ class MultibodyRegistrar:
 
     Parameters
     ----------
-    tracker : a :class:`core.tracking.Tracker` of femur and tibia (its DRR
+    tracker : a :class:`core.registration.tracking.Tracker` of femur and tibia (its DRR
         bones, prepared radiographs and camera are reused).
     terms : :class:`KneeTerms` of the subject's knee model.
     params : :class:`MbmbtParams`.
@@ -304,7 +304,7 @@ class MultibodyRegistrar:
 
         The combined splatted DRR is scored at full resolution every
         ``depth_scan_step_mm`` within +/- ``depth_scan_mm``; the pair goes to
-        the profile's peak (:func:`core.tracking.profile_peak`). The relative
+        the profile's peak (:func:`core.registration.tracking.profile_peak`). The relative
         pose, hence the kinematics, is unchanged. Returns (Tf, Tt) in the world.
         """
         p = self.params
@@ -392,7 +392,7 @@ class MultibodyRegistrar:
 
 def _joint_deltas(terms: KneeTerms, T_ft: np.ndarray, T_ft_ct: np.ndarray) -> np.ndarray:
     """(N, 5) deviations [dFE, dAA, dIER, dAP, dPD] of joint coordinates from the CT pose."""
-    from core.kinematics import joint_from_relative_pose, relative_acs_pose
+    from core.knee.kinematics import joint_from_relative_pose, relative_acs_pose
     m = terms.model
 
     def jc(T):
@@ -462,9 +462,9 @@ def _step3(reg: "MultibodyRegistrar", emit, *, items, F_lig, F_sv) -> None:
 
 
 def helper_setup(state: dict, emit, *, trial_path, cfg, params) -> None:
-    """Helper-process task: load the trial and build its step-1 Tracker (see :mod:`core.helper_process`)."""
+    """Helper-process task: load the trial and build its step-1 Tracker (see :mod:`core.registration.helper_process`)."""
     from core.io.trial import load_trial
-    from core.tracking import Tracker
+    from core.registration.tracking import Tracker
     state["tracker"] = Tracker(load_trial(trial_path), ["femur", "tibia"], cfg)
     state["params"] = params
 
@@ -487,15 +487,15 @@ def helper_step3(state: dict, emit, **kw) -> None:
 
 
 def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
-    """A :class:`core.helper_process.HelperProcess` set up for this trial, or None (one process)."""
+    """A :class:`core.registration.helper_process.HelperProcess` set up for this trial, or None (one process)."""
     if params.processes < 2 or n_instants < 4 or (os.cpu_count() or 1) < 2:
         return None
-    from core.helper_process import HelperProcess
+    from core.registration.helper_process import HelperProcess
     try:
         h = HelperProcess()
     except OSError:              # no second interpreter to start here: one process
         return None
-    h.submit("core.mbmbt:helper_setup", trial_path=str(Path(trial.path).resolve()), cfg=cfg, params=params)
+    h.submit("core.registration.mbmbt:helper_setup", trial_path=str(Path(trial.path).resolve()), cfg=cfg, params=params)
     return h
 
 
@@ -504,19 +504,19 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     """Run the three MbMBT steps over ``instants`` of a single-plane trial.
 
     With ``[mbmbt] processes = 2`` (default) a helper process
-    (:mod:`core.helper_process`) takes half of the work: the tibia's step 1
+    (:mod:`core.registration.helper_process`) takes half of the work: the tibia's step 1
     while this process tracks the femur, then every other instant of steps 2
     and 3; each process runs its numba kernels on one thread. The results are
     the same as in one process (``processes = 1``).
 
     Returns (poses, scores, seconds, steps, interrupted) in the shape
-    :func:`core.pipeline.run_tracking` writes: poses[bone] (N, 4, 4), scores
+    :func:`core.runs.pipeline.run_tracking` writes: poses[bone] (N, 4, 4), scores
     (final GC mean per bone), seconds per instant per bone (steps 2-3's time
     split evenly between the bones), steps = {'step1': ..., 'step2': ...}.
     """
-    from core.config import load_config
-    from core.helper_process import numba_threads
-    from core.tracking import Tracker
+    from core.runs.config import load_config
+    from core.registration.helper_process import numba_threads
+    from core.registration.tracking import Tracker
 
     if len(trial.cameras) != 1:
         raise InputError(f"{trial.path}: method mbmbt needs a single-plane trial ({len(trial.cameras)} cameras)")
@@ -567,19 +567,19 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
                 pump(record)
 
             if helper:
-                helper.submit("core.mbmbt:helper_track", bones=["tibia"], init={"tibia": init["tibia"]},
+                helper.submit("core.registration.mbmbt:helper_track", bones=["tibia"], init={"tibia": init["tibia"]},
                               instants=inst, keyframes=keyframes)
             _track(tracker, local, bones=["femur"] if helper else ["femur", "tibia"], init=init,
                    instants=inst, keyframes=keyframes)
             if model is None:  # built while the helper (started later) finishes the tibia
-                from core.kneemodel import knee_model_for_trial
+                from core.knee.model import knee_model_for_trial
                 model = knee_model_for_trial(trial)
             if helper:
-                helper.submit("core.mbmbt:helper_model", model=model)
+                helper.submit("core.registration.mbmbt:helper_model", model=model)
                 helper.wait(on_item=record)
             terms = KneeTerms(model)
             if ratio_model == "default":
-                from core.kneemodel import default_ratio_model
+                from core.knee.model import default_ratio_model
                 ratio_model = default_ratio_model()
             reg = MultibodyRegistrar(tracker, terms, params)
 
@@ -589,12 +589,12 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
             items = [(i, Tf1[k], Tt1[k], L_target[k]) for k, i in enumerate(inst)]
             mine = items[0::2] if helper else items
             if helper:
-                helper.submit("core.mbmbt:helper_step2", items=items[1::2])
+                helper.submit("core.registration.mbmbt:helper_step2", items=items[1::2])
             _step2(reg, local, items=mine)
             if helper:
                 helper.wait(on_item=record)
 
-            from core.kneemodel import fit_flexion_polynomial
+            from core.knee.model import fit_flexion_polynomial
             flex2, L2s, SV2 = [], [], []
             for i in inst:
                 T_ft = tf.invert(step2["femur"][i]) @ step2["tibia"][i]
@@ -609,7 +609,7 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
             items = [(i, step2["femur"][i], step2["tibia"][i]) for i in inst]
             mine = items[0::2] if helper else items
             if helper:
-                helper.submit("core.mbmbt:helper_step3", items=items[1::2], F_lig=F_lig, F_sv=F_sv)
+                helper.submit("core.registration.mbmbt:helper_step3", items=items[1::2], F_lig=F_lig, F_sv=F_sv)
             _step3(reg, local, items=mine, F_lig=F_lig, F_sv=F_sv)
             if helper:
                 helper.wait(on_item=record)

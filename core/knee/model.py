@@ -16,8 +16,8 @@ The evaluation functions (:func:`ligament_lengths_mm`,
 are plain numpy on a few points, vectorised over (N, 4, 4) stacks of
 ``T_femur_from_tibia``; one pose costs tens of microseconds, so the inner Brent
 loop of MbMBT can call them thousands of times per instant. Definitions of L2D
-(femoral ACS x–y plane), S and S_V: :mod:`core.kneemodel.ligaments`,
-:mod:`core.kneemodel.contact`.
+(femoral ACS x–y plane), S and S_V: :mod:`core.knee.ligaments`,
+:mod:`core.knee.contact`.
 """
 from __future__ import annotations
 
@@ -29,12 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import InputError
-from core.kneemodel.contact import (COMPARTMENTS, Torus, Tube, condyle_points,
+from core.knee.contact import (COMPARTMENTS, Torus, Tube, condyle_points,
                                     contact_sphere_centres, fit_torus, fit_tube, plateau_points,
                                     tube_offsets)
-from core.kneemodel.ligaments import (LIGAMENTS, lengths_2d_mm, lengths_3d_mm, load_ligament_endpoints,
+from core.knee.ligaments import (LIGAMENTS, lengths_2d_mm, lengths_3d_mm, load_ligament_endpoints,
                                       save_ligament_endpoints, transfer_endpoints)
-from core.kneemodel.ratio_model import (RatioModel, RatioModelSet, default_ratio_model, fit_flexion_polynomial,
+from core.knee.ratio_model import (RatioModel, RatioModelSet, default_ratio_model, fit_flexion_polynomial,
                                         predict_ligament_lengths_mm, train_leave_one_subject_out)
 
 __all__ = ["KneeModel", "KneeTemplate", "build_knee_model", "load_template", "ligament_lengths_mm",
@@ -163,7 +163,7 @@ class KneeTemplate:
 
 @functools.lru_cache(maxsize=4)
 def _template_cached(folder: str, side: str) -> KneeTemplate:
-    from core.anatomy import femur_acs, tibia_acs
+    from core.knee.anatomy import femur_acs, tibia_acs
     from core.phantom.shapes import KneeShape, make_knee
 
     d = Path(folder)
@@ -228,7 +228,7 @@ def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *
         identity when both meshes are in the same CT frame.
     template : :class:`KneeTemplate` to transfer endpoints from (default
         :func:`load_template`); ignored when ``ligaments`` is given.
-    T_femur_from_facs, T_tibia_from_tacs : ACS (default: automatic, :mod:`core.anatomy`).
+    T_femur_from_facs, T_tibia_from_tacs : ACS (default: automatic, :mod:`core.knee.anatomy`).
     ligaments : ``{name: (pt_femur_mm, pt_tibia_mm)}`` to use as they are (e.g. from
         :func:`load_ligament_endpoints`).
 
@@ -236,7 +236,7 @@ def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *
     -------
     KneeModel
     """
-    from core.anatomy import femur_acs, tibia_acs
+    from core.knee.anatomy import femur_acs, tibia_acs
 
     side = "right" if str(side).lower().startswith("r") else "left"
     Tfa = femur_acs(femur_mesh, side) if T_femur_from_facs is None else np.asarray(T_femur_from_facs, float)
@@ -283,8 +283,8 @@ def knee_model_for_trial(trial, *, T_femur_from_tibia_ct=None, endpoints=None, a
     acs : optional ``{'femur': T_model_from_acs, 'tibia': ...}`` overriding the automatic frames.
     template : :class:`KneeTemplate` (default :func:`load_template` of the trial's side).
     """
-    from core.anatomy import trial_acs
-    from core.kinematics import grood_suntay
+    from core.knee.anatomy import trial_acs
+    from core.knee.kinematics import grood_suntay
 
     side = trial.side
     fm, tm = trial.load_mesh("femur"), trial.load_mesh("tibia")

@@ -1,0 +1,1 @@
+"""Analysis of results: accuracy against a truth, review of suspect instants."""

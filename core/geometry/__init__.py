@@ -1,0 +1,1 @@
+"""Geometry: rigid transforms, cameras (pinhole, MayaCam), CT volume grids."""

@@ -1,0 +1,1 @@
+"""The knee: anatomical frames, Grood-Suntay kinematics, knee model (ligaments, contact), ratio model."""

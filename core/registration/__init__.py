@@ -1,0 +1,1 @@
+"""2D/3D registration: similarity metrics, optimisers, single-body tracking, MbMBT."""

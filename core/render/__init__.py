@@ -1,0 +1,1 @@
+"""Rendering: digitally reconstructed radiographs (DRR) of CT volumes."""
