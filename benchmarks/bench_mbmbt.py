@@ -55,16 +55,14 @@ from core.threads import limit_blas_threads  # noqa: E402
 
 limit_blas_threads()
 
-from core.runs.config import load_tracking_config  # noqa: E402
+from core.runs.config import load_run_config  # noqa: E402
 from core.analysis.evaluation import agreement_table, aggregate_tables, compare_methods, format_table  # noqa: E402
 from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
 from core.knee.kinematics import JC_NAMES, grood_suntay  # noqa: E402
-from core.registration.mbmbt import run_mbmbt  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
 from core.phantom.shapes import KneeShape  # noqa: E402
-from core.runs.pipeline import read_init_poses  # noqa: E402
-from core.registration.tracking import Tracker  # noqa: E402
+from core.runs.pipeline import RunResult, read_init_poses, run_trial  # noqa: E402
 
 
 def joint(Tf, Tt, A, side):
@@ -72,8 +70,14 @@ def joint(Tf, Tt, A, side):
     return {n: np.asarray(getattr(J, n), float) for n in JC_NAMES}
 
 
-def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, config_path=None,
-              contact: str = "prescribed", reuse_sbmbt: bool = False) -> dict:
+def run_one(method: str, trial, init, cfg) -> RunResult:
+    """A run of ``method`` over the whole trial through the one run path (core.runs.pipeline.run_trial)."""
+    *_, res = run_trial(trial, init, cfg, method=method, bones=["femur", "tibia"])
+    return res
+
+
+def bench_case(root: Path, k: int, motion: str, frames: int, size: int, cfg,
+               contact: str = "prescribed", reuse_sbmbt: bool = False) -> dict:
     shape = KneeShape() if k == 0 else KneeShape.random(k)
     d = root / (f"shape{k}_{motion}_{frames}_{size}" + ("" if contact == "prescribed" else f"_{contact}"))
     if not (d / "trial" / "trial.toml").exists():
@@ -83,7 +87,8 @@ def run_trial(root: Path, k: int, motion: str, frames: int, size: int, cfg, conf
     n = trial.timeline().n_instants
     init = read_init_poses(d / "init", ["femur", "tibia"], n)
     t0 = time.perf_counter()
-    poses, _scores, secs, steps, _ = run_mbmbt(trial, init, range(n), cfg, config_path=config_path)
+    res = run_one("mbmbt", trial, init, cfg)
+    poses, secs, steps = res.poses, res.seconds, res.steps
     wall = time.perf_counter() - t0
     np.savez(d / "mbmbt_last.npz", **{f"{k}_{b}": P[b] for k, P in (("final", poses), ("step1", steps["step1"]),
                                                                    ("step2", steps["step2"])) for b in P})
@@ -112,16 +117,12 @@ def sbmbt_poses(d: Path, trial, init, cfg, reuse: bool) -> dict:
     run (valid only while the tracking code is unchanged).
     """
     import hashlib
-    key = hashlib.sha1(repr(cfg).encode()).hexdigest()[:12]
+    key = hashlib.sha1(repr(cfg.tracking).encode()).hexdigest()[:12]
     cache = d / f"sbmbt_{key}.npz"
     if reuse and cache.exists():
         z = np.load(cache)
         return {b: z[b] for b in ("femur", "tibia")}
-    n = trial.timeline().n_instants
-    out = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
-    for r in Tracker(trial, ["femur", "tibia"], cfg).track(init):
-        for b in out:
-            out[b][r.index] = r.poses[b]
+    out = run_one("single", trial, init, cfg).poses
     np.savez(cache, **out)
     return out
 
@@ -160,7 +161,8 @@ def main(argv=None) -> int:
     ap.add_argument("--motions", default="flexion,lunge")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--config", default=None)
+    ap.add_argument("--config", default=None, help="TOML over the defaults (as kneetrack track --config)")
+    ap.add_argument("--preset", default=None, help="packaged preset (quick | normal | thorough)")
     ap.add_argument("--keep", default=None, help="folder to cache generated phantoms")
     ap.add_argument("--contact", choices=("prescribed", "seated"), default="prescribed",
                     help="phantom joint contact: prescribed (all six components as the profile says, "
@@ -168,7 +170,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse-sbmbt", action="store_true",
                     help="read SbMBT poses saved by an earlier run in --keep (same tracking config and code)")
     a = ap.parse_args(argv)
-    cfg = load_tracking_config(a.config)
+    cfg = load_run_config(a.config, preset=a.preset)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_mbmbt_"))
     root.mkdir(parents=True, exist_ok=True)
     print(f"phantoms ({a.contact} contact) in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
@@ -176,7 +178,7 @@ def main(argv=None) -> int:
     for motion in a.motions.split(","):
         sb, s1, mb, floors, depths = [], [], [], [], []
         for k in range(a.shapes):
-            r = run_trial(root, k, motion, a.frames, a.size, cfg, a.config, contact=a.contact,
+            r = bench_case(root, k, motion, a.frames, a.size, cfg, contact=a.contact,
                           reuse_sbmbt=a.reuse_sbmbt)
             sb.append(r["sb"])
             s1.append(r["step1"])

@@ -6,7 +6,7 @@ seconds per instant (both bones), mmTRE, peak mTRE and success rate (mTRE <
 out-of-plane, rotations).
 
     python benchmarks/bench_tracking.py [--frames 30] [--size 512] [--views ml,biplane]
-        [--optimizer cmaes|ga] [--config FILE] [--keep DIR]
+        [--optimizer cmaes|ga] [--preset NAME] [--config FILE] [--keep DIR]
 
 Targets (issue 3, 2-core machine): single-plane both bones <= 0.3 s per
 instant; biplane mmTRE <= 0.3 mm, 100 % success; single plane in-plane
@@ -29,13 +29,12 @@ from core.threads import limit_blas_threads  # noqa: E402
 
 limit_blas_threads()
 
-from core.runs.config import load_tracking_config  # noqa: E402
+from core.runs.config import load_run_config  # noqa: E402
 from core.analysis.evaluation import mtre_mm, pose_errors_camera, summary_tre, surface_points_model_mm  # noqa: E402
 from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
-from core.runs.pipeline import read_init_poses  # noqa: E402
-from core.registration.tracking import Tracker, track_bones  # noqa: E402
+from core.runs.pipeline import RunResult, TrackerCache, read_init_poses, run_trial  # noqa: E402
 
 BONES = ("femur", "tibia")
 
@@ -48,17 +47,15 @@ def run_case(root: Path, views: str, frames: int, size: int, seed: int, cfg) -> 
     n = trial.timeline().n_instants
     truth = {b: read_tra(out / "truth" / f"{b}.tra") for b in BONES}
     init = read_init_poses(out / "init", BONES, n)
-    tracker = Tracker(trial, BONES, cfg)
+    trackers = TrackerCache()
     # warm-up (numba compilation / caches) on instant 0, not timed
-    tracker.register_instant(0, {b: init[b][0] for b in BONES})
-    est = {b: np.full((n, 4, 4), np.nan) for b in BONES}
-    secs = []
+    trackers.get(trial, BONES, cfg.tracking).register_instant(0, {b: init[b][0] for b in BONES})
     t0 = time.perf_counter()
-    for r in track_bones(tracker, init, range(n)):    # as `kneetrack track`: tibia in a helper process
-        for b in BONES:
-            est[b][r.index] = r.poses[b]
-        secs.append(sum(r.seconds.values()))
+    *_, res = run_trial(trial, init, cfg, bones=BONES, trackers=trackers)   # as `kneetrack track`
+    assert isinstance(res, RunResult)
     wall = time.perf_counter() - t0
+    est = res.poses
+    secs = (res.seconds["femur"] + res.seconds["tibia"])[res.tracked()]
     cam = trial.camera(trial.cameras[0].name)
     res = {"views": views, "n": n, "s_per_instant_median": float(np.median(secs)),
            "s_per_instant_max": float(np.max(secs)), "wall_per_instant": wall / n}
@@ -81,19 +78,18 @@ def main(argv=None) -> int:
     ap.add_argument("--views", default="ml,biplane")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--optimizer", default=None, choices=["cmaes", "ga"])
-    ap.add_argument("--config", default=None)
+    ap.add_argument("--config", default=None, help="TOML over the defaults (as kneetrack track --config)")
+    ap.add_argument("--preset", default=None, help="packaged preset (quick | normal | thorough)")
     ap.add_argument("--keep", default=None, help="folder to cache generated phantoms")
     a = ap.parse_args(argv)
-    cfg = load_tracking_config(a.config)
-    if a.optimizer:
-        cfg = cfg.with_optimizer(a.optimizer)
+    cfg = load_run_config(a.config, preset=a.preset, optimizer=a.optimizer)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_bench_"))
     root.mkdir(parents=True, exist_ok=True)
     print(f"phantoms in {root}; load average {os.getloadavg()[0]:.2f} (2 cores)")
     for views in a.views.split(","):
         t0 = time.perf_counter()
         r = run_case(root, views, a.frames, a.size, a.seed, cfg)
-        print(f"\n== {views}: {r['n']} instants at {a.size}^2, optimiser {cfg.optimizer}; "
+        print(f"\n== {views}: {r['n']} instants at {a.size}^2, optimiser {cfg.tracking.optimizer}; "
               f"{r['wall_per_instant']:.3f} s per instant (wall, two processes); per-instant time of both bones "
               f"{r['s_per_instant_median']:.3f} (median; max {r['s_per_instant_max']:.3f}); "
               f"run {time.perf_counter() - t0:.1f} s")

@@ -37,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
     from app.commands.track import Progress
     from core.analysis.evaluation import evaluate_output, format_evaluation
     from core.io.trial import load_trial
-    from core.runs.pipeline import run_tracking
+    from core.runs.config import load_run_config
+    from core.runs.pipeline import track_trial
 
     tty = sys.stderr.isatty()
     prog = (lambda msg: print(f"\r  {msg:<40s}", end="", file=sys.stderr, flush=True)) if tty else None  # noqa: E731
@@ -54,8 +55,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     trial = load_trial(trial_toml)
     run_dir = out / f"out_{args.method}"
-    summary = run_tracking(trial, out / "init", run_dir, method=args.method, force=True,
-                           progress=Progress if tty else None)
+    summary = track_trial(trial, out / "init", run_dir, load_run_config(), method=args.method, force=True,
+                          progress=Progress if tty else None)
     print()
     for line in summary.lines():
         print(line)

@@ -7,6 +7,8 @@ import time
 from pathlib import Path
 
 from core.errors import InputError
+from core.runs.config import PRESETS
+from core.runs.pipeline import METHODS
 
 
 def add_parser(sub) -> None:
@@ -15,15 +17,18 @@ def add_parser(sub) -> None:
                                    "<bone>.tra, timeline.csv (and kinematics.csv / ligaments.csv when "
                                    "femur and tibia are both tracked) into OUT_DIR.")
     p.add_argument("trial", help="trial.toml (or its folder)")
-    p.add_argument("--method", default="single", choices=["single", "mbmbt", "aimt"],
+    p.add_argument("--method", default="single", choices=list(METHODS),
                    help="single: each bone on its own (single plane, or summed over synchronous views); "
-                        "mbmbt: multibody with the knee model (single plane); aimt: interleaved biplane")
+                        "mbmbt: multibody with the knee model (single plane)")
     p.add_argument("--init", required=True, metavar="INIT_DIR", help="folder with <bone>.tra initial guesses (keyframe lines)")
     p.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
     p.add_argument("--bones", default=None, help="comma-separated bone names (default: all of the trial's)")
     p.add_argument("--optimizer", default=None, choices=["cmaes", "ga"], help="global optimiser (default: the config's, cmaes)")
     p.add_argument("--instants", default=None, metavar="A:B", help="track only instants A..B-1 (Python slice)")
-    p.add_argument("--config", default=None, help="TOML file of tracking parameters (see resources/)")
+    p.add_argument("--preset", default=None, choices=list(PRESETS),
+                   help="a packaged preset applied over the defaults (as the GUI's Budget; resources/presets/)")
+    p.add_argument("--config", default=None, help="TOML file of parameters over the defaults and the preset "
+                                                  "(see resources/kneetrack.toml; unknown keys are an error)")
     p.add_argument("--force", action="store_true", help="replace existing outputs in OUT_DIR")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=run)
@@ -37,7 +42,9 @@ def parse_instants(text: str | None, n: int) -> list[int]:
         parts = text.split(":")
         if len(parts) == 1:
             a = int(parts[0])
-            return [a] if 0 <= a < n else []
+            if not 0 <= a < n:
+                raise InputError(f"--instants {text}: outside the {n}-instant timeline (0..{n - 1})")
+            return [a]
         a = int(parts[0]) if parts[0] else None
         b = int(parts[1]) if parts[1] else None
         s = int(parts[2]) if len(parts) > 2 and parts[2] else None
@@ -75,15 +82,16 @@ class Progress:
 
 def run(args: argparse.Namespace) -> int:
     from core.io.trial import load_trial
-    from core.runs.pipeline import run_tracking
+    from core.runs.config import load_run_config
+    from core.runs.pipeline import track_trial
 
+    config = load_run_config(args.config, preset=args.preset, optimizer=args.optimizer)   # errors before any work
     trial = load_trial(args.trial)
     bones = [b.strip() for b in args.bones.split(",")] if args.bones else None
     out_dir = Path(args.out)
     instants = parse_instants(args.instants, trial.timeline().n_instants)
-    summary = run_tracking(trial, Path(args.init), out_dir, method=args.method, bones=bones,
-                           optimizer=args.optimizer, instants=instants, config_path=args.config,
-                           force=args.force, progress=None if args.quiet else Progress)
+    summary = track_trial(trial, Path(args.init), out_dir, config, method=args.method, bones=bones,
+                          instants=instants, force=args.force, progress=None if args.quiet else Progress)
     for line in summary.lines():
         print(line)
     return 0

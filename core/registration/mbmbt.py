@@ -45,77 +45,11 @@ from core.render.drr import combined_bbox, render_drr
 from core.errors import InputError
 from core.registration.optimize import brent_scalar, least_squares_fd, minimize
 from core.registration.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
-from core.registration.tracking import LevelConfig, common_keyframes, gauss_newton_steps, profile_peak
+from core.registration.settings import MbmbtConfig
+from core.registration.tracking import common_keyframes, gauss_newton_steps, profile_peak
 
-__all__ = ["MbmbtParams", "hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt",
-           "mbmbt_params_from_config", "step1_tracking_config"]
-
-
-@dataclass(frozen=True)
-class MbmbtParams:
-    """Parameters of MbMBT (defaults in resources/kneetrack.toml ``[mbmbt]``).
-
-    ``depth_scan_mm`` / ``depth_scan_step_mm``: after step 3 both bones are
-    moved together along the viewing ray to the peak of the full-resolution
-    similarity of their combined DRR (their relative pose is unchanged):
-    steps 2-3 run at ``scale``, whose depth is biased (1-2.5 mm on the
-    phantom); 0 turns it off, as do pixels larger than ``depth_max_pixel_mm``
-    at the knee.
-
-    ``step1_levels``: stages of step 1 (single-body tracking) at every
-    instant: a lighter version of the tracking default's single-view
-    schedule (steps 2-3 refine the poses, so step 1 needs less): CMA-ES at
-    1/4 resolution, Gauss-Newton at 1/2, profiles of the two out-of-plane
-    rotations ('tilt'; steps 2-3 are local and cannot undo 2-3 deg there)
-    and a full-resolution ray profile for the depth; where pixels are too coarse
-    for it, when empty, or with the papers' GA (tracking optimizer 'ga'),
-    the tracking config's ``levels`` (the papers' single-body registration).
-
-    ``processes``: 2 (default) lets a helper process take half of the work
-    (:func:`run_mbmbt`); 1 runs everything in this process.
-    """
-
-    delta_mm: float = 1.0
-    step2_optimizer: str = "lm"
-    step2_max_evals: int = 48
-    step3_optimizer: str = "lm"
-    step3_max_evals: int = 39
-    lm_solver: str = "trf"
-    search_translation_mm: float = 3.0
-    search_rotation_deg: float = 3.0
-    brent_range_mm: float = 15.0
-    brent_xtol_mm: float = 0.05
-    scale: float = 0.5
-    depth_scan_mm: float = 4.0
-    depth_scan_step_mm: float = 1.0
-    depth_max_pixel_mm: float = 0.8
-    processes: int = 2
-    step1_levels: tuple = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
-        LevelConfig(0.5, "lm", 22, 0.25, "splat"),
-        LevelConfig(0.5, "tilt", box_frac=0.25, drr_method="splat", scan_deg=4.0, scan_step_deg=1.0),
-        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
-    )
-
-    def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        t, r = self.search_translation_mm, self.search_rotation_deg
-        half6 = np.array([t, t, t, r, r, r])
-        half = np.concatenate([half6[list(d)] for d in n_bones_dofs])
-        return -half, half
-
-
-def mbmbt_params_from_config(cfg: dict) -> MbmbtParams:
-    """MbmbtParams from the ``[mbmbt]`` table of :func:`core.runs.config.load_config`."""
-    from core.runs.config import levels_from
-    d = dict(cfg)
-    if "step1_levels" in d:
-        d["step1_levels"] = levels_from(d["step1_levels"], "config: [mbmbt] step1_levels")
-    if d.get("lm_solver", "trf") not in ("trf", "normal"):
-        raise InputError(f"config: [mbmbt] lm_solver must be 'trf' or 'normal', not {d['lm_solver']!r}")
-    try:
-        return MbmbtParams(**d)
-    except TypeError as exc:
-        raise InputError(f"config: bad [mbmbt] table: {exc}") from None
+__all__ = ["hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt", "MbmbtProgress", "MbmbtResult",
+           "step1_tracking_config"]
 
 
 def hybrid_objective(gc_sum: float, E: float, n_terms: int, delta_mm: float) -> float:
@@ -175,10 +109,10 @@ class MultibodyRegistrar:
     tracker : a :class:`core.registration.tracking.Tracker` of femur and tibia (its DRR
         bones, prepared radiographs and camera are reused).
     terms : :class:`KneeTerms` of the subject's knee model.
-    params : :class:`MbmbtParams`.
+    params : :class:`MbmbtConfig`.
     """
 
-    def __init__(self, tracker, terms: KneeTerms, params: MbmbtParams):
+    def __init__(self, tracker, terms: KneeTerms, params: MbmbtConfig):
         self.tracker = tracker
         self.terms = terms
         self.params = params
@@ -417,7 +351,7 @@ def predict_target_lengths(terms: KneeTerms, ratio_model, T_ft_step1: np.ndarray
     return phi * L2
 
 
-def step1_tracking_config(cfg, params: MbmbtParams):
+def step1_tracking_config(cfg, params: MbmbtConfig):
     """The tracking config of step 1: ``params.step1_levels`` at single-view instants.
 
     With the papers' GA (``cfg.optimizer == 'ga'``, ``--optimizer ga``) or empty
@@ -430,26 +364,26 @@ def step1_tracking_config(cfg, params: MbmbtParams):
 
 
 # --- per-step work, run in this process or the helper process -------------------------
-def _track(tracker, emit, *, bones, init, instants, keyframes) -> None:
-    """Step 1 of ``bones``: emit ('step 1', index, {bone: T}, {bone: seconds}) per instant."""
+def _track(tracker, *, bones, init, instants, keyframes):
+    """Step 1 of ``bones``: yields ('step 1', index, {bone: T}, {bone: seconds}) per instant."""
     gen = tracker.track({b: init[b] for b in bones}, instants, bones=bones, keyframes=keyframes)
     try:
         for r in gen:
-            emit(("step 1", r.index, r.poses, r.seconds))
+            yield ("step 1", r.index, r.poses, r.seconds)
     finally:
         gen.close()
 
 
-def _step2(reg: "MultibodyRegistrar", emit, *, items) -> None:
-    """Step 2 of ``items`` [(index, Tf1, Tt1, L_target)]: emit ('step 2', index, (Tf, Tt), seconds)."""
+def _step2(reg: "MultibodyRegistrar", *, items):
+    """Step 2 of ``items`` [(index, Tf1, Tt1, L_target)]: yields ('step 2', index, (Tf, Tt), seconds)."""
     for i, Tf1, Tt1, L in items:
         t0 = time.perf_counter()
         Tf, Tt, _ = reg.step2_instant(i, Tf1, Tt1, L)
-        emit(("step 2", i, (Tf, Tt), time.perf_counter() - t0))
+        yield ("step 2", i, (Tf, Tt), time.perf_counter() - t0)
 
 
-def _step3(reg: "MultibodyRegistrar", emit, *, items, F_lig, F_sv) -> None:
-    """Step 3 and the depth profile of ``items`` [(index, Tf2, Tt2)]: emit ('step 3', index, (Tf, Tt, GC femur,
+def _step3(reg: "MultibodyRegistrar", *, items, F_lig, F_sv):
+    """Step 3 and the depth profile of ``items`` [(index, Tf2, Tt2)]: yields ('step 3', index, (Tf, Tt, GC femur,
     GC tibia), seconds)."""
     tr, s = reg.tracker, reg.params.scale
     for i, Tf2, Tt2 in items:
@@ -458,7 +392,7 @@ def _step3(reg: "MultibodyRegistrar", emit, *, items, F_lig, F_sv) -> None:
         Tf, Tt = reg.depth_profile(i, Tf, Tt)
         sf = tr.similarity("femur", Tf, i, scale=s, method="splat")
         st = tr.similarity("tibia", Tt, i, scale=s, method="splat")
-        emit(("step 3", i, (Tf, Tt, sf, st), time.perf_counter() - t0))
+        yield ("step 3", i, (Tf, Tt, sf, st), time.perf_counter() - t0)
 
 
 def helper_setup(state: dict, emit, *, trial_path, cfg, params) -> None:
@@ -475,18 +409,21 @@ def helper_model(state: dict, emit, *, model) -> None:
 
 
 def helper_track(state: dict, emit, **kw) -> None:
-    _track(state["tracker"], emit, **kw)
+    for item in _track(state["tracker"], **kw):
+        emit(item)
 
 
 def helper_step2(state: dict, emit, **kw) -> None:
-    _step2(state["reg"], emit, **kw)
+    for item in _step2(state["reg"], **kw):
+        emit(item)
 
 
 def helper_step3(state: dict, emit, **kw) -> None:
-    _step3(state["reg"], emit, **kw)
+    for item in _step3(state["reg"], **kw):
+        emit(item)
 
 
-def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
+def _start_helper(trial, cfg, params: "MbmbtConfig", n_instants: int):
     """A :class:`core.registration.helper_process.HelperProcess` set up for this trial, or None (one process)."""
     if params.processes < 2 or n_instants < 4 or (os.cpu_count() or 1) < 2:
         return None
@@ -499,22 +436,67 @@ def _start_helper(trial, cfg, params: "MbmbtParams", n_instants: int):
     return h
 
 
-def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None, config_path=None,
-              model=None, ratio_model="default"):
-    """Run the three MbMBT steps over ``instants`` of a single-plane trial.
+@dataclass
+class MbmbtProgress:
+    """One finished piece of an MbMBT run: ``step`` of ``bone`` ('both' after step 1) at ``index``.
 
-    With ``[mbmbt] processes = 2`` (default) a helper process
-    (:mod:`core.registration.helper_process`) takes half of the work: the tibia's step 1
-    while this process tracks the femur, then every other instant of steps 2
-    and 3; each process runs its numba kernels on one thread. The results are
-    the same as in one process (``processes = 1``).
-
-    Returns (poses, scores, seconds, steps, interrupted) in the shape
-    :func:`core.runs.pipeline.run_tracking` writes: poses[bone] (N, 4, 4), scores
-    (final GC mean per bone), seconds per instant per bone (steps 2-3's time
-    split evenly between the bones), steps = {'step1': ..., 'step2': ...}.
+    ``done`` of ``total`` pieces: step 1 counts per bone and instant, steps 2 and 3 per instant.
     """
-    from core.runs.config import load_config
+
+    step: str
+    index: int
+    bone: str
+    done: int = 0
+    total: int = 0
+
+
+@dataclass
+class MbmbtResult:
+    """Result of :func:`run_mbmbt` over a timeline of N instants.
+
+    Attributes
+    ----------
+    poses : bone -> (N, 4, 4) T_world_from_model after step 3 (NaN = not reached).
+    scores : bone -> (N,) GC (mean of the two gradient NCCs) at the steps' scale.
+    seconds : bone -> (N,) wall time, s (steps 2-3's time split evenly between the bones).
+    steps : {'step1': {bone: (N, 4, 4)}, 'step2': {bone: (N, 4, 4)}}.
+    interrupted : the run was cancelled (or Ctrl-C): only finished instants hold poses.
+    """
+
+    poses: dict
+    scores: dict
+    seconds: dict
+    steps: dict
+    interrupted: bool = False
+
+
+def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: MbmbtConfig, *,
+              cancel=None, model=None, ratio_model="default"):
+    """Run the three MbMBT steps over ``instants`` of a single-plane trial (a generator).
+
+    Parameters
+    ----------
+    trial : core.io.trial.Trial with bones femur and tibia and one camera.
+    init : bone -> (N, 4, 4) initial guesses / keyframes (NaN lines = none).
+    tracking : :class:`core.registration.settings.TrackingConfig`; step 1 runs it
+        with ``single_view_levels`` replaced by ``params.step1_levels``
+        (:func:`step1_tracking_config`).
+    params : :class:`core.registration.settings.MbmbtConfig`.
+    cancel : optional :class:`core.cancel.CancelToken`, checked after every
+        finished piece: the run stops and its result holds what was finished.
+    model, ratio_model : knee model (default: :func:`core.knee.model.knee_model_for_trial`)
+        and ligament-ratio model (default: the packaged one; None = constant phi).
+
+    Yields
+    ------
+    :class:`MbmbtProgress` per finished piece, then one :class:`MbmbtResult`
+    (the last item). With ``params.processes = 2`` a helper process
+    (:mod:`core.registration.helper_process`) takes half of the work: the
+    tibia's step 1 while this process tracks the femur, then every other
+    instant of steps 2 and 3, each process on one numba thread; the results
+    are the same as in one process (``processes = 1``). Closing the generator
+    early stops the helper.
+    """
     from core.registration.helper_process import numba_threads
     from core.registration.tracking import Tracker
 
@@ -523,10 +505,9 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     for b in ("femur", "tibia"):
         if b not in [x.name for x in trial.bones]:
             raise InputError(f"{trial.path}: method mbmbt needs bones femur and tibia")
-    params = mbmbt_params_from_config(load_config(config_path)["mbmbt"])
     n = trial.timeline().n_instants
     inst = sorted(set(int(i) for i in instants))
-    cfg = step1_tracking_config(cfg, params)
+    cfg = step1_tracking_config(tracking, params)
     init = {b: np.array(init[b], dtype=float).reshape(-1, 4, 4) for b in ("femur", "tibia")}
     init = {b: np.concatenate([P, np.full((max(0, n - len(P)), 4, 4), np.nan)])[:n] for b, P in init.items()}
     keyframes = common_keyframes(init, n)
@@ -536,8 +517,9 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
     step2 = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
     scores = {b: np.full(n, np.nan) for b in ("femur", "tibia")}
     secs = {b: np.full(n, 0.0) for b in ("femur", "tibia")}
-    interrupted = False
-    bar = progress(3 * len(inst), "mbmbt") if progress else None
+    total = 4 * len(inst)
+    pending: list[MbmbtProgress] = []
+    count = [0]
 
     def record(item) -> None:
         step, i, res, dt = item
@@ -545,38 +527,60 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
             for b in res:
                 step1[b][i] = res[b]
                 secs[b][i] += dt[b]
-        elif step == "step 2":
+                pending.append(MbmbtProgress(step, i, b))
+            return
+        if step == "step 2":
             step2["femur"][i], step2["tibia"][i] = res
         else:
             poses["femur"][i], poses["tibia"][i], scores["femur"][i], scores["tibia"][i] = res
-        if step != "step 1":
-            for b in ("femur", "tibia"):
-                secs[b][i] += dt / 2
-        if bar:
-            bar.update(f"{step}, instant {i}")
+        for b in ("femur", "tibia"):
+            secs[b][i] += dt / 2
+        pending.append(MbmbtProgress(step, i, "both"))
+
+    class _Stop(Exception):
+        pass
+
+    def drain():
+        while pending:
+            ev = pending.pop(0)
+            count[0] += 1
+            ev.done, ev.total = count[0], total
+            yield ev
+        if cancel is not None and cancel.is_set():
+            raise _Stop
 
     helper = _start_helper(trial, cfg, params, len(inst))   # starts while this process prepares its bones
-    finished = False
+
+    def run_local(items, task=None):
+        """Record this process's items (pumping the helper's meanwhile), then wait for the helper's ``task``."""
+        for item in items:
+            record(item)
+            if helper:
+                helper.pump(record)
+            yield from drain()
+        if helper and task is not None:
+            while not helper.done(task):
+                helper.pump(record, timeout_s=0.2)
+                yield from drain()
+            helper.wait(task, on_item=record)
+            yield from drain()
+
+    finished = interrupted = False
     try:
         tracker = Tracker(trial, ["femur", "tibia"], cfg)
         with numba_threads(1 if helper else None):
-            pump = helper.pump if helper else (lambda on_item: None)
-
-            def local(item):
-                record(item)
-                pump(record)
-
+            task = None
             if helper:
-                helper.submit("core.registration.mbmbt:helper_track", bones=["tibia"], init={"tibia": init["tibia"]},
-                              instants=inst, keyframes=keyframes)
-            _track(tracker, local, bones=["femur"] if helper else ["femur", "tibia"], init=init,
-                   instants=inst, keyframes=keyframes)
+                task = helper.submit("core.registration.mbmbt:helper_track", bones=["tibia"],
+                                     init={"tibia": init["tibia"]}, instants=inst, keyframes=keyframes)
+            yield from run_local(_track(tracker, bones=["femur"] if helper else ["femur", "tibia"], init=init,
+                                        instants=inst, keyframes=keyframes))
             if model is None:  # built while the helper (started later) finishes the tibia
                 from core.knee.model import knee_model_for_trial
                 model = knee_model_for_trial(trial)
             if helper:
-                helper.submit("core.registration.mbmbt:helper_model", model=model)
-                helper.wait(on_item=record)
+                yield from run_local((), task)
+                helper.wait(helper.submit("core.registration.mbmbt:helper_model", model=model), on_item=record)
             terms = KneeTerms(model)
             if ratio_model == "default":
                 from core.knee.model import default_ratio_model
@@ -584,22 +588,18 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
             reg = MultibodyRegistrar(tracker, terms, params)
 
             Tf1, Tt1 = step1["femur"][inst], step1["tibia"][inst]
-            T_ft1 = np.array([tf.invert(a) @ b for a, b in zip(Tf1, Tt1)])
-            L_target = predict_target_lengths(terms, ratio_model, T_ft1)
+            T_femur_from_tibia_1 = np.array([tf.invert(a) @ b for a, b in zip(Tf1, Tt1)])
+            L_target = predict_target_lengths(terms, ratio_model, T_femur_from_tibia_1)
             items = [(i, Tf1[k], Tt1[k], L_target[k]) for k, i in enumerate(inst)]
-            mine = items[0::2] if helper else items
-            if helper:
-                helper.submit("core.registration.mbmbt:helper_step2", items=items[1::2])
-            _step2(reg, local, items=mine)
-            if helper:
-                helper.wait(on_item=record)
+            task = helper.submit("core.registration.mbmbt:helper_step2", items=items[1::2]) if helper else None
+            yield from run_local(_step2(reg, items=items[0::2] if helper else items), task)
 
             from core.knee.model import fit_flexion_polynomial
             flex2, L2s, SV2 = [], [], []
             for i in inst:
-                T_ft = tf.invert(step2["femur"][i]) @ step2["tibia"][i]
-                L, _, SV = terms.terms(T_ft)
-                flex2.append(terms.flexion_deg(T_ft))
+                T_femur_from_tibia = tf.invert(step2["femur"][i]) @ step2["tibia"][i]
+                L, _, SV = terms.terms(T_femur_from_tibia)
+                flex2.append(terms.flexion_deg(T_femur_from_tibia))
                 L2s.append(L)
                 SV2.append(SV)
             flex2, L2s, SV2 = np.array(flex2), np.array(L2s), np.array(SV2)
@@ -607,18 +607,13 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], cfg, *, progress=None,
             F_lig = [fit_flexion_polynomial(flex2, L2s[:, j], order=order) for j in range(L2s.shape[1])]
             F_sv = [fit_flexion_polynomial(flex2, SV2[:, j], order=order) for j in range(SV2.shape[1])]
             items = [(i, step2["femur"][i], step2["tibia"][i]) for i in inst]
-            mine = items[0::2] if helper else items
-            if helper:
-                helper.submit("core.registration.mbmbt:helper_step3", items=items[1::2], F_lig=F_lig, F_sv=F_sv)
-            _step3(reg, local, items=mine, F_lig=F_lig, F_sv=F_sv)
-            if helper:
-                helper.wait(on_item=record)
+            task = (helper.submit("core.registration.mbmbt:helper_step3", items=items[1::2], F_lig=F_lig, F_sv=F_sv)
+                    if helper else None)
+            yield from run_local(_step3(reg, items=items[0::2] if helper else items, F_lig=F_lig, F_sv=F_sv), task)
         finished = True
-    except KeyboardInterrupt:
+    except (_Stop, KeyboardInterrupt):
         interrupted = True
     finally:
         if helper:
             helper.close(kill=not finished)
-        if bar:
-            bar.close()
-    return poses, scores, secs, {"step1": step1, "step2": step2}, interrupted
+    yield MbmbtResult(poses, scores, secs, {"step1": step1, "step2": step2}, interrupted)

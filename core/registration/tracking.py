@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -29,167 +29,14 @@ from core.geometry import transforms as tf
 from core.render.drr import DrrBone, projected_bbox, render_drr
 from core.errors import InputError
 from core.registration.optimize import least_squares_fd, minimize
+from core.registration.settings import LevelConfig, TrackingConfig
 from core.registration.similarity import (FixedImage, gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation, ncc,
                              prepare_fixed)
 
-#: Image size (px) for which the configured pyramid scales hold.
-REFERENCE_SIZE_PX = 512
+from core.registration.settings import REFERENCE_SIZE_PX  # noqa: E402  (re-exported)
 
-__all__ = ["TrackingConfig", "InstantResult", "Tracker", "predict_initial_pose", "profile_peak",
+__all__ = ["InstantResult", "Tracker", "predict_initial_pose", "profile_peak",
            "tracking_order", "gauss_newton_steps"]
-
-
-@dataclass(frozen=True)
-class LevelConfig:
-    """One coarse-to-fine stage.
-
-    Attributes
-    ----------
-    scale : image scale factor of this pyramid level for a 512-px image (1.0 =
-        full resolution); other image sizes use ``scale * 512 / max(W, H)``
-        clipped to 1, so a level always has about the same pixel count.
-    optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead' | 'lm' (trust-region
-        Gauss-Newton on the gradient-correlation residual, forward-difference
-        Jacobian with steps of about half a pixel of this level: few
-        evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``) |
-        'tilt' (see ``scan_deg``).
-    max_evals : evaluation budget of this stage (None = optimiser default).
-    box_frac : search half-width as a fraction of the configured search box.
-    drr_method : 'splat' | 'raymarch'.
-    max_block_px : pooled-voxel-block limit of both DRR methods (see
-        :func:`core.render.drr.render_drr`); larger is faster and coarser (coarse levels only).
-    scan_mm, scan_step_mm : optimizers 'scan' and 'ray': poses every
-        ``scan_step_mm`` within +/- ``scan_mm`` along the viewing ray through
-        the bone's centre (the direction one view fixes worst). 'scan' refines
-        each candidate by 'lm' (``max_evals`` per candidate) and keeps the best
-        similarity; 'ray' scores them as they are (other DOF fixed, no budget)
-        and moves the bone to the vertex of a parabola through the best
-        samples.
-    scan_deg, scan_step_deg : optimizer 'tilt': rotations every
-        ``scan_step_deg`` within +/- ``scan_deg`` about the camera's vertical,
-        then horizontal image axis through the bone's centre (the two
-        out-of-plane rotations, which one view fixes poorly and a local search
-        leaves 2-3 deg off where the similarity has a clear peak); the bone
-        turns to the vertex of a parabola through the best samples, per axis.
-    max_pixel_mm : optimizer 'ray' only: the stage is skipped when a pixel of
-        its level spans more than this at the bone's depth (coarse images: the
-        profile is too flat to place the depth, and it wanders); when every
-        'ray' stage of a schedule would be skipped, the instant runs ``levels``.
-    """
-
-    scale: float
-    optimizer: str = "cmaes"
-    max_evals: int | None = 200
-    box_frac: float = 1.0
-    drr_method: str = "splat"
-    max_block_px: float = 0.75
-    scan_mm: float = 8.0
-    scan_step_mm: float = 2.0
-    scan_deg: float = 4.0
-    scan_step_deg: float = 1.0
-    max_pixel_mm: float = 0.8
-
-
-@dataclass(frozen=True)
-class TrackingConfig:
-    """Parameters of single-body tracking.
-
-    Attributes
-    ----------
-    optimizer : global optimiser of the coarse stages, 'cmaes' (default) or 'ga'
-        (population 50, 60 generations, as the papers).
-    search_translation_mm : half-width of the translation search box.
-    search_rotation_deg : half-width of the rotation search box.
-    out_of_plane_factor : search half-width along the optical axis relative to
-        ``search_translation_mm`` (out-of-plane is poorly determined).
-    keyframe_levels : global stages run first when the initial guess is a
-        keyframe or the user's pose (wider search), before the instant's stages.
-    levels : coarse-to-fine stages (see :class:`LevelConfig`): CMA-ES (or the
-        papers' GA) at 1/4 and 1/2 resolution, Powell at full resolution; run
-        where ``multi_view_levels`` / ``single_view_levels`` are empty, at
-        single-view instants whose pixels are too coarse for a 'ray' stage,
-        and by the papers' GA schedule (``with_optimizer('ga')``).
-    multi_view_levels : stages run at instants seen by several views
-        (synchronous biplane; empty = ``levels``). Default: the CMA-ES stages
-        of ``levels``, then Gauss-Newton ('lm') at full resolution, splatting
-        then ray marching (two views condition every DOF, and Powell's 40
-        evaluations left about 0.5 deg of rotation error).
-    single_view_levels : stages run at instants seen by one view (empty =
-        ``levels``). Default: the coarse CMA-ES stages of ``levels``, then at
-        full resolution twice a 'ray' profile along the viewing ray (the
-        direction one view fixes worst; coarse levels are biased along it)
-        followed by an 'lm' refinement.
-    similarity : 'gc' (gradient correlation) or 'ncc'.
-    polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
-    prediction : initial guess between keyframes: 'velocity' (constant-velocity
-        extrapolation) or 'previous'.
-    roi_margin_px : margin (full-resolution px) added around the projected box.
-    seed : random seed of the stochastic optimisers.
-    processes : 2 (default): :func:`track_bones` (the CLI's ``track``) tracks
-        half of the bones in a helper process; 1: all in this process.
-    """
-
-    optimizer: str = "cmaes"
-    search_translation_mm: float = 6.0
-    search_rotation_deg: float = 6.0
-    out_of_plane_factor: float = 2.0
-    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
-    levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
-        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
-        LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
-    )
-    multi_view_levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
-        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
-        LevelConfig(1.0, "lm", 22, 0.1, "splat"),
-        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
-    )
-    single_view_levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
-        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
-        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
-        LevelConfig(1.0, "lm", 22, 0.1, "splat"),
-        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0),
-        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
-    )
-    similarity: str = "gc"
-    polarity: str = "auto"
-    prediction: str = "velocity"
-    roi_margin_px: int = 12
-    seed: int = 0
-    processes: int = 2
-
-    def with_optimizer(self, name: str) -> "TrackingConfig":
-        """Same config with the global optimiser of the coarse stages replaced.
-
-        'ga' (the papers' schedule) also drops ``single_view_levels`` and
-        ``multi_view_levels``, so that every instant runs the GA stages of
-        ``levels``.
-        """
-        if name not in ("cmaes", "ga"):
-            raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")
-        def swap(levels):
-            return tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
-                         if lv.optimizer in ("cmaes", "ga") else lv for lv in levels)
-        single = () if name == "ga" else swap(self.single_view_levels)
-        multi = () if name == "ga" else swap(self.multi_view_levels)
-        return replace(self, optimizer=name, levels=swap(self.levels), keyframe_levels=swap(self.keyframe_levels),
-                       single_view_levels=single, multi_view_levels=multi)
-
-    def stages_for(self, n_views: int) -> tuple[LevelConfig, ...]:
-        """Per-instant stages for an instant seen by ``n_views`` views."""
-        if n_views == 1 and self.single_view_levels:
-            return tuple(self.single_view_levels)
-        if n_views > 1 and self.multi_view_levels:
-            return tuple(self.multi_view_levels)
-        return tuple(self.levels)
-
-    def box(self, frac: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Search box (lower, upper) of the 6-vector increment, camera axes."""
-        t, r = self.search_translation_mm * frac, self.search_rotation_deg * frac
-        half = np.array([t, t, t * self.out_of_plane_factor, r, r, r])
-        return -half, half
 
 
 @dataclass

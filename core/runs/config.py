@@ -1,19 +1,61 @@
-"""Parameter files (TOML) with packaged defaults in ``resources/kneetrack.toml``.
+"""The run configuration: one typed, validated :class:`RunConfig` per run.
 
-A user file overrides any subset of the defaults; unknown keys are an error
-naming the file and the key.
+Every entry point (CLI, GUI, Python API, benchmarks) builds it once with
+:func:`load_run_config` and passes the object on; nothing below reads TOML.
+Layers, each overriding a subset of the one before:
+
+1. the packaged defaults ``resources/kneetrack.toml`` (every key, documented);
+2. optionally a preset ``resources/presets/<name>.toml`` (the GUI's Budget:
+   ``quick`` | ``normal`` | ``thorough``; ``kneetrack track --preset``);
+3. optionally the user's file (``--config FILE``).
+
+An unknown key, a value of the wrong type, a value outside its choices or
+bounds (dataclass field metadata in :mod:`core.registration.settings`) is an
+:class:`core.errors.InputError` naming the file and the key, raised before any
+work starts. Arrays of stage tables (``[[tracking.levels]]``) replace the
+whole schedule; inside a stage, omitted keys take the stage defaults.
 """
 from __future__ import annotations
 
+import dataclasses
 import tomllib
+import types
+import typing
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from core.errors import InputError
+from core.registration.settings import LevelConfig, MbmbtConfig, TrackingConfig
 
-__all__ = ["default_config_path", "load_config", "load_tracking_config", "tracking_config_from", "levels_from",
-           "check_levels"]
+__all__ = ["RunConfig", "load_run_config", "default_config_path", "preset_path", "PRESETS", "config_from_dict"]
 
-_LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt")
+#: Presets shipped in ``resources/presets`` (the GUI's Budget menu, in this order).
+PRESETS = ("quick", "normal", "thorough")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a run's computation reads.
+
+    Attributes
+    ----------
+    tracking : single-body tracking (``[tracking]``; also MbMBT's step 1).
+    mbmbt : multibody tracking (``[mbmbt]``).
+    sources : the files merged, in order (for messages and provenance).
+    """
+
+    tracking: TrackingConfig = TrackingConfig()
+    mbmbt: MbmbtConfig = MbmbtConfig()
+    sources: tuple[str, ...] = ()
+
+    def with_optimizer(self, name: str | None) -> "RunConfig":
+        """The papers' GA (``'ga'``) or CMA-ES for the coarse stages (``--optimizer``); None = unchanged."""
+        if name is None:
+            return self
+        return replace(self, tracking=self.tracking.with_optimizer(name))
+
+
+_SECTIONS = {"tracking": TrackingConfig, "mbmbt": MbmbtConfig}
 
 
 def default_config_path() -> Path:
@@ -22,94 +64,142 @@ def default_config_path() -> Path:
     return resource_path("kneetrack.toml")
 
 
+def preset_path(name: str) -> Path:
+    """Path of the packaged preset ``name`` (one of :data:`PRESETS`)."""
+    from resources import resource_path
+    if name not in PRESETS:
+        raise InputError(f"preset {name!r}: unknown (choose {', '.join(PRESETS)})")
+    return resource_path(f"presets/{name}.toml")
+
+
 def _read(path: Path) -> dict:
     try:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise InputError(f"{path}: config file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a config file") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text (TOML) file") from None
 
 
-def _merge(base: dict, over: dict, path: Path, where: str = "") -> dict:
+def _merge(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():
-        if k not in base:
-            raise InputError(f"{path}: unknown key '{where}{k}'")
-        if isinstance(base[k], dict) and isinstance(v, dict):
-            out[k] = _merge(base[k], v, path, f"{where}{k}.")
-        else:
-            out[k] = v
+        out[k] = _merge(base[k], v) if isinstance(base.get(k), dict) and isinstance(v, dict) else v
     return out
 
 
-def load_config(path=None) -> dict:
-    """Defaults merged with the user's file (if any)."""
-    cfg = _read(default_config_path())
-    if path:
-        p = Path(path)
-        cfg = _merge(cfg, _read(p), p)
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _check_scalar(value, tp, where: str, src: str):
+    """``value`` converted to ``tp`` (float accepts int; bool is not a number) or an InputError."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if type(None) in args and value in (None, "none"):
+            return None
+        tp = next(a for a in args if a is not type(None))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{src}: {where} must be a number, not {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{src}: {where} must be an integer, not {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise InputError(f"{src}: {where} must be a string, not {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise InputError(f"{src}: {where} must be true or false, not {value!r}")
+        return value
+    raise TypeError(f"unsupported setting type {tp!r} for {where}")  # a programming error, not input
+
+
+def _check_bounds(value, meta: dict, where: str, src: str) -> None:
+    if value is None:
+        return
+    if "choices" in meta and value not in meta["choices"]:
+        raise InputError(f"{src}: {where} must be one of {', '.join(map(str, meta['choices']))}, not {value!r}")
+    if "min" in meta and value < meta["min"]:
+        raise InputError(f"{src}: {where} must be >= {meta['min']}, got {value}")
+    if "gt" in meta and not value > meta["gt"]:
+        raise InputError(f"{src}: {where} must be > {meta['gt']}, got {value}")
+    if "max" in meta and value > meta["max"]:
+        raise InputError(f"{src}: {where} must be <= {meta['max']}, got {value}")
+
+
+def _build(cls, table, where: str, src: str):
+    """An instance of dataclass ``cls`` from a TOML table, every key checked."""
+    if not isinstance(table, dict):
+        raise InputError(f"{src}: {where.rstrip('.')} must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k in table:
+        if k not in fields:
+            raise InputError(f"{src}: unknown key '{where}{k}'")
+    kw = {}
+    for name, f in fields.items():
+        if name not in table:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise InputError(f"{src}: {where}{name} is missing")
+            continue
+        tp, v = hints[name], table[name]
+        if typing.get_origin(tp) is tuple:          # a schedule: array of stage tables
+            if not isinstance(v, list):
+                raise InputError(f"{src}: {where}{name} must be an array of tables ([[{where}{name}]])")
+            kw[name] = tuple(_build(LevelConfig, d, f"{where}{name}[{k}].", src) for k, d in enumerate(v))
+        else:
+            kw[name] = _check_scalar(v, tp, f"{where}{name}", src)
+            _check_bounds(kw[name], f.metadata, f"{where}{name}", src)
+    obj = cls(**kw)
+    for problem in (obj.problems() if hasattr(obj, "problems") else []):
+        raise InputError(f"{src}: [{where.rstrip('.')}] {problem}")
+    return obj
+
+
+def config_from_dict(doc: dict, src: str = "config") -> RunConfig:
+    """A validated :class:`RunConfig` from a complete merged document (every section present)."""
+    for k in doc:
+        if k not in _SECTIONS:
+            raise InputError(f"{src}: unknown section [{k}] (known: {', '.join(_SECTIONS)})")
+    parts = {name: _build(cls, doc.get(name, {}), f"{name}.", src) for name, cls in _SECTIONS.items()}
+    return RunConfig(**parts, sources=(src,))
+
+
+def load_run_config(path=None, *, preset: str | None = None, optimizer: str | None = None) -> RunConfig:
+    """The run configuration: packaged defaults, then ``preset``, then the user's file ``path``.
+
+    Parameters
+    ----------
+    path : the user's TOML file (None = none).
+    preset : one of :data:`PRESETS` (None = none; ``normal`` equals the defaults).
+    optimizer : ``--optimizer`` (``'cmaes'`` | ``'ga'``) applied last (None = the files').
+
+    Raises
+    ------
+    InputError naming the file and the key for anything invalid.
+    """
+    base_path = default_config_path()
+    doc = _read(base_path)
+    cfg = config_from_dict(doc, str(base_path))
+    sources = [str(base_path)]
+    layers = ([preset_path(preset)] if preset is not None else []) + ([Path(path)] if path else [])
+    for p in layers:          # each layer checked on its own: an error names that file
+        doc = _merge(doc, _read(p))
+        cfg = config_from_dict(doc, str(p))
+        sources.append(str(p))
+    cfg = replace(cfg, sources=tuple(sources))
+    if optimizer is not None:
+        if optimizer not in ("cmaes", "ga"):
+            raise InputError(f"--optimizer: unknown optimiser {optimizer!r} (choose cmaes or ga)")
+        cfg = cfg.with_optimizer(optimizer)
     return cfg
-
-
-def tracking_config_from(section: dict, source: str = "config"):
-    """Build a :class:`core.registration.tracking.TrackingConfig` from a ``[tracking]`` table."""
-    from core.registration.tracking import LevelConfig, TrackingConfig
-    s = dict(section)
-    levels = s.pop("levels", None)
-    kf_levels = s.pop("keyframe_levels", None)
-    sv_levels = s.pop("single_view_levels", None)
-    mv_levels = s.pop("multi_view_levels", None)
-    try:
-        lv = tuple(LevelConfig(**d) for d in levels) if levels else TrackingConfig().levels
-        kf = tuple(LevelConfig(**d) for d in kf_levels) if kf_levels is not None else TrackingConfig().keyframe_levels
-        sv = tuple(LevelConfig(**d) for d in sv_levels) if sv_levels is not None \
-            else TrackingConfig().single_view_levels
-        mv = tuple(LevelConfig(**d) for d in mv_levels) if mv_levels is not None \
-            else TrackingConfig().multi_view_levels
-        cfg = TrackingConfig(levels=lv, keyframe_levels=kf, single_view_levels=sv, multi_view_levels=mv, **s)
-    except TypeError as exc:
-        raise InputError(f"{source}: bad [tracking] table: {exc}") from None
-    if cfg.optimizer not in ("cmaes", "ga"):
-        raise InputError(f"{source}: tracking.optimizer must be cmaes or ga, not {cfg.optimizer!r}")
-    if cfg.similarity not in ("gc", "ncc"):
-        raise InputError(f"{source}: tracking.similarity must be gc or ncc, not {cfg.similarity!r}")
-    check_levels(lv + kf + sv + mv, source, cfg.similarity)
-    return cfg
-
-
-def levels_from(tables, source: str, similarity: str = "gc") -> tuple:
-    """Validated :class:`core.registration.tracking.LevelConfig` stages from a list of TOML tables."""
-    from core.registration.tracking import LevelConfig
-    try:
-        levels = tuple(LevelConfig(**d) for d in tables)
-    except TypeError as exc:
-        raise InputError(f"{source}: bad stage table: {exc}") from None
-    check_levels(levels, source, similarity)
-    return levels
-
-
-def check_levels(levels, source: str, similarity: str = "gc") -> None:
-    """One-line InputError naming ``source`` for the first invalid stage."""
-    for v in levels:
-        if not 0 < v.scale <= 1.0:
-            raise InputError(f"{source}: a stage's scale must be in (0, 1], got {v.scale}")
-        if v.drr_method not in ("splat", "raymarch"):
-            raise InputError(f"{source}: a stage's drr_method must be splat or raymarch, not {v.drr_method!r}")
-        if v.optimizer not in _LEVEL_OPTIMIZERS:
-            raise InputError(f"{source}: a stage's optimizer must be one of "
-                             f"{', '.join(_LEVEL_OPTIMIZERS)}, not {v.optimizer!r}")
-        if v.optimizer in ("lm", "scan") and similarity != "gc":
-            raise InputError(f"{source}: optimizer {v.optimizer!r} needs similarity = 'gc'")
-        if v.optimizer in ("scan", "ray") and not (v.scan_mm >= 0 and v.scan_step_mm > 0):
-            raise InputError(f"{source}: a {v.optimizer!r} stage needs scan_mm >= 0 and scan_step_mm > 0")
-        if v.optimizer == "tilt" and not (v.scan_deg >= 0 and v.scan_step_deg > 0):
-            raise InputError(f"{source}: a 'tilt' stage needs scan_deg >= 0 and scan_step_deg > 0")
-        if v.optimizer == "ray" and not v.max_pixel_mm > 0:
-            raise InputError(f"{source}: a 'ray' stage needs max_pixel_mm > 0")
-
-
-def load_tracking_config(path=None):
-    """TrackingConfig from defaults + an optional user file."""
-    return tracking_config_from(load_config(path)["tracking"], str(path or default_config_path()))

@@ -1,11 +1,17 @@
-"""Whole-trial tracking run: read initial guesses, track, write the output folder.
+"""The one run path: track a trial with a :class:`core.runs.config.RunConfig`.
 
-Used by ``kneetrack track`` and ``kneetrack demo``; the GUI drives
-:class:`core.registration.tracking.Tracker` directly. Output folder (spec
-``kneetrack-trial/1``): ``<bone>.tra`` per tracked bone, ``timeline.csv``
-(index, time_s, score_<bone>, seconds_<bone>) and, when femur and tibia are
-both tracked, ``kinematics.csv`` and ``ligaments.csv``. Every file is written
-atomically; existing outputs are only replaced with ``force``.
+:func:`run_trial` is the generator every caller drives: ``kneetrack track`` /
+``kneetrack demo`` (through :func:`track_trial`, which also checks the output
+folder and writes it), the GUI's background worker and the benchmarks. It
+yields progress and ends with one :class:`RunResult`; a
+:class:`core.cancel.CancelToken` stops it between instants (single-body) or
+between finished pieces (MbMBT), and the result then holds what was finished.
+
+Output folder (spec ``kneetrack-trial/1``): ``<bone>.tra`` per tracked bone,
+``timeline.csv`` (index, time_s, score_<bone>, seconds_<bone>) and, when femur
+and tibia are both tracked, ``kinematics.csv`` and ``ligaments.csv``; MbMBT
+adds ``step1/`` and ``step2/`` poses. Every file is written atomically;
+existing outputs are only replaced with ``force``.
 """
 from __future__ import annotations
 
@@ -13,37 +19,93 @@ import io
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_write_text
 from core.io.tra import read_tra, write_tra
+from core.knee.export import export_kinematics_for_trial
+from core.registration.mbmbt import MbmbtProgress, MbmbtResult, run_mbmbt
+from core.registration.tracking import InstantResult, Tracker, track_bones
+from core.runs.config import RunConfig
 
-__all__ = ["RunSummary", "run_tracking", "read_init_poses", "write_timeline_csv"]
+__all__ = ["METHODS", "RunResult", "RunSummary", "run_trial", "track_trial", "write_run_outputs",
+           "read_init_poses", "write_timeline_csv", "TrackerCache", "InstantResult", "MbmbtProgress"]
+
+#: Tracking methods a run can use (``--method``).
+METHODS = ("single", "mbmbt")
+
+
+@dataclass
+class RunResult:
+    """What a run computed, over a timeline of N instants.
+
+    Attributes
+    ----------
+    method : 'single' | 'mbmbt'.
+    bones : bones tracked.
+    instants : instants asked for.
+    poses : bone -> (N, 4, 4) T_world_from_model (NaN = not tracked).
+    scores : bone -> (N,) final similarity (NaN = not tracked).
+    seconds : bone -> (N,) wall time per instant, s.
+    steps : MbMBT's intermediate poses {'step1': {bone: (N, 4, 4)}, 'step2': ...}; {} for single.
+    interrupted : cancelled or Ctrl-C before the end.
+    wall_s : wall time of the whole run, s.
+    """
+
+    method: str
+    bones: list[str]
+    instants: list[int]
+    poses: dict[str, np.ndarray]
+    scores: dict[str, np.ndarray]
+    seconds: dict[str, np.ndarray]
+    steps: dict = field(default_factory=dict)
+    interrupted: bool = False
+    wall_s: float = 0.0
+
+    def tracked(self) -> list[int]:
+        """Instants where every bone has a score."""
+        return [i for i in self.instants if all(np.isfinite(self.scores[b][i]) for b in self.bones)]
 
 
 @dataclass
 class RunSummary:
-    """What a tracking run did (for printing)."""
+    """What :func:`track_trial` did (for printing)."""
 
     out_dir: Path
-    bones: list[str]
-    n_tracked: int
-    seconds_per_instant: float        # wall time of the run over the instants tracked
-    mean_score: dict[str, float]
+    result: RunResult
     files: list[Path] = field(default_factory=list)
-    interrupted: bool = False
 
     def lines(self) -> list[str]:
-        out = [f"tracked {self.n_tracked} instant(s) of {', '.join(self.bones)} "
-               f"in {self.seconds_per_instant:.3f} s per instant (wall)"
-               + (" (interrupted: partial results written)" if self.interrupted else "")]
-        for b, s in self.mean_score.items():
+        r = self.result
+        n = len(r.tracked())
+        out = [f"tracked {n} instant(s) of {', '.join(r.bones)} "
+               f"in {r.wall_s / max(n, 1):.3f} s per instant (wall)"
+               + (" (interrupted: partial results written)" if r.interrupted else "")]
+        for b in r.bones:
+            s = float(np.nanmean(r.scores[b])) if n else float("nan")
             out.append(f"  {b}: mean similarity {s:.4f}")
         out += [f"wrote {p}" for p in self.files]
         return out
+
+
+class TrackerCache:
+    """Trackers kept between runs (the GUI's repeated runs reuse the loaded volumes).
+
+    A tracker is reused for the same trial object, bones and tracking config.
+    """
+
+    def __init__(self) -> None:
+        self._items: dict = {}
+
+    def get(self, trial, bones: Sequence[str], tracking) -> Tracker:
+        key = (id(trial), tuple(bones), tracking)
+        if key not in self._items:
+            self._items = {k: v for k, v in self._items.items() if k[0] == id(trial)}
+            self._items[key] = Tracker(trial, list(bones), tracking)
+        return self._items[key]
 
 
 def read_init_poses(init_dir: Path, bones: Sequence[str], n_instants: int) -> dict[str, np.ndarray]:
@@ -75,112 +137,160 @@ def write_timeline_csv(path: Path, times_s: np.ndarray, scores: dict[str, np.nda
     atomic_write_text(path, buf.getvalue().replace("nan", "NaN"), overwrite=overwrite)
 
 
-def _load_config(config_path, optimizer: str):
-    from core.runs.config import load_tracking_config
-    cfg = load_tracking_config(config_path)
-    return cfg if optimizer is None else cfg.with_optimizer(optimizer)
-
-
-def run_tracking(trial, init_dir: Path, out_dir: Path, *, method: str = "single",
-                 bones: Sequence[str] | None = None, optimizer: str = "cmaes",
-                 instants: Sequence[int] | None = None, config_path=None, force: bool = False,
-                 progress: Callable | None = None) -> RunSummary:
-    """Track ``trial`` and write the output folder.
-
-    Parameters
-    ----------
-    trial : :class:`core.io.trial.Trial`.
-    init_dir : folder of ``<bone>.tra`` initial guesses.
-    out_dir : output folder (created).
-    method : 'single' | 'mbmbt' | 'aimt'.
-    progress : optional factory ``progress(total, label)`` returning an object
-        with ``update(text)`` and ``close()``.
-    """
-    from core.registration.tracking import Tracker, track_bones
-
+def check_run(trial, method: str, bones: Sequence[str] | None, instants: Sequence[int] | None):
+    """Validated (bones, instants) of a run, or an InputError naming the trial, before any work."""
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r} (choose {', '.join(METHODS)})")
     names = [b.name for b in trial.bones]
-    bones = list(bones) if bones else names
+    bones = list(bones) if bones else (["femur", "tibia"] if method == "mbmbt" else names)
     for b in bones:
         if b not in names:
             raise InputError(f"{trial.path}: no bone named {b!r} (trial has {', '.join(names)})")
+    if len(set(bones)) != len(bones):
+        raise InputError(f"--bones: a bone is named twice ({', '.join(bones)})")
     tl = trial.timeline()
     n = tl.n_instants
-    instants = list(range(n)) if instants is None else list(instants)
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"{out_dir}: exists and is not a folder")
-    both = "femur" in bones and "tibia" in bones
-    outputs = [f"{b}.tra" for b in bones] + ["timeline.csv"] + (["kinematics.csv", "ligaments.csv"] if both else [])
-    if method == "mbmbt":
-        outputs += [f"step1/{b}.tra" for b in bones] + [f"step2/{b}.tra" for b in bones]
-    if not force:
-        clash = [o for o in outputs if (out_dir / o).exists()]
-        if clash:
-            raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
-    init = read_init_poses(init_dir, bones, n)
-    cfg = _load_config(config_path, optimizer)
-
-    t_start = time.perf_counter()
+    instants = list(range(n)) if instants is None else [int(i) for i in instants]
+    if not instants:
+        raise InputError(f"{trial.path}: no instant to track")
+    for i in instants:
+        if not 0 <= i < n:
+            raise InputError(f"{trial.path}: instant {i} outside the timeline (0..{n - 1})")
     if method == "single":
         views = {len(tl.cameras_at(i)) for i in instants}
         if len(trial.cameras) > 1 and not tl.is_synchronous and max(views) > 1:
             raise InputError(f"{trial.path}: cameras are neither single-plane nor synchronous")
-        tracker = Tracker(trial, bones, cfg)
+    if method == "mbmbt":
+        if sorted(bones) != ["femur", "tibia"]:
+            raise InputError(f"{trial.path}: method mbmbt tracks femur and tibia together (--bones {','.join(bones)})")
+        if len(trial.cameras) != 1:
+            raise InputError(f"{trial.path}: method mbmbt needs a single-plane trial ({len(trial.cameras)} cameras)")
+    return bones, instants
+
+
+def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: str = "single",
+              bones: Sequence[str] | None = None, instants: Sequence[int] | None = None,
+              direction: str = "auto", cancel=None, trackers: TrackerCache | None = None) -> Iterator:
+    """Track ``trial`` (a generator): the one run path of CLI, GUI and benchmarks.
+
+    Parameters
+    ----------
+    trial : :class:`core.io.trial.Trial`.
+    init : bone -> (N, 4, 4) initial guesses / keyframes (NaN lines = none).
+    config : :class:`core.runs.config.RunConfig`.
+    method : 'single' (each bone on its own; single plane or synchronous views) | 'mbmbt'.
+    bones : bones to track (default: all of the trial's; mbmbt: femur and tibia).
+    instants : timeline instants (default: all).
+    direction : single only: 'auto' | 'forward' | 'backward' (:meth:`Tracker.track`).
+    cancel : :class:`core.cancel.CancelToken` checked between instants / pieces.
+    trackers : a :class:`TrackerCache` to reuse loaded volumes (the GUI).
+
+    Yields
+    ------
+    single: one :class:`core.registration.tracking.InstantResult` per instant;
+    mbmbt: one :class:`core.registration.mbmbt.MbmbtProgress` per finished piece;
+    then one :class:`RunResult` (the last item).
+    """
+    bones, instants = check_run(trial, method, bones, instants)
+    n = trial.timeline().n_instants
+    for b in bones:
+        if b not in init:
+            raise InputError(f"no initial guess for bone {b}")
+    t0 = time.perf_counter()
+    if method == "single":
         poses = {b: np.full((n, 4, 4), np.nan) for b in bones}
         scores = {b: np.full(n, np.nan) for b in bones}
         secs = {b: np.full(n, np.nan) for b in bones}
-        bar = progress(len(instants), "track") if progress else None
+        tracker = trackers.get(trial, bones, config.tracking) if trackers else Tracker(trial, bones, config.tracking)
         interrupted = False
-        gen = track_bones(tracker, init, instants)
+        gen = track_bones(tracker, init, instants, direction=direction)
         try:
-            for res in gen:
+            for r in gen:
                 for b in bones:
-                    poses[b][res.index] = res.poses[b]
-                    scores[b][res.index] = res.scores[b]
-                    secs[b][res.index] = res.seconds[b]
-                if bar:
-                    bar.update(" ".join(f"{b}={res.scores[b]:.3f}" for b in bones))
+                    poses[b][r.index], scores[b][r.index], secs[b][r.index] = r.poses[b], r.scores[b], r.seconds[b]
+                yield r
+                if cancel is not None and cancel.is_set():
+                    interrupted = True
+                    break
         except KeyboardInterrupt:
             interrupted = True
         finally:
             gen.close()
-            if bar:
-                bar.close()
-        extra_steps = {}
-    elif method == "mbmbt":
-        try:
-            from core.registration.mbmbt import run_mbmbt
-        except ImportError:
-            raise InputError("method mbmbt is not available in this version yet") from None
-        poses, scores, secs, extra_steps, interrupted = run_mbmbt(trial, init, instants, cfg, progress=progress)
-    elif method == "aimt":
-        raise InputError("method aimt (interleaved biplane interpolation) is not available in this version yet")
-    else:
-        raise InputError(f"unknown method {method!r}")
+        yield RunResult(method, bones, instants, poses, scores, secs, {}, interrupted, time.perf_counter() - t0)
+        return
+    res = None
+    for item in run_mbmbt(trial, init, instants, config.tracking, config.mbmbt, cancel=cancel):
+        if isinstance(item, MbmbtResult):
+            res = item
+        else:
+            yield item
+    yield RunResult(method, bones, instants, res.poses, res.scores, res.seconds, res.steps, res.interrupted,
+                    time.perf_counter() - t0)
 
-    wall_s = time.perf_counter() - t_start
+
+def output_files(trial, method: str, bones: Sequence[str]) -> list[str]:
+    """Relative paths a run of ``method`` over ``bones`` writes."""
+    both = "femur" in bones and "tibia" in bones
+    out = [f"{b}.tra" for b in bones] + ["timeline.csv"] + (["kinematics.csv", "ligaments.csv"] if both else [])
+    if method == "mbmbt":
+        out += [f"{s}/{b}.tra" for s in ("step1", "step2") for b in bones]
+    return out
+
+
+def write_run_outputs(trial, result: RunResult, out_dir: Path, *, force: bool = False) -> list[Path]:
+    """Write a :class:`RunResult` into ``out_dir`` (module docstring); the files written."""
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = []
-    for step, step_poses in extra_steps.items():
-        for b in bones:
+    for step, step_poses in result.steps.items():
+        for b in result.bones:
             p = out_dir / step / f"{b}.tra"
             write_tra(p, step_poses[b], overwrite=force)
             files.append(p)
-    for b in bones:
+    for b in result.bones:
         p = out_dir / f"{b}.tra"
-        write_tra(p, poses[b], overwrite=force)
+        write_tra(p, result.poses[b], overwrite=force)
         files.append(p)
-    write_timeline_csv(out_dir / "timeline.csv", tl.times_s, scores, secs, overwrite=force)
+    write_timeline_csv(out_dir / "timeline.csv", trial.timeline().times_s, result.scores, result.seconds,
+                       overwrite=force)
     files.append(out_dir / "timeline.csv")
-    if both:
-        try:
-            from core.knee.export import export_kinematics_for_trial
-        except ImportError:
-            export_kinematics_for_trial = None
-        if export_kinematics_for_trial is not None:
-            written = export_kinematics_for_trial(trial, {b: poses[b] for b in ("femur", "tibia")}, out_dir, force=force)
-            files += [Path(p) for p in (written or [])]
-    tracked = [i for i in instants if all(np.isfinite(scores[b][i]) for b in bones)]
-    return RunSummary(out_dir, bones, len(tracked), wall_s / max(len(tracked), 1),
-                      {b: float(np.nanmean(scores[b])) if tracked else float("nan") for b in bones},
-                      files, interrupted)
+    if "femur" in result.bones and "tibia" in result.bones:
+        written = export_kinematics_for_trial(trial, {b: result.poses[b] for b in ("femur", "tibia")}, out_dir,
+                                              force=force)
+        files += [Path(p) for p in (written or [])]
+    return files
+
+
+def track_trial(trial, init_dir: Path, out_dir: Path, config: RunConfig, *, method: str = "single",
+                bones: Sequence[str] | None = None, instants: Sequence[int] | None = None, force: bool = False,
+                progress: Callable | None = None, cancel=None) -> RunSummary:
+    """Track ``trial`` from ``INIT_DIR/<bone>.tra`` and write the output folder (``kneetrack track``).
+
+    Everything is checked before the run starts (bones, instants, initial
+    guesses, existing outputs). ``progress`` is an optional factory
+    ``progress(total, label)`` returning an object with ``update(text)`` and ``close()``.
+    """
+    bones, instants = check_run(trial, method, bones, instants)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"{out_dir}: exists and is not a folder")
+    if not force:
+        clash = [o for o in output_files(trial, method, bones) if (out_dir / o).exists()]
+        if clash:
+            raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
+    init = read_init_poses(init_dir, bones, trial.timeline().n_instants)
+    total = len(instants) * (4 if method == "mbmbt" else 1)
+    bar = progress(total, method) if progress else None
+    result = None
+    try:
+        for item in run_trial(trial, init, config, method=method, bones=bones, instants=instants, cancel=cancel):
+            if isinstance(item, RunResult):
+                result = item
+            elif bar and isinstance(item, InstantResult):
+                bar.update(" ".join(f"{b}={item.scores[b]:.3f}" for b in bones))
+            elif bar:
+                bar.update(f"{item.step}, instant {item.index}")
+    finally:
+        if bar:
+            bar.close()
+    return RunSummary(out_dir, result, write_run_outputs(trial, result, out_dir, force=force))

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from core.knee.anatomy import femur_acs, fit_cylinder, frames_from_landmarks, load_landmark_frames, tibia_acs
 from core.errors import InputError
-from core.geometry.transforms import apply, invert, make_pose
+from core.geometry.transforms import invert, make_pose
 from tests.conftest import shared_data_dir
 
 phantom = pytest.importorskip("core.phantom.shapes", reason="core.phantom not available")

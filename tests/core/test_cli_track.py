@@ -60,15 +60,16 @@ def test_demo_tracks_and_reports(tmp_path, capsys):
 def test_two_processes_track_the_same_poses(tmp_path):
     # femur in this process, tibia in the helper process: identical to one process
     from core.io.trial import load_trial
-    from core.runs.pipeline import run_tracking
+    from core.runs.config import load_run_config
+    from core.runs.pipeline import track_trial
     d = tmp_path / "ph"
     write_phantom(d, views="ml", n_frames=5, seed=2, image_size_px=128)
     trial = load_trial(d / "trial")
     one = tmp_path / "one.toml"
     one.write_text("[tracking]\nprocesses = 1\n")
-    r2 = run_tracking(trial, d / "init", tmp_path / "o2", bones=["femur", "tibia"])
-    r1 = run_tracking(trial, d / "init", tmp_path / "o1", bones=["femur", "tibia"], config_path=one)
-    assert r1.n_tracked == r2.n_tracked == 5
+    r2 = track_trial(trial, d / "init", tmp_path / "o2", load_run_config(), bones=["femur", "tibia"])
+    r1 = track_trial(trial, d / "init", tmp_path / "o1", load_run_config(one), bones=["femur", "tibia"])
+    assert len(r1.result.tracked()) == len(r2.result.tracked()) == 5
     for b in ("femur", "tibia"):
         P1, P2 = read_tra(tmp_path / "o1" / f"{b}.tra"), read_tra(tmp_path / "o2" / f"{b}.tra")
         assert np.all(np.isfinite(P2))

@@ -104,7 +104,7 @@ def test_a_helper_that_dies_is_reported_not_waited_for_forever():
 def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, monkeypatch):
     # HelperProcess cannot start (OSError): track_bones falls back to this process, same poses
     import core.registration.helper_process as hp
-    from core.runs.config import load_tracking_config
+    from core.runs.config import load_run_config
     from core.io.trial import load_trial
     from core.phantom import write_phantom
     from core.runs.pipeline import read_init_poses
@@ -113,12 +113,12 @@ def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, mo
     write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
     trial = load_trial(d / "trial")
     init = read_init_poses(d / "init", ["femur", "tibia"], 4)
-    ref = {r.index: r.poses for r in Tracker(trial, ["femur", "tibia"], load_tracking_config()).track(init)}
+    ref = {r.index: r.poses for r in Tracker(trial, ["femur", "tibia"], load_run_config().tracking).track(init)}
 
     def no_process(*a, **k):
         raise OSError("no interpreter")
     monkeypatch.setattr(hp.HelperProcess, "__init__", no_process)
-    got = {r.index: r.poses for r in track_bones(Tracker(trial, ["femur", "tibia"], load_tracking_config()),
+    got = {r.index: r.poses for r in track_bones(Tracker(trial, ["femur", "tibia"], load_run_config().tracking),
                                                   init, range(4))}
     assert sorted(got) == [0, 1, 2, 3]
     for i in got:

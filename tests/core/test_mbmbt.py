@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from core.geometry import transforms as tf
-from core.runs.config import load_tracking_config
+from core.runs.config import load_run_config
 from core.io.tra import read_tra
 from core.io.trial import load_trial
 from core.knee.kinematics import grood_suntay
-from core.registration.mbmbt import KneeTerms, MbmbtParams, MultibodyRegistrar, hybrid_objective, run_mbmbt
+from core.registration.mbmbt import KneeTerms, MbmbtConfig, MultibodyRegistrar, hybrid_objective, run_mbmbt
 from core.phantom import write_phantom
 from core.runs.pipeline import read_init_poses
 from core.registration.tracking import Tracker
@@ -54,8 +54,8 @@ def test_model_deviation_by_hand(phantom, terms):
 def test_inner_brent_recovers_planted_offset(phantom, terms):
     """At the CT pose S = 0 and L = L_ref; a planted shift along the optical axis is undone."""
     trial = load_trial(phantom / "trial")
-    tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
-    reg = MultibodyRegistrar(tracker, terms, MbmbtParams())
+    tracker = Tracker(trial, ["femur", "tibia"], load_run_config().tracking)
+    reg = MultibodyRegistrar(tracker, terms, MbmbtConfig())
     cam = trial.camera("cam1")
     axis = cam.optical_axis_world
     Tf = read_tra(phantom / "truth" / "femur.tra")[0]
@@ -70,10 +70,14 @@ def test_inner_brent_recovers_planted_offset(phantom, terms):
 
 
 def _run(phantom, config_path=None):
+    """MbMBT over the whole phantom -> (poses, scores, seconds, steps, interrupted)."""
     trial = load_trial(phantom / "trial")
     n = trial.timeline().n_instants
     init = read_init_poses(phantom / "init", ["femur", "tibia"], n)
-    return run_mbmbt(trial, init, range(n), load_tracking_config(), config_path=config_path)
+    cfg = load_run_config(config_path)
+    *progress, res = run_mbmbt(trial, init, range(n), cfg.tracking, cfg.mbmbt)
+    assert [p.done for p in progress] == list(range(1, 4 * n + 1)) and progress[-1].total == 4 * n
+    return res.poses, res.scores, res.seconds, res.steps, res.interrupted
 
 
 @pytest.fixture(scope="module")
@@ -127,8 +131,8 @@ def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
     from dataclasses import replace
 
     trial = load_trial(phantom / "trial")
-    tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
-    params = replace(MbmbtParams(), step2_optimizer="lm", step2_max_evals=60,
+    tracker = Tracker(trial, ["femur", "tibia"], load_run_config().tracking)
+    params = replace(MbmbtConfig(), step2_optimizer="lm", step2_max_evals=60,
                      step3_optimizer="lm", step3_max_evals=60)
     reg = MultibodyRegistrar(tracker, terms, params)
     cam = trial.camera("cam1")
@@ -164,30 +168,28 @@ def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
 
 
 def test_step1_levels_from_config(tmp_path):
-    from core.runs.config import load_config
     from core.errors import InputError
-    from core.registration.mbmbt import mbmbt_params_from_config
 
-    default = mbmbt_params_from_config(load_config()["mbmbt"])
-    assert default == MbmbtParams() and any(lv.optimizer == "ray" for lv in default.step1_levels)
+    default = load_run_config().mbmbt
+    assert default == MbmbtConfig() and any(lv.optimizer == "ray" for lv in default.step1_levels)
     p = tmp_path / "c.toml"
     p.write_text("[mbmbt]\nstep1_levels = []\n")          # the papers' SbMBT: tracking.levels
-    assert mbmbt_params_from_config(load_config(p)["mbmbt"]).step1_levels == ()
+    assert load_run_config(p).mbmbt.step1_levels == ()
     p.write_text('[[mbmbt.step1_levels]]\nscale = 0.5\noptimizer = "simplex"\n')
     with pytest.raises(InputError, match="step1_levels"):
-        mbmbt_params_from_config(load_config(p)["mbmbt"])
+        load_run_config(p)
     p.write_text('[mbmbt]\nlm_solver = "normal"\n')
-    assert mbmbt_params_from_config(load_config(p)["mbmbt"]).lm_solver == "normal"
+    assert load_run_config(p).mbmbt.lm_solver == "normal"
     p.write_text('[mbmbt]\nlm_solver = "svd"\n')
     with pytest.raises(InputError, match="lm_solver"):
-        mbmbt_params_from_config(load_config(p)["mbmbt"])
+        load_run_config(p)
 
 
 def test_step1_follows_the_papers_ga():
     from core.registration.mbmbt import step1_tracking_config
 
-    cfg = load_tracking_config()
-    params = MbmbtParams()
+    cfg = load_run_config().tracking
+    params = MbmbtConfig()
     assert step1_tracking_config(cfg, params).stages_for(1) == params.step1_levels
     ga = step1_tracking_config(cfg.with_optimizer("ga"), params)
     assert ga.stages_for(1) == ga.levels and all(lv.optimizer in ("ga", "powell") for lv in ga.levels)
@@ -197,8 +199,8 @@ def test_combined_drr_cache_equals_rendering_both_bones(phantom, terms):
     """Steps 2-3 reuse one bone's DRR while the other moves: same image as rendering both."""
     from core.render.drr import combined_bbox, render_drr
     trial = load_trial(phantom / "trial")
-    tracker = Tracker(trial, ["femur", "tibia"], load_tracking_config())
-    reg = MultibodyRegistrar(tracker, terms, MbmbtParams())
+    tracker = Tracker(trial, ["femur", "tibia"], load_run_config().tracking)
+    reg = MultibodyRegistrar(tracker, terms, MbmbtConfig())
     cam = trial.camera("cam1").scaled(0.5)
     Tf = read_tra(phantom / "truth" / "femur.tra")[3]
     Tt = read_tra(phantom / "truth" / "tibia.tra")[3]
@@ -219,7 +221,7 @@ def test_depth_profile_recovers_a_planted_shift_of_the_pair(tmp_path_factory):
     d = tmp_path_factory.mktemp("depth") / "ph"
     write_phantom(d, views="ml", n_frames=2, seed=3, image_size_px=384)   # 0.6 mm pixels at the knee
     trial = load_trial(d / "trial")
-    reg = MultibodyRegistrar(Tracker(trial, ["femur", "tibia"], load_tracking_config()), None, MbmbtParams())
+    reg = MultibodyRegistrar(Tracker(trial, ["femur", "tibia"], load_run_config().tracking), None, MbmbtConfig())
     cam = trial.camera("cam1")
     Tf, Tt = read_tra(d / "truth" / "femur.tra")[1], read_tra(d / "truth" / "tibia.tra")[1]
     c = 0.5 * (tf.apply(Tf, reg.bones[0].centre_model_mm) + tf.apply(Tt, reg.bones[1].centre_model_mm))
@@ -229,6 +231,6 @@ def test_depth_profile_recovers_a_planted_shift_of_the_pair(tmp_path_factory):
         f2, t2 = reg.depth_profile(1, D @ Tf, D @ Tt)
         assert abs(float(ray @ (f2[:3, 3] - Tf[:3, 3]))) < 0.8, planted
         np.testing.assert_allclose(tf.invert(f2) @ t2, tf.invert(Tf) @ Tt, atol=1e-9)
-    off = MultibodyRegistrar(reg.tracker, None, replace(MbmbtParams(), depth_scan_mm=0.0))
+    off = MultibodyRegistrar(reg.tracker, None, replace(MbmbtConfig(), depth_scan_mm=0.0))
     D = tf.translation_pose(2.5 * ray)
     np.testing.assert_array_equal(off.depth_profile(1, D @ Tf, D @ Tt)[0], D @ Tf)

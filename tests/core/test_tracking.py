@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from core.geometry import transforms as tf
-from core.runs.config import load_tracking_config
+from core.runs.config import load_run_config
 from core.analysis.evaluation import mtre_mm, pose_errors_camera, surface_points_model_mm
 from core.io.tra import read_tra
 from core.io.trial import load_trial
@@ -22,7 +22,7 @@ def test_stages_by_number_of_views(tmp_path):
     """Biplane instants run multi_view_levels, one view single_view_levels; [] or the GA give levels."""
     from core.errors import InputError
 
-    cfg = load_tracking_config()
+    cfg = load_run_config().tracking
     assert cfg.stages_for(2) == cfg.multi_view_levels != cfg.levels
     assert [lv.optimizer for lv in cfg.multi_view_levels][-2:] == ["lm", "lm"]
     assert cfg.stages_for(1) == cfg.single_view_levels
@@ -30,10 +30,10 @@ def test_stages_by_number_of_views(tmp_path):
     assert ga.stages_for(2) == ga.stages_for(1) == ga.levels
     p = tmp_path / "c.toml"
     p.write_text("[tracking]\nmulti_view_levels = []\n")
-    assert load_tracking_config(p).stages_for(2) == cfg.levels
+    assert load_run_config(p).tracking.stages_for(2) == cfg.levels
     p.write_text('[[tracking.multi_view_levels]]\nscale = 1.0\noptimizer = "lm"\ndrr_method = "voxels"\n')
     with pytest.raises(InputError, match="drr_method"):
-        load_tracking_config(p)
+        load_run_config(p).tracking
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def _offset(T, centre_model, d6, cam):
 def test_planted_pose_recovered(phantoms, views):
     d = phantoms[views]
     trial = load_trial(d / "trial")
-    tracker = Tracker(trial, ["tibia"], load_tracking_config())
+    tracker = Tracker(trial, ["tibia"], load_run_config().tracking)
     truth = read_tra(d / "truth" / "tibia.tra")[1]
     cam = trial.camera("cam1")
     db = tracker.drr_bones["tibia"]
@@ -82,7 +82,7 @@ def test_planted_pose_recovered(phantoms, views):
 def test_track_generator_stops_cleanly(phantoms):
     d = phantoms["ml"]
     trial = load_trial(d / "trial")
-    tracker = Tracker(trial, ["femur"], load_tracking_config())
+    tracker = Tracker(trial, ["femur"], load_run_config().tracking)
     init = {"femur": read_tra(d / "init" / "femur.tra", n_instants=3)}
     gen = tracker.track(init)
     first = next(gen)
@@ -119,7 +119,7 @@ def test_fast_preset_gauss_newton_recovers_planted_pose(phantoms):
 
     d = phantoms["ml"]
     trial = load_trial(d / "trial")
-    cfg = load_tracking_config(resource_path("kneetrack_fast.toml"))
+    cfg = load_run_config(preset="quick").tracking
     assert all(lv.optimizer == "lm" for lv in cfg.stages_for(1))
     tracker = Tracker(trial, ["tibia"], cfg)
     truth = read_tra(d / "truth" / "tibia.tra")[1]
@@ -144,13 +144,13 @@ def test_lm_needs_gradient_correlation(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('[tracking]\nsimilarity = "ncc"\n[[tracking.single_view_levels]]\nscale = 0.5\noptimizer = "lm"\n')
     with pytest.raises(InputError, match="lm"):
-        load_tracking_config(p)
+        load_run_config(p).tracking
     p.write_text('[tracking]\n[[tracking.levels]]\nscale = 0.5\noptimizer = "simplex"\n')
     with pytest.raises(InputError, match="optimizer"):
-        load_tracking_config(p)
+        load_run_config(p).tracking
     p.write_text('[tracking]\n[[tracking.levels]]\nscale = 0.5\noptimizer = "tilt"\nscan_step_deg = 0\n')
-    with pytest.raises(InputError, match="'tilt' stage needs"):
-        load_tracking_config(p)
+    with pytest.raises(InputError, match="scan_step_deg must be > 0"):
+        load_run_config(p).tracking
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +175,7 @@ def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
                  "scan": (LevelConfig(0.5, "scan", 15, 0.1, "splat", scan_mm=8.0, scan_step_mm=2.0), final)}
     z = {}
     for name, stages in schedules.items():
-        tracker = Tracker(trial, [bone], replace(load_tracking_config(), single_view_levels=stages))
+        tracker = Tracker(trial, [bone], replace(load_run_config().tracking, single_view_levels=stages))
         db = tracker.drr_bones[bone]
         c = tf.apply(truth, db.centre_model_mm)
         ray = cam.to_cam(c[None])[0]
@@ -201,7 +201,7 @@ def test_default_single_view_schedule_recovers_out_of_plane_offsets(ml512):
 
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")
-    cfg = load_tracking_config()
+    cfg = load_run_config().tracking
     stages = cfg.stages_for(1)
     assert any(lv.optimizer == "ray" for lv in stages)
     schedules = {"default": stages, "without ray": tuple(lv for lv in stages if lv.optimizer != "ray")}
@@ -236,7 +236,7 @@ def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
     lv = LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0)
     for d, moved in ((ml512, True), (phantoms["ml"], False)):   # 0.47 mm and ~1.5 mm pixels at the knee
         trial = load_trial(d / "trial")
-        tracker = Tracker(trial, ["tibia"], replace(load_tracking_config(), single_view_levels=(lv,)))
+        tracker = Tracker(trial, ["tibia"], replace(load_run_config().tracking, single_view_levels=(lv,)))
         truth = read_tra(d / "truth" / "tibia.tra")[1]
         cam = trial.camera("cam1")
         start = _offset(truth, tracker.drr_bones["tibia"].centre_model_mm, [0.0, 0.0, 2.0, 0.0, 0.0, 0.0], cam)
@@ -252,7 +252,7 @@ def test_tilt_profile_recovers_planted_out_of_plane_rotations(ml512, bone):
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")
     truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
-    tracker = Tracker(trial, [bone], load_tracking_config())
+    tracker = Tracker(trial, [bone], load_run_config().tracking)
     db = tracker.drr_bones[bone]
     c = tf.apply(truth, db.centre_model_mm)
     start = tf.perturb_about(truth, [0, 0, 0, -2.0, 2.5, 0], c, cam.R.T)
@@ -268,7 +268,7 @@ def test_a_turning_motion_starts_from_the_previous_pose(ml512):
     """Constant velocity overshooting where the motion turns: the previous pose is taken if it scores higher."""
     trial = load_trial(ml512 / "trial")
     truth = read_tra(ml512 / "truth" / "femur.tra")
-    tracker = Tracker(trial, ["femur"], load_tracking_config())
+    tracker = Tracker(trial, ["femur"], load_run_config().tracking)
     c = tracker.drr_bones["femur"].centre_model_mm
     est = np.full((3, 4, 4), np.nan)
     est[1] = truth[1]

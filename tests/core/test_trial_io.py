@@ -1,8 +1,6 @@
 """trial.toml read/validate/write, Autoscoper .cfg import, and ``kneetrack info``."""
 from __future__ import annotations
 
-import math
-import os
 from pathlib import Path
 
 import numpy as np

@@ -1,0 +1,260 @@
+"""Typed settings of registration: one stage, single-body tracking, MbMBT.
+
+These dataclasses are the *types* of the run configuration's sections; the
+values a run uses come from the packaged ``resources/kneetrack.toml`` merged
+with a preset and the user's file (:func:`core.runs.config.load_run_config`).
+The dataclass defaults equal the packaged file (checked by
+``tests/core/test_config.py``). Field metadata names the allowed values
+(``choices``) and bounds (``min``, ``max``, ``gt``), which the loader checks
+with a one-line error naming the file and the key.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+
+from core.errors import InputError
+
+__all__ = ["REFERENCE_SIZE_PX", "LEVEL_OPTIMIZERS", "LevelConfig", "TrackingConfig", "MbmbtConfig"]
+
+#: Image size (px) for which the configured pyramid scales hold.
+REFERENCE_SIZE_PX = 512
+
+#: Optimisers a stage can run (registry: :mod:`core.registration.tracking`).
+LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt")
+
+
+def _f(default, **meta):
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class LevelConfig:
+    """One coarse-to-fine stage.
+
+    Attributes
+    ----------
+    scale : image scale factor of this pyramid level for a 512-px image (1.0 =
+        full resolution); other image sizes use ``scale * 512 / max(W, H)``
+        clipped to 1, so a level always has about the same pixel count.
+    optimizer : 'cmaes' | 'ga' | 'powell' | 'nelder-mead' | 'lm' (trust-region
+        Gauss-Newton on the gradient-correlation residual, forward-difference
+        Jacobian with steps of about half a pixel of this level: few
+        evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``) |
+        'tilt' (see ``scan_deg``).
+    max_evals : evaluation budget of this stage (None = optimiser default).
+    box_frac : search half-width as a fraction of the configured search box.
+    drr_method : 'splat' | 'raymarch'.
+    max_block_px : pooled-voxel-block limit of both DRR methods (see
+        :func:`core.render.drr.render_drr`); larger is faster and coarser (coarse levels only).
+    scan_mm, scan_step_mm : optimizers 'scan' and 'ray': poses every
+        ``scan_step_mm`` within +/- ``scan_mm`` along the viewing ray through
+        the bone's centre (the direction one view fixes worst). 'scan' refines
+        each candidate by 'lm' (``max_evals`` per candidate) and keeps the best
+        similarity; 'ray' scores them as they are (other DOF fixed, no budget)
+        and moves the bone to the vertex of a parabola through the best
+        samples.
+    scan_deg, scan_step_deg : optimizer 'tilt': rotations every
+        ``scan_step_deg`` within +/- ``scan_deg`` about the camera's vertical,
+        then horizontal image axis through the bone's centre (the two
+        out-of-plane rotations, which one view fixes poorly and a local search
+        leaves 2-3 deg off where the similarity has a clear peak); the bone
+        turns to the vertex of a parabola through the best samples, per axis.
+    max_pixel_mm : optimizer 'ray' only: the stage is skipped when a pixel of
+        its level spans more than this at the bone's depth (coarse images: the
+        profile is too flat to place the depth, and it wanders); when every
+        'ray' stage of a schedule would be skipped, the instant runs ``levels``.
+    """
+
+    scale: float = field(metadata=dict(gt=0.0, max=1.0))
+    optimizer: str = _f("cmaes", choices=LEVEL_OPTIMIZERS)
+    max_evals: int | None = _f(200, min=1)
+    box_frac: float = _f(1.0, gt=0.0)
+    drr_method: str = _f("splat", choices=("splat", "raymarch"))
+    max_block_px: float = _f(0.75, gt=0.0)
+    scan_mm: float = _f(8.0, min=0.0)
+    scan_step_mm: float = _f(2.0, gt=0.0)
+    scan_deg: float = _f(4.0, min=0.0)
+    scan_step_deg: float = _f(1.0, gt=0.0)
+    max_pixel_mm: float = _f(0.8, gt=0.0)
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Parameters of single-body tracking.
+
+    Attributes
+    ----------
+    optimizer : global optimiser of the coarse stages, 'cmaes' (default) or 'ga'
+        (population 50, 60 generations, as the papers).
+    search_translation_mm : half-width of the translation search box.
+    search_rotation_deg : half-width of the rotation search box.
+    out_of_plane_factor : search half-width along the optical axis relative to
+        ``search_translation_mm`` (out-of-plane is poorly determined).
+    keyframe_levels : global stages run first when the initial guess is a
+        keyframe or the user's pose (wider search), before the instant's stages.
+    levels : coarse-to-fine stages (see :class:`LevelConfig`): CMA-ES (or the
+        papers' GA) at 1/4 and 1/2 resolution, Powell at full resolution; run
+        where ``multi_view_levels`` / ``single_view_levels`` are empty, at
+        single-view instants whose pixels are too coarse for a 'ray' stage,
+        and by the papers' GA schedule (``with_optimizer('ga')``).
+    multi_view_levels : stages run at instants seen by several views
+        (synchronous biplane; empty = ``levels``). Default: the CMA-ES stages
+        of ``levels``, then Gauss-Newton ('lm') at full resolution, splatting
+        then ray marching (two views condition every DOF, and Powell's 40
+        evaluations left about 0.5 deg of rotation error).
+    single_view_levels : stages run at instants seen by one view (empty =
+        ``levels``). Default: the coarse CMA-ES stages of ``levels``, then at
+        full resolution twice a 'ray' profile along the viewing ray (the
+        direction one view fixes worst; coarse levels are biased along it)
+        followed by an 'lm' refinement.
+    similarity : 'gc' (gradient correlation) or 'ncc'.
+    polarity : radiograph polarity, 'auto' | 'dark_bone' | 'bright_bone'.
+    prediction : initial guess between keyframes: 'velocity' (constant-velocity
+        extrapolation) or 'previous'.
+    roi_margin_px : margin (full-resolution px) added around the projected box.
+    seed : random seed of the stochastic optimisers.
+    processes : 2 (default): :func:`track_bones` (the CLI's ``track``) tracks
+        half of the bones in a helper process; 1: all in this process.
+    """
+
+
+    optimizer: str = _f("cmaes", choices=("cmaes", "ga"))
+    search_translation_mm: float = _f(6.0, gt=0.0)
+    search_rotation_deg: float = _f(6.0, gt=0.0)
+    out_of_plane_factor: float = _f(2.0, gt=0.0)
+    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
+    levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(1.0, "powell", 40, 0.06, "raymarch"),
+    )
+    multi_view_levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(1.0, "lm", 22, 0.1, "splat"),
+        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
+    )
+    single_view_levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
+        LevelConfig(1.0, "lm", 22, 0.1, "splat"),
+        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0),
+        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
+    )
+    similarity: str = _f("gc", choices=("gc", "ncc"))
+    polarity: str = _f("auto", choices=("auto", "dark_bone", "bright_bone"))
+    prediction: str = _f("velocity", choices=("velocity", "previous"))
+    roi_margin_px: int = _f(12, min=0)
+    seed: int = _f(0, min=0)
+    processes: int = _f(2, min=1, max=2)
+
+    def all_levels(self) -> tuple[LevelConfig, ...]:
+        """Every stage of every schedule."""
+        return self.keyframe_levels + self.levels + self.multi_view_levels + self.single_view_levels
+
+    def problems(self) -> list[str]:
+        """Cross-field problems (empty = valid): e.g. 'lm' stages need gradient correlation."""
+        out = []
+        for lv in self.all_levels():
+            if lv.optimizer in ("lm", "scan") and self.similarity != "gc":
+                out.append(f"optimizer {lv.optimizer!r} needs similarity = 'gc'")
+        return out
+
+    def with_optimizer(self, name: str) -> "TrackingConfig":
+        """Same config with the global optimiser of the coarse stages replaced.
+
+        'ga' (the papers' schedule) also drops ``single_view_levels`` and
+        ``multi_view_levels``, so that every instant runs the GA stages of
+        ``levels``.
+        """
+        if name not in ("cmaes", "ga"):
+            raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")
+        def swap(levels):
+            return tuple(replace(lv, optimizer=name, max_evals=None if name == "ga" else lv.max_evals)
+                         if lv.optimizer in ("cmaes", "ga") else lv for lv in levels)
+        single = () if name == "ga" else swap(self.single_view_levels)
+        multi = () if name == "ga" else swap(self.multi_view_levels)
+        return replace(self, optimizer=name, levels=swap(self.levels), keyframe_levels=swap(self.keyframe_levels),
+                       single_view_levels=single, multi_view_levels=multi)
+
+    def stages_for(self, n_views: int) -> tuple[LevelConfig, ...]:
+        """Per-instant stages for an instant seen by ``n_views`` views."""
+        if n_views == 1 and self.single_view_levels:
+            return tuple(self.single_view_levels)
+        if n_views > 1 and self.multi_view_levels:
+            return tuple(self.multi_view_levels)
+        return tuple(self.levels)
+
+    def box(self, frac: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """Search box (lower, upper) of the 6-vector increment, camera axes."""
+        t, r = self.search_translation_mm * frac, self.search_rotation_deg * frac
+        half = np.array([t, t, t * self.out_of_plane_factor, r, r, r])
+        return -half, half
+
+
+
+
+
+
+@dataclass(frozen=True)
+class MbmbtConfig:
+    """Parameters of MbMBT: the ``[mbmbt]`` table of the run configuration.
+
+    ``depth_scan_mm`` / ``depth_scan_step_mm``: after step 3 both bones are
+    moved together along the viewing ray to the peak of the full-resolution
+    similarity of their combined DRR (their relative pose is unchanged):
+    steps 2-3 run at ``scale``, whose depth is biased (1-2.5 mm on the
+    phantom); 0 turns it off, as do pixels larger than ``depth_max_pixel_mm``
+    at the knee.
+
+    ``step1_levels``: stages of step 1 (single-body tracking) at every
+    instant: a lighter version of the tracking default's single-view
+    schedule (steps 2-3 refine the poses, so step 1 needs less): CMA-ES at
+    1/4 resolution, Gauss-Newton at 1/2, profiles of the two out-of-plane
+    rotations ('tilt'; steps 2-3 are local and cannot undo 2-3 deg there)
+    and a full-resolution ray profile for the depth; where pixels are too coarse
+    for it, when empty, or with the papers' GA (tracking optimizer 'ga'),
+    the tracking config's ``levels`` (the papers' single-body registration).
+
+    ``processes``: 2 (default) lets a helper process take half of the work
+    (:func:`run_mbmbt`); 1 runs everything in this process.
+    """
+
+
+    delta_mm: float = _f(1.0, gt=0.0)
+    step2_optimizer: str = _f("lm", choices=("lm", "cmaes", "ga", "powell", "nelder-mead"))
+    step2_max_evals: int = _f(48, min=1)
+    step3_optimizer: str = _f("lm", choices=("lm", "cmaes", "ga", "powell", "nelder-mead"))
+    step3_max_evals: int = _f(39, min=1)
+    lm_solver: str = _f("trf", choices=("trf", "normal"))
+    search_translation_mm: float = _f(3.0, gt=0.0)
+    search_rotation_deg: float = _f(3.0, gt=0.0)
+    brent_range_mm: float = _f(15.0, gt=0.0)
+    brent_xtol_mm: float = _f(0.05, gt=0.0)
+    scale: float = _f(0.5, gt=0.0, max=1.0)
+    depth_scan_mm: float = _f(4.0, min=0.0)
+    depth_scan_step_mm: float = _f(1.0, gt=0.0)
+    depth_max_pixel_mm: float = _f(0.8, gt=0.0)
+    processes: int = _f(2, min=1, max=2)
+    step1_levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
+        LevelConfig(0.5, "lm", 22, 0.25, "splat"),
+        LevelConfig(0.5, "tilt", box_frac=0.25, drr_method="splat", scan_deg=4.0, scan_step_deg=1.0),
+        LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
+    )
+
+    def problems(self) -> list[str]:
+        """Cross-field problems (empty = valid)."""
+        return []
+
+    def box(self, n_bones_dofs: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        t, r = self.search_translation_mm, self.search_rotation_deg
+        half6 = np.array([t, t, t, r, r, r])
+        half = np.concatenate([half6[list(d)] for d in n_bones_dofs])
+        return -half, half
+
+
