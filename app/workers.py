@@ -3,12 +3,16 @@
 :class:`GeneratorWorker` pulls items from a generator in a worker thread and
 emits each one (``yielded``) to the GUI thread through a queued signal; Cancel
 sets a flag checked between items, then closes the generator (so a core
-generator's ``finally`` runs in the thread that ran it). Results are applied
-to the state only in the GUI thread, item by item, so a cancelled run leaves
-every instant either fully updated or untouched.
+generator's ``finally`` runs in the thread that ran it); a worker made with a
+:class:`core.cancel.CancelToken` instead sets the token and lets the core
+generator stop itself and yield what it finished. Results are applied to the
+state only in the GUI thread, item by item, so a cancelled run leaves every
+instant either fully updated or untouched.
 
-:class:`RegistrationRunner` wires a :class:`core.registration.tracking.Tracker` run
-(``register_instant`` or ``track``) to a :class:`app.state.SessionState`.
+:class:`RegistrationRunner` adapts the one run path
+(:func:`core.runs.pipeline.run_trial`, as ``kneetrack track`` runs it) to a
+:class:`app.state.SessionState`: it only builds the run's inputs from the
+session, forwards progress and cancel, and applies the results.
 """
 from __future__ import annotations
 
@@ -20,7 +24,13 @@ import numpy as np
 from qtpy.QtCore import QObject, QThread, Signal
 
 from app.state import InstantStatus, RunStatus, SessionState
+from core.cancel import CancelToken
 from core.errors import InputError
+from core.io.trial import load_trial
+from core.registration.mbmbt import MbmbtProgress
+from core.registration.tracking import InstantResult
+from core.runs.config import RunConfig, load_run_config
+from core.runs.pipeline import RunResult, TrackerCache, run_trial
 
 __all__ = ["GeneratorWorker", "RegistrationRunner"]
 
@@ -30,10 +40,11 @@ class _Runner(QObject):
     failed = Signal(str)
     done = Signal(bool)  # cancelled?
 
-    def __init__(self, factory: Callable[[], Iterator], cancel: threading.Event):
+    def __init__(self, factory: Callable[[], Iterator], cancel: threading.Event, token: CancelToken | None):
         super().__init__()
         self._factory = factory
         self._cancel = cancel
+        self._token = token   # set: the generator stops itself (and yields its result)
 
     def run(self) -> None:
         gen = None
@@ -41,11 +52,11 @@ class _Runner(QObject):
         try:
             gen = self._factory()
             for item in gen:
-                if self._cancel.is_set():
+                if self._cancel.is_set() and self._token is None:
                     cancelled = True
                     break
                 self.yielded.emit(item)
-                if self._cancel.is_set():
+                if self._cancel.is_set() and self._token is None:
                     cancelled = True
                     break
         except InputError as exc:
@@ -69,17 +80,21 @@ class GeneratorWorker(QObject):
 
     Signals: ``yielded(object)`` per item (GUI thread), ``failed(str)`` one-line
     message, ``finished(bool cancelled)`` once, after the thread has stopped.
+    With ``token``, :meth:`cancel` sets it and the generator runs on until it
+    stops itself (core runs check the token between instants and stages).
     """
 
     yielded = Signal(object)
     failed = Signal(str)
     finished = Signal(bool)
 
-    def __init__(self, factory: Callable[[], Iterator], parent: QObject | None = None):
+    def __init__(self, factory: Callable[[], Iterator], parent: QObject | None = None, *,
+                 token: CancelToken | None = None):
         super().__init__(parent)
         self._cancel = threading.Event()
+        self._token = token
         self._thread = QThread()
-        self._runner = _Runner(factory, self._cancel)
+        self._runner = _Runner(factory, self._cancel, token)
         self._runner.moveToThread(self._thread)
         self._thread.started.connect(self._runner.run)
         self._runner.yielded.connect(self.yielded)
@@ -94,6 +109,8 @@ class GeneratorWorker(QObject):
 
     def cancel(self) -> None:
         self._cancel.set()
+        if self._token is not None:
+            self._token.cancel()
 
     @property
     def running(self) -> bool:
@@ -111,11 +128,13 @@ class GeneratorWorker(QObject):
 
 
 class RegistrationRunner(QObject):
-    """Background registration on a :class:`SessionState`.
+    """Background registration on a :class:`SessionState` through :func:`core.runs.pipeline.run_trial`.
 
     Signals: ``progress(done, total, message)``, ``finished(cancelled, error)``.
-    Each instant's result is one undo step group ('registration'); the user's
-    hand-set keyframes are never overwritten by a track run.
+    ``config`` is the :class:`core.runs.config.RunConfig` of the next run
+    (default: the packaged defaults). Each instant's result is one undo step
+    group ('registration'); the user's hand-set keyframes are never
+    overwritten by a track run.
     """
 
     progress = Signal(int, int, str)
@@ -124,46 +143,51 @@ class RegistrationRunner(QObject):
     def __init__(self, state: SessionState, parent: QObject | None = None):
         super().__init__(parent)
         self.state = state
-        self._tracker = None
-        self._tracker_key = None
+        self.config: RunConfig | None = None
         self.worker: GeneratorWorker | None = None
+        self._trial = None                 # the worker thread's own Trial (frame caches are per thread)
+        self._trackers = TrackerCache()    # volumes loaded once across runs
         self._total = 0
         self._done = 0
         self._error = ""
-        self.config = None
-
-    # ---------------------------------------------------------------- tracker
-    def tracker(self):
-        from core.registration.tracking import Tracker, TrackingConfig
-        cfg = self.config or TrackingConfig()
-        key = id(cfg)
-        if self._tracker is None or self._tracker_key != key:
-            # the worker gets its own Trial (frame caches are not shared across threads)
-            trial = self.state.trial
-            if self.state.trial_path:
-                from core.io.trial import load_trial
-                trial = load_trial(self.state.trial_path)
-            self._tracker = Tracker(trial, self.state.bone_names, cfg)
-            self._tracker_key = key
-        return self._tracker
+        self._cancelled_inside = False
 
     @property
     def running(self) -> bool:
         return self.worker is not None and self.worker.running
 
+    def _run_config(self) -> RunConfig:
+        return self.config if self.config is not None else load_run_config()
+
+    def _worker_trial(self):
+        if self._trial is None:
+            self._trial = load_trial(self.state.trial_path) if self.state.trial_path else self.state.trial
+        return self._trial
+
+    def _init(self, bones, current: int) -> dict[str, np.ndarray]:
+        """bone -> (N, 4, 4): the shown pose at ``current`` and the session's keyframe poses."""
+        st = self.state
+        init = {}
+        for b in bones:
+            P = np.full((st.n_instants, 4, 4), np.nan)
+            P[current] = st.display_pose(b, current)
+            for k in st.keyframes:
+                if st.has_pose(b, k):
+                    P[k] = st.poses[b][k]
+            init[b] = P
+        return init
+
     # ---------------------------------------------------------------- runs
     def optimise_instant(self, index: int | None = None) -> None:
-        """Register every bone at ``index`` (default current) from its current pose."""
+        """Register every bone at ``index`` (default current) from its current pose (wide search)."""
         st = self.state
         i = st.current_index if index is None else int(index)
-        T_init = st.display_poses(i)
-
-        def gen():
-            tr = self.tracker()
-            res = tr.register_instant(i, T_init)
-            yield ("instant", i, {b: r[0] for b, r in res.items()}, {b: r[1] for b, r in res.items()})
-
-        self._start(gen, 1, f"optimising instant {i}")
+        init = {}
+        for b in st.bone_names:
+            P = np.full((st.n_instants, 4, 4), np.nan)
+            P[i] = st.display_pose(b, i)
+            init[b] = P
+        self._start(dict(method="single", init=init, instants=[i]), 1, f"optimising instant {i}", keep=set())
 
     def track(self, direction: str, start: int | None = None, stop: int | None = None) -> None:
         """Track forward (to the end or ``stop``) or backward (to 0) from ``start``.
@@ -181,88 +205,36 @@ class RegistrationRunner(QObject):
             instants = list(range(s, e - 1, -1))
         else:
             raise ValueError(direction)
-        init = {}
-        for b in st.bone_names:
-            P = np.full((st.n_instants, 4, 4), np.nan)
-            P[s] = st.display_pose(b, s)
-            for k in st.keyframes:
-                if st.has_pose(b, k):
-                    P[k] = st.poses[b][k]
-            init[b] = P
-        keyframes = set(st.keyframes)
-
-        def gen():
-            from core.registration.tracking import track_bones
-            tr = self.tracker()
-            for r in track_bones(tr, init, instants, direction=direction):   # half of the bones in a helper process
-                yield ("instant", r.index, r.poses, r.scores, r.index in keyframes)
-
-        self._start(gen, len(instants), f"tracking {direction} from instant {s}")
+        self._start(dict(method="single", init=self._init(st.bone_names, s), instants=instants, direction=direction),
+                    len(instants), f"tracking {direction} from instant {s}", keep=set(st.keyframes))
 
     def track_mbmbt(self) -> None:
         """Multibody MbMBT over the whole timeline (its step 3 needs every instant).
 
         Progress arrives per step and instant; the poses are applied when the
-        run ends. Cancel interrupts it between instants; what was finished by
-        then is applied (core.registration.mbmbt returns it), the rest stays untouched.
+        run ends. Cancel stops it between pieces; what was finished by then is
+        applied, the rest stays untouched.
         """
         st = self.state
-        init = {}
-        for b in ("femur", "tibia"):
-            P = np.full((st.n_instants, 4, 4), np.nan)
-            P[st.current_index] = st.display_pose(b, st.current_index)
-            for k in st.keyframes:
-                if st.has_pose(b, k):
-                    P[k] = st.poses[b][k]
-            init[b] = P
-        instants = list(range(st.n_instants))
-        keyframes = set(st.keyframes)
-        runner = self
+        self._start(dict(method="mbmbt", init=self._init(("femur", "tibia"), st.current_index),
+                         instants=list(range(st.n_instants))),
+                    4 * st.n_instants, "MbMBT over the whole trial", keep=set(st.keyframes))
 
-        class _Bar:
-            def __init__(self, total, label):
-                self.done = 0
-                runner._total = total
-
-            def update(self, text=""):
-                self.done += 1
-                runner.progress.emit(self.done, runner._total, text)  # queued to the GUI thread
-                if runner.worker is not None and runner.worker._cancel.is_set():
-                    raise KeyboardInterrupt  # core.registration.mbmbt stops and returns what it finished
-
-            def close(self):
-                pass
-
-        def gen():
-            from core.io.trial import load_trial
-            from core.registration.mbmbt import run_mbmbt
-            from core.registration.tracking import TrackingConfig
-            trial = load_trial(st.trial_path)
-            poses, scores, _secs, _steps, interrupted = run_mbmbt(
-                trial, init, instants, self.config or TrackingConfig(), progress=_Bar)
-            yield ("trial", poses, scores, keyframes, interrupted)
-
-        self._start(gen, 3 * len(instants), "MbMBT over the whole trial")
-
-    def _apply_trial(self, poses, scores, keyframes) -> None:
-        st = self.state
-        st.begin_group("registration (MbMBT)")
-        for i in range(st.n_instants):
-            if not all(np.all(np.isfinite(poses[b][i])) for b in poses):
-                continue
-            for b in poses:
-                sc = float(scores[b][i]) if np.isfinite(scores[b][i]) else None
-                if i in keyframes and st.status[b][i] == InstantStatus.EDITED and st.has_pose(b, i):
-                    st.set_pose(b, i, st.poses[b][i], status=InstantStatus.EDITED, score=sc)
-                else:
-                    st.set_pose(b, i, poses[b][i], status=InstantStatus.AUTOMATIC, score=sc)
-        st.end_group()
-
-    def _start(self, factory, total: int, message: str) -> None:
+    def _start(self, request: dict, total: int, message: str, *, keep: set) -> None:
         if self.running:
             raise RuntimeError("a registration is already running")
-        self._total, self._done, self._error = total, 0, ""
-        self.worker = GeneratorWorker(factory, self)
+        config = self._run_config()
+        self._total, self._done, self._error, self._keep = total, 0, "", keep
+        token = CancelToken()
+
+        def gen():
+            trial = self._worker_trial()
+            yield from run_trial(trial, request["init"], config, method=request["method"],
+                                 instants=request["instants"], direction=request.get("direction", "auto"),
+                                 cancel=token, trackers=self._trackers,
+                                 bones=None if request["method"] == "mbmbt" else self.state.bone_names)
+
+        self.worker = GeneratorWorker(gen, self, token=token)
         self.worker.yielded.connect(self._on_item)
         self.worker.failed.connect(self._on_failed)
         self.worker.finished.connect(self._on_finished)
@@ -275,35 +247,43 @@ class RegistrationRunner(QObject):
             self.state.set_run_status(RunStatus.CANCELLING, "cancelling…")
             self.worker.cancel()
 
-    def _on_item(self, item) -> None:
-        if item[0] == "trial":
-            _, poses, scores, keyframes, interrupted = item
-            self._apply_trial(poses, scores, keyframes)
-            if interrupted:
-                self._cancelled_inside = True
-            return
-        kind, i, poses, scores, *rest = item
-        keep_hand = bool(rest and rest[0])
+    # ---------------------------------------------------------------- results (GUI thread)
+    def _set(self, bone: str, i: int, T: np.ndarray, score) -> None:
         st = self.state
-        st.begin_group("registration")
-        for b, T in poses.items():
-            if keep_hand and st.status[b][i] == InstantStatus.EDITED and st.has_pose(b, i):
-                # keep the user's keyframe pose but record its score
-                st.set_pose(b, i, st.poses[b][i], status=InstantStatus.EDITED, score=scores.get(b))
-                continue
-            st.set_pose(b, i, T, status=InstantStatus.AUTOMATIC, score=scores.get(b))
-        st.end_group()
-        self._done += 1
-        if st.run_status == RunStatus.RUNNING:
-            st.set_current(i)
-        self.progress.emit(self._done, self._total, f"instant {i}: score " +
-                           ", ".join(f"{b} {s:.3f}" for b, s in scores.items()))
+        if i in self._keep and st.status[bone][i] == InstantStatus.EDITED and st.has_pose(bone, i):
+            st.set_pose(bone, i, st.poses[bone][i], status=InstantStatus.EDITED, score=score)  # keep the user's
+        else:
+            st.set_pose(bone, i, T, status=InstantStatus.AUTOMATIC, score=score)
+
+    def _on_item(self, item) -> None:
+        st = self.state
+        if isinstance(item, InstantResult):
+            st.begin_group("registration")
+            for b, T in item.poses.items():
+                self._set(b, item.index, T, item.scores.get(b))
+            st.end_group()
+            self._done += 1
+            if st.run_status == RunStatus.RUNNING:
+                st.set_current(item.index)
+            self.progress.emit(self._done, self._total, f"instant {item.index}: score " +
+                               ", ".join(f"{b} {s:.3f}" for b, s in item.scores.items()))
+        elif isinstance(item, MbmbtProgress):
+            self.progress.emit(item.done, item.total, f"{item.step}, instant {item.index}")
+        elif isinstance(item, RunResult):
+            if item.method == "mbmbt":
+                st.begin_group("registration (MbMBT)")
+                for i in item.tracked():
+                    for b in item.bones:
+                        s = float(item.scores[b][i])
+                        self._set(b, i, item.poses[b][i], s)
+                st.end_group()
+            self._cancelled_inside = item.interrupted
 
     def _on_failed(self, msg: str) -> None:
         self._error = msg
 
     def _on_finished(self, cancelled: bool) -> None:
-        cancelled = cancelled or getattr(self, "_cancelled_inside", False)
+        cancelled = cancelled or self._cancelled_inside
         self._cancelled_inside = False
         self.worker = None
         self.state.set_run_status(RunStatus.IDLE, "cancelled" if cancelled else (self._error or "done"))

@@ -116,8 +116,8 @@ def main(argv=None):
             print(f"{label:>16} {W:>4}^2 {(box[2] - box[0]) * (box[3] - box[1]):>8d} "
                   f"{rm[0]:>8.2f} ({rm[1]:>6.2f}) {sp[0]:>8.2f} ({sp[1]:>6.2f}) {100 * rel:>11.1f} %")
         print(f"{label:>16}: {bone.n_voxels} bone voxels, splat point lists "
-              f"{[len(lv.weight_mm3) for lv in bone.splat_levels]} + runs "
-              f"{ {f: len(lv.weight_mm3) for f, lv in bone.block_cache.items()} }")
+              f"{[len(lv.weight_mm2) for lv in bone.splat_levels]} + runs "
+              f"{ {f: len(lv.weight_mm2) for f, lv in bone.block_cache.items()} }")
     print(f"load average after: {os.getloadavg()[0]:.2f} (2 cores: with other work running, numba's OpenMP "
           f"threads wait for a core and the medians grow several-fold; try OMP_WAIT_POLICY=PASSIVE)")
 

@@ -10,14 +10,16 @@ from qtpy.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, Q
 
 from app.state import InstantStatus, RunStatus, SessionState
 from core.geometry.transforms import params_from_pose
+from core.runs.config import PRESETS
 
 __all__ = ["PosePanel", "DisplayPanel", "RegistrationPanel"]
 
 
 def _disable(w, reason: str | None) -> None:
+    """Disable ``w`` with ``reason`` (a precondition this trial does not meet) as its tooltip."""
     if reason:
         w.setEnabled(False)
-        w.setToolTip(f"Not available yet: {reason}")
+        w.setToolTip(reason)
 
 
 class PosePanel(QWidget):
@@ -118,7 +120,7 @@ class PosePanel(QWidget):
 class DisplayPanel(QWidget):
     """Overlay and image display settings."""
 
-    def __init__(self, state: SessionState, parent=None, *, filter_reason: str | None = None):
+    def __init__(self, state: SessionState, parent=None):
         super().__init__(parent)
         self.state = state
         form = QFormLayout(self)
@@ -133,7 +135,6 @@ class DisplayPanel(QWidget):
         self.filter.addItems(["raw", "similarity"])
         self.filter.setToolTip("'similarity' shows the image exactly as the similarity metric scores it")
         self.filter.currentTextChanged.connect(lambda f: state.update_view(image_filter=f))
-        _disable(self.filter, filter_reason)
         form.addRow("Overlay", self.mode)
         form.addRow("Opacity", self.opacity)
         form.addRow("Contrast", self.contrast)
@@ -169,7 +170,7 @@ class DisplayPanel(QWidget):
 class RegistrationPanel(QWidget):
     """Method choice, run buttons, progress bar and Cancel."""
 
-    def __init__(self, state: SessionState, parent=None, *, tracking_reason: str | None = None,
+    def __init__(self, state: SessionState, parent=None, *, run_reason: str | None = None,
                  mbmbt_reason: str | None = None):
         super().__init__(parent)
         self.state = state
@@ -178,16 +179,19 @@ class RegistrationPanel(QWidget):
         self.method = QComboBox()
         self.method.addItem("single (each bone on its own)", "single")
         self.method.addItem("mbmbt (multibody + knee model)", "mbmbt")
-        if mbmbt_reason or tracking_reason:
+        if mbmbt_reason or run_reason:
             item = self.method.model().item(1)
             item.setEnabled(False)
-            item.setToolTip(f"Not available yet: {mbmbt_reason or tracking_reason}")
+            item.setToolTip(mbmbt_reason or run_reason)
         self.optimizer = QComboBox()
         self.optimizer.addItems(["cmaes", "ga"])
         self.optimizer.setToolTip("Global optimiser of the coarse levels")
         self.speed = QComboBox()
-        self.speed.addItems(["normal", "quick"])
-        self.speed.setToolTip("quick: fewer evaluations (for a fast check)")
+        self.speed.addItems(list(PRESETS))
+        self.speed.setCurrentText("normal")
+        self.speed.setToolTip("The run's preset (resources/presets/<name>.toml over the defaults): quick = "
+                              "local Gauss-Newton stages only (a fast check), normal = the defaults, "
+                              "thorough = wider search and twice the evaluations")
         form.addRow("Method", self.method)
         form.addRow("Optimiser", self.optimizer)
         form.addRow("Budget", self.speed)
@@ -215,9 +219,9 @@ class RegistrationPanel(QWidget):
         lay.addWidget(self.progress)
         lay.addWidget(self.message)
         lay.addStretch(1)
-        self._tracking_reason = tracking_reason
+        self._run_reason = run_reason
         for b in (self.optimise_btn, self.back_btn, self.fwd_btn):
-            _disable(b, tracking_reason)
+            _disable(b, run_reason)
         state.run_status_changed.connect(self.sync)
 
     def detach(self):
@@ -226,7 +230,7 @@ class RegistrationPanel(QWidget):
     def sync(self, status: RunStatus, message: str = ""):
         running = status != RunStatus.IDLE
         for b in (self.optimise_btn, self.back_btn, self.fwd_btn):
-            b.setEnabled(not running and not self._tracking_reason)
+            b.setEnabled(not running and not self._run_reason)
         self.cancel_btn.setEnabled(status == RunStatus.RUNNING)
         self.message.setText(f"{status.value}: {message}" if message else status.value)
 

@@ -73,7 +73,7 @@ _SKIP_UNIT_MM = 1.0 / 64.0
 @dataclass
 class _SplatLevel:
     pts_model_mm: np.ndarray      # (N, 3) float32
-    weight_mm3: np.ndarray        # (N,) float32, mu * voxel volume (1/mm * mm^3)
+    weight_mm2: np.ndarray        # (N,) float32, mu * voxel volume (1/mm * mm^3 = mm^2)
     A_model_from_voxel: np.ndarray  # (3, 3) voxel axes of this level, mm per (level) voxel
     voxel_size_mm: float          # largest edge of a voxel of this level
 
@@ -172,7 +172,7 @@ class DrrBone:
         bbox = corners_ijk @ T[:3, :3].T + T[:3, 3]
 
         levels = _build_splat_levels(mu_pad, T, n_splat_levels)
-        w0 = levels[0].weight_mm3.astype(np.float64)
+        w0 = levels[0].weight_mm2.astype(np.float64)
         centre = (levels[0].pts_model_mm.astype(np.float64) * w0[:, None]).sum(0) / w0.sum()
         return cls(mu_per_mm=mu_pad, T_model_from_voxel=T, T_voxel_from_model=np.linalg.inv(T),
                    spacing_mm=spacing, centre_model_mm=centre, bbox_model_mm=bbox,
@@ -276,7 +276,7 @@ def _block_points(mu_pad: np.ndarray, T_model_from_voxel: np.ndarray, f: tuple[i
     pts = idx @ A.T + T_model_from_voxel[:3, 3]
     Af = A * np.asarray(f, float)[None, :]
     return _SplatLevel(pts_model_mm=np.ascontiguousarray(pts, np.float32),
-                       weight_mm3=np.ascontiguousarray(w * voxel_volume_mm3, np.float32),
+                       weight_mm2=np.ascontiguousarray(w * voxel_volume_mm3, np.float32),
                        A_model_from_voxel=Af,
                        voxel_size_mm=float(np.linalg.norm(Af, axis=0).max()))
 
@@ -679,7 +679,7 @@ def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, s
     u0, v0, u1, v1 = box
     if filter_taps is None:
         bufs = np.zeros((_N_SPLAT_CHUNKS, v1 - v0, u1 - u0), np.float32)
-        _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
+        _splat_kernel(lev.pts_model_mm, lev.weight_mm2, np.ascontiguousarray(T_cm[:3]), camera.K,
                       offs, u0, v0, u1, v1, bufs)
         _sum_chunks(bufs, out, u0, v0, camera.K_inv)
         return
@@ -687,7 +687,7 @@ def _render_splat(bone: DrrBone, T_world_from_model, camera: Camera, box, out, s
     U0, V0 = max(u0 - m, 0), max(v0 - m, 0)
     U1, V1 = min(u1 + m, camera.width_px), min(v1 + m, camera.height_px)
     bufs = np.zeros((_N_SPLAT_CHUNKS, V1 - V0, U1 - U0), np.float32)
-    _splat_kernel(lev.pts_model_mm, lev.weight_mm3, np.ascontiguousarray(T_cm[:3]), camera.K,
+    _splat_kernel(lev.pts_model_mm, lev.weight_mm2, np.ascontiguousarray(T_cm[:3]), camera.K,
                   offs, U0, V0, U1, V1, bufs)
     img = cv2.sepFilter2D(bufs.sum(axis=0), -1, filter_taps, filter_taps, borderType=cv2.BORDER_CONSTANT)
     inner = img[v0 - V0:v1 - V0, u0 - U0:u1 - U0]

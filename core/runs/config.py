@@ -198,6 +198,8 @@ def load_run_config(path=None, *, preset: str | None = None, optimizer: str | No
         cfg = config_from_dict(doc, str(p))
         sources.append(str(p))
     cfg = replace(cfg, sources=tuple(sources))
+    if cfg.tracking.optimizer == "ga":      # `optimizer = "ga"` in a file means what --optimizer ga means
+        cfg = cfg.with_optimizer("ga")
     if optimizer is not None:
         if optimizer not in ("cmaes", "ga"):
             raise InputError(f"--optimizer: unknown optimiser {optimizer!r} (choose cmaes or ga)")

@@ -12,11 +12,11 @@ pytestmark = pytest.mark.skipif(feature_reason("tracking") is not None,
 
 
 def _quick(w):
-    """A tiny budget: these tests check the GUI wiring, not registration accuracy."""
-    from core.registration.tracking import LevelConfig, TrackingConfig
+    """The GUI's Budget = quick (resources/presets/quick.toml): these tests check the GUI wiring, not accuracy."""
+    from core.runs.config import load_run_config
     w.reg_panel.speed.setCurrentText("quick")
-    w.config_override = TrackingConfig(levels=(LevelConfig(0.25, "cmaes", 40, 1.0, "splat"),
-                                               LevelConfig(0.5, "powell", 30, 0.3, "splat")))
+    assert w.run_config() == load_run_config(preset="quick")
+    assert all(lv.optimizer == "lm" for lv in w.run_config().tracking.stages_for(1))
 
 
 def test_optimise_this_instant_in_background(make_window, small_trial, qtbot):

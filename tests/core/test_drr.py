@@ -123,7 +123,7 @@ def test_coarse_splat_level_agrees_with_full_resolution(bone, monkeypatch):
     T = tf.perturb_about(tf.translation_pose([3, -4, 1000.0]), [0, 0, 0, 80, 10, 20], [3, -4, 1000.0])
     lev, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
     # 2x2x2 blocks, lengthened along the view axis (runs)
-    assert len(lev.weight_mm3) <= len(bone.splat_levels[1].weight_mm3) < bone.n_voxels / 5
+    assert len(lev.weight_mm2) <= len(bone.splat_levels[1].weight_mm2) < bone.n_voxels / 5
     coarse = render_drr([bone], [T], cam, method="splat")
     monkeypatch.setattr(drr_mod, "_SPLAT_MAX_BLOCK_PX", 0.01)
     fine = render_drr([bone], [T], cam, method="splat", supersample=1)
@@ -316,7 +316,7 @@ def test_runs_along_the_rays_keep_the_image(bone, W, f_px, monkeypatch):
     runs = render_drr([bone], [T], cam, method="splat")
     monkeypatch.setattr(drr_mod, "_SPLAT_MAX_RUN", 1)
     lev1, _, _ = drr_mod._choose_splat(bone, drr_mod._T_cam_from_model(T, cam), cam, None)
-    assert len(lev1.weight_mm3) > len(lev.weight_mm3)
+    assert len(lev1.weight_mm2) > len(lev.weight_mm2)
     plain = render_drr([bone], [T], cam, method="splat")
     m = plain > 0.1 * plain.max()
     assert np.mean(np.abs(runs[m] - plain[m]) / plain[m]) < 0.01
