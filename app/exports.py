@@ -10,10 +10,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.loading import feature_reason
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_path, atomic_write_bytes
+from core.io.kinematics_csv import read_kinematics_csv, write_mot
 from core.io.tra import write_tra
+from core.knee.export import export_kinematics_for_trial
 
 __all__ = ["export_tra", "export_kinematics", "export_ligaments", "export_overlay_png", "export_overlay_mp4"]
 
@@ -47,12 +48,9 @@ def _need_knee(state):
 def export_kinematics(state, resources, out_dir, *, force: bool = False, ligaments: bool = False) -> list[Path]:
     """kinematics.csv and kinematics.mot (and ligaments.csv when ``ligaments``)
     through ``core.knee.export.export_kinematics_for_trial``, the function the
-    ``kneetrack kinematics`` / ``track`` commands call, so the files are the same."""
-    r = feature_reason("exports")
-    if r:
-        raise InputError(f"kinematics export not available yet: {r}")
+    ``kneetrack kinematics`` / ``track`` commands call, so the files (and the knee
+    model, :func:`core.knee.model.knee_model_for_trial`) are the same."""
     _need_knee(state)
-    from core.knee.export import export_kinematics_for_trial, read_kinematics_csv, write_mot
     out = Path(out_dir)
     names = ["kinematics.csv", "kinematics.mot"] + (["ligaments.csv"] if ligaments else [])
     _check(out, names, force)
@@ -62,16 +60,14 @@ def export_kinematics(state, resources, out_dir, *, force: bool = False, ligamen
         raise InputError("no instant has both a femur and a tibia pose: nothing to export")
     acs = {b: resources.acs[b] for b in ("femur", "tibia") if b in resources.acs} or None
     written = export_kinematics_for_trial(state.trial, poses, out, force=force, ligaments=ligaments, acs=acs)
-    times, jc = read_kinematics_csv(out / "kinematics.csv")
+    kin = read_kinematics_csv(out / "kinematics.csv")
     mot = out / "kinematics.mot"
-    write_mot(mot, times, jc, side=state.side, name=Path(state.trial_path).parent.name, overwrite=force)
+    write_mot(mot, kin.times_s, kin.values, side=state.side, name=Path(state.trial_path).parent.name, overwrite=force)
     return [Path(p) for p in written] + [mot]
 
 
 def export_ligaments(state, resources, out_dir, *, force: bool = False) -> list[Path]:
     """ligaments.csv (+ kinematics.csv/.mot) — builds the knee model (seconds)."""
-    if feature_reason("kneemodel"):
-        raise InputError(f"ligament export not available yet: {feature_reason('kneemodel')}")
     return export_kinematics(state, resources, out_dir, force=force, ligaments=True)
 
 

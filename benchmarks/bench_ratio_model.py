@@ -34,7 +34,8 @@ from core.threads import limit_blas_threads  # noqa: E402
 
 limit_blas_threads()
 
-from core.knee.ratio_model import phantom_population, train_leave_one_subject_out  # noqa: E402
+from core.knee.ratio_model import train_leave_one_subject_out  # noqa: E402
+from core.phantom.ratio_population import phantom_population  # noqa: E402
 
 
 def evaluate(subjects, **forest_kw):

@@ -4,6 +4,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from core.errors import InputError, OutputExistsError
+from core.io.kinematics_csv import read_kinematics_csv, write_mot
+from core.io.trial import load_trial
+from core.knee.anatomy import load_landmark_frames
+from core.knee.export import export_kinematics_for_trial
+from core.knee.ligaments import load_ligament_endpoints
 
 
 def add_parser(sub) -> None:
@@ -28,9 +33,6 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from core.knee.export import export_kinematics_for_trial, read_kinematics_csv, write_mot
-    from core.io.trial import load_trial
-
     out = Path(args.out)
     outs = [out] + [Path(p) for p in (args.ligaments, args.mot) if p]
     if not args.force:
@@ -45,11 +47,9 @@ def run(args) -> int:
             raise InputError(f"{Path(args.poses) / (b + '.tra')}: pose file not found")
     acs = None
     if args.landmarks:
-        from core.knee.anatomy import load_landmark_frames
         acs = load_landmark_frames(args.landmarks, side=trial.side)
     endpoints = None
     if args.endpoints:
-        from core.knee.ligaments import load_ligament_endpoints
         endpoints = load_ligament_endpoints(args.endpoints)
     lig = Path(args.ligaments) if args.ligaments else None
     # absolute names: written where asked (Path(out_dir) / absolute = absolute)
@@ -57,7 +57,7 @@ def run(args) -> int:
                                 acs=acs, endpoints=endpoints, kinematics_name=str(out.resolve()),
                                 ligaments_name=str(lig.resolve()) if lig else "ligaments.csv")
     if args.mot:
-        times, jc = read_kinematics_csv(out)
-        write_mot(args.mot, times, jc, side=trial.side, overwrite=args.force)
+        kin = read_kinematics_csv(out)
+        write_mot(args.mot, kin.times_s, kin.values, side=trial.side, overwrite=args.force)
     print(f"wrote {', '.join(str(p) for p in outs)}")
     return 0

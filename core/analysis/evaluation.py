@@ -24,7 +24,6 @@ All functions ignore instants where either side is NaN (no pose).
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -32,20 +31,18 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import InputError
+from core.io.kinematics_csv import read_kinematics_csv
 
 __all__ = [
     "surface_points_model_mm", "mtre_mm", "summary_tre", "pose_errors_camera", "DOF_COMPONENTS",
     "error_stats", "agreement", "agreement_table", "aggregate_tables", "format_table",
-    "wilcoxon_compare", "compare_methods", "KINEMATICS_COLUMNS", "read_kinematics_csv", "evaluate_poses",
+    "wilcoxon_compare", "compare_methods", "evaluate_poses",
     "evaluate_output", "format_evaluation", "to_jsonable", "dumps_json",
 ]
 
 #: Keys of :func:`pose_errors_camera` summarised per bone.
 DOF_COMPONENTS = ("x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg")
 
-#: Joint-coordinate columns of ``kinematics.csv`` compared by :func:`evaluate_output`.
-KINEMATICS_COLUMNS = ("flexion_deg", "adduction_deg", "internal_rotation_deg",
-                      "anterior_mm", "proximal_mm", "medial_mm")
 
 
 # --- surface points and mTRE ------------------------------------------------------
@@ -363,41 +360,6 @@ def compare_methods(tables_a: list, tables_b: list, metric: str = "precision") -
 
 # --- files ---------------------------------------------------------------------------
 
-def read_kinematics_csv(path) -> dict:
-    """Read ``kinematics.csv`` -> ``{"index": (N,) int, "time_s": (N,), <component>: (N,)}``.
-
-    Needs the columns ``index``, ``time_s`` and :data:`KINEMATICS_COLUMNS`
-    (others are kept too); empty cells and ``NaN`` read as NaN.
-    Raises InputError naming the file for a missing file/column or a non-number.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: kinematics file not found")
-    with p.open(newline="", encoding="utf-8-sig") as fh:
-        reader = csv.DictReader(fh)
-        cols = [c.strip() for c in (reader.fieldnames or [])]
-        missing = [c for c in ("index", "time_s", *KINEMATICS_COLUMNS) if c not in cols]
-        if missing:
-            raise InputError(f"{p}: missing column(s) {', '.join(missing)}")
-        data: dict[str, list] = {c: [] for c in cols}
-        for lineno, row in enumerate(reader, 2):
-            for k, v in row.items():
-                if k is None:
-                    raise InputError(f"{p}:{lineno}: more values than columns")
-                s = (v or "").strip()
-                try:
-                    data[k.strip()].append(float(s) if s else math.nan)
-                except ValueError:
-                    if k.strip() in ("index", "time_s", *KINEMATICS_COLUMNS):
-                        raise InputError(f"{p}:{lineno}: column {k.strip()}: not a number {s[:30]!r}") from None
-                    data[k.strip()].append(math.nan)
-    out = {k: np.asarray(v, dtype=float) for k, v in data.items()}
-    if np.any(~np.isfinite(out["index"])):
-        raise InputError(f"{p}: column index must hold integers on every line")
-    out["index"] = out["index"].astype(np.int64)
-    return out
-
-
 def evaluate_poses(est: dict, truth: dict, meshes: dict, camera=None, *, n_points: int = 2000,
                    success_mm: float = 1.5, seed: int = 0) -> dict:
     """mTRE and per-DOF camera-frame errors of several bones (no file I/O).
@@ -456,7 +418,7 @@ def evaluate_output(out_dir, truth_dir, trial, *, n_points: int = 2000, success_
     dict: ``trial`` name, ``camera`` name, ``n_instants``, ``bones`` (per bone,
     see :func:`evaluate_poses`), ``not_evaluated`` (trial bones lacking a truth
     or an output file, with the reason), ``kinematics`` (agreement table of
-    :data:`KINEMATICS_COLUMNS`, or None if either folder lacks kinematics.csv).
+    :data:`core.io.kinematics_csv.JC_COLUMNS`, or None if either folder lacks kinematics.csv).
 
     Raises
     ------
@@ -513,11 +475,11 @@ def evaluate_output(out_dir, truth_dir, trial, *, n_points: int = 2000, success_
     ke, kt = out_dir / "kinematics.csv", truth_dir / "kinematics.csv"
     if ke.is_file() and kt.is_file():
         E, R = read_kinematics_csv(ke), read_kinematics_csv(kt)
-        if len(E["index"]) != len(R["index"]):
-            raise InputError(f"{ke}: {len(E['index'])} rows but {kt} has {len(R['index'])}")
-        if not np.array_equal(E["index"], R["index"]):
+        if len(E) != len(R):
+            raise InputError(f"{ke}: {len(E)} rows but {kt} has {len(R)}")
+        if not np.array_equal(E.index, R.index):
             raise InputError(f"{ke}: index column differs from {kt}'s")
-        kin = agreement_table({k: E[k] for k in KINEMATICS_COLUMNS}, {k: R[k] for k in KINEMATICS_COLUMNS})
+        kin = agreement_table(E.as_dict(), R.as_dict())
     n_inst = len(next(iter(truth.values())))
     return {"trial": getattr(trial, "name", ""), "camera": cam_spec.name, "n_instants": int(n_inst),
             "bones": bones, "not_evaluated": skipped, "kinematics": kin}

@@ -26,8 +26,10 @@ from core.geometry.camera import Camera
 from core.errors import InputError
 from core.io.atomic import atomic_write_text
 from core.io.calibration import read_calibration
+from core.io.meshes import read_mesh
 from core.io.radiographs import FrameSequence, open_frames
 from core.io.timeline import Timeline, build_timeline
+from core.io.volumes import read_volume
 
 __all__ = ["FORMAT", "CameraSpec", "BoneSpec", "Trial", "load_trial", "write_trial_toml", "problems"]
 
@@ -141,7 +143,6 @@ class Trial:
         """The bone's CT volume (core.geometry.volume.Volume, HU); cached."""
         b = self.bone(bone_name)
         if bone_name not in self._volumes:
-            from core.io.volumes import read_volume
             self._volumes[bone_name] = read_volume(b.volume_path, voxel_size_mm=b.voxel_size_mm,
                                                    mask_path=b.mask_path)
         return self._volumes[bone_name]
@@ -150,7 +151,6 @@ class Trial:
         """The bone's surface (trimesh.Trimesh, model frame mm); cached."""
         b = self.bone(bone_name)
         if bone_name not in self._meshes:
-            from core.io.meshes import read_mesh
             self._meshes[bone_name] = read_mesh(b.mesh_path)
         return self._meshes[bone_name]
 

@@ -18,24 +18,54 @@ are plain numpy on a few points, vectorised over (N, 4, 4) stacks of
 loop of MbMBT can call them thousands of times per instant. Definitions of L2D
 (femoral ACS x–y plane), S and S_V: :mod:`core.knee.ligaments`,
 :mod:`core.knee.contact`.
+
+:func:`knee_model_for_trial` is the one way the run time builds a trial's model
+(MbMBT, the kinematics/ligament exports and the GUI display all call it, so they
+use the same endpoints); :func:`predict_ligament_lengths_mm` gives MbMBT's
+target lengths from the ratio model (:mod:`core.knee.ratio_model`).
 """
 from __future__ import annotations
 
-import functools
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from core.errors import InputError
-from core.knee.contact import (COMPARTMENTS, Torus, Tube, condyle_points,
-                                    contact_sphere_centres, fit_torus, fit_tube, plateau_points,
-                                    tube_offsets)
-from core.knee.ligaments import (LIGAMENTS, lengths_2d_mm, lengths_3d_mm, load_ligament_endpoints,
-                                      save_ligament_endpoints, transfer_endpoints)
-from core.knee.ratio_model import (RatioModel, RatioModelSet, default_ratio_model, fit_flexion_polynomial,
-                                        predict_ligament_lengths_mm, train_leave_one_subject_out)
+from core.knee.anatomy import femur_acs, tibia_acs, trial_acs
+from core.knee.contact import (
+    COMPARTMENTS,
+    Torus,
+    Tube,
+    condyle_points,
+    contact_sphere_centres,
+    fit_torus,
+    fit_tube,
+    plateau_points,
+    tube_offsets,
+)
+from core.knee.kinematics import (
+    grood_suntay,
+    joint_from_relative_pose,
+    relative_acs_pose,
+)
+from core.knee.ligaments import (
+    LIGAMENTS,
+    lengths_2d_mm,
+    lengths_3d_mm,
+    load_ligament_endpoints,
+    save_ligament_endpoints,
+    transfer_endpoints,
+)
+from core.knee.ratio_model import (
+    RatioModel,
+    RatioModelSet,
+    default_ratio_model,
+    fit_flexion_polynomial,
+    ratio_features,
+    train_leave_one_subject_out,
+)
+from core.knee.template import TEMPLATE_DIR, KneeTemplate, load_template
 
 __all__ = ["KneeModel", "KneeTemplate", "build_knee_model", "load_template", "ligament_lengths_mm",
            "ligament_lengths_2d_mm", "ligament_ratios", "contact_shifts", "contact_spheres_tibia",
@@ -48,8 +78,8 @@ __all__ = ["KneeModel", "KneeTemplate", "build_knee_model", "load_template", "li
 #: :func:`knee_model_for_trial`).
 ENDPOINTS_FILE = "ligament_endpoints.csv"
 
-#: Folder of the generic template (``template.toml`` + ``ligament_endpoints.csv``).
-TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "resources" / "knee_template"
+#: The generic template (``template.toml``, bone meshes, ``ligament_endpoints.csv``):
+#: :mod:`core.knee.template` (re-exported here with the ratio-model names).
 
 
 @dataclass
@@ -123,13 +153,13 @@ def ligament_ratios(model: KneeModel, T_femur_from_tibia) -> dict:
 
 def contact_spheres_tibia(model: KneeModel, T_femur_from_tibia) -> dict:
     """Contact-sphere centres in the tibia frame: ``{compartment: (3,) or (N, 3)}`` (mm)."""
-    T = np.asarray(T_femur_from_tibia, float)
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
+    T_femur_from_tibia = np.asarray(T_femur_from_tibia, float)
+    R = T_femur_from_tibia[..., :3, :3]
+    t = T_femur_from_tibia[..., :3, 3]
     out = {}
     for comp, tor in model.tori.items():
-        cf = contact_sphere_centres(tor, T, model._up_t)
-        out[comp] = np.einsum("...ji,...j->...i", R, cf - t)      # R^T (c - t)
+        pts_femur_mm = contact_sphere_centres(tor, T_femur_from_tibia, model._up_t)
+        out[comp] = np.einsum("...ji,...j->...i", R, pts_femur_mm - t)      # R^T (c - t)
     return out
 
 
@@ -147,72 +177,29 @@ def contact_shifts(model: KneeModel, T_femur_from_tibia) -> dict:
     return out
 
 
-# ----------------------------------------------------------------------------- template
-
-@dataclass
-class KneeTemplate:
-    """Generic bones carrying known ligament endpoints (model frames, mm)."""
-
-    femur_mesh: object
-    tibia_mesh: object
-    side: str
-    ligaments: dict
-    T_femur_from_facs: np.ndarray
-    T_tibia_from_tacs: np.ndarray
-
-
-@functools.lru_cache(maxsize=4)
-def _template_cached(folder: str, side: str) -> KneeTemplate:
-    from core.knee.anatomy import femur_acs, tibia_acs
-    from core.phantom.shapes import KneeShape, make_knee
-
-    d = Path(folder)
-    toml_path = d / "template.toml"
-    if not toml_path.is_file():
-        raise InputError(f"{toml_path}: knee template description not found")
-    doc = tomllib.loads(toml_path.read_text(encoding="utf-8"))
-    shape = KneeShape(**doc.get("shape", {}))
-    knee = make_knee(shape, voxel_size_mm=float(doc.get("voxel_size_mm", 1.5)), side="right")
-    lig = load_ligament_endpoints(d / "ligament_endpoints.csv")
-    fm, tm = knee.meshes["femur"].copy(), knee.meshes["tibia"].copy()
-    if side == "left":   # mirror image in z (the phantom's convention for a left knee)
-        M = np.diag([1.0, 1.0, -1.0, 1.0])
-        fm.apply_transform(M)
-        tm.apply_transform(M)
-        lig = {n: (pf * [1, 1, -1], pt * [1, 1, -1]) for n, (pf, pt) in lig.items()}
-    return KneeTemplate(fm, tm, side, lig, femur_acs(fm, side), tibia_acs(tm, side))
-
-
-def load_template(side: str = "right", folder=None) -> KneeTemplate:
-    """The generic template knee (cached): the phantom bones of ``template.toml`` + endpoints CSV.
-
-    A left template is the mirror image (in z) of the right one.
-    """
-    side = "right" if str(side).lower().startswith("r") else "left"
-    return _template_cached(str(folder or TEMPLATE_DIR), side)
-
-
 # ----------------------------------------------------------------------------- build
 
-def _tube_for(tibia_mesh, T_tibia_from_tacs, side, comp, p_ct_tibia):
-    """Tube fitted to the compartment's dish around the CT contact point; axis through p_ct."""
-    T = np.asarray(T_tibia_from_tacs, float)
-    x_t = T[:3, 0]
+def _tube_for(tibia_mesh, T_tibia_from_tacs, side, comp, pt_ct_tibia_mm):
+    """Tube fitted to the compartment's dish around the CT contact point; axis through it."""
+    T_tibia_from_tacs = np.asarray(T_tibia_from_tacs, float)
+    x_t = T_tibia_from_tacs[:3, 0]
     try:
-        Q = plateau_points(tibia_mesh, T, side, comp)
+        pts_tibia_mm = plateau_points(tibia_mesh, T_tibia_from_tacs, side, comp)
     except InputError:
-        Q = np.empty((0, 3))
-    q_acs = (Q - T[:3, 3]) @ T[:3, :3]
-    p_acs = (p_ct_tibia - T[:3, 3]) @ T[:3, :3]
-    near = (np.abs(q_acs[:, 0] - p_acs[0]) < 15.0) & (np.abs(q_acs[:, 2] - p_acs[2]) < 12.0)
-    Q = Q[near]
+        pts_tibia_mm = np.empty((0, 3))
+    pts_tacs_mm = (pts_tibia_mm - T_tibia_from_tacs[:3, 3]) @ T_tibia_from_tacs[:3, :3]
+    pt_ct_tacs_mm = (pt_ct_tibia_mm - T_tibia_from_tacs[:3, 3]) @ T_tibia_from_tacs[:3, :3]
+    near = ((np.abs(pts_tacs_mm[:, 0] - pt_ct_tacs_mm[0]) < 15.0)
+            & (np.abs(pts_tacs_mm[:, 2] - pt_ct_tacs_mm[2]) < 12.0))
+    Q = pts_tibia_mm[near]
     axis, radius, rms = x_t, float("nan"), float("nan")
     if len(Q) >= 30:
-        r0 = float(np.median(np.linalg.norm((Q - p_ct_tibia) - ((Q - p_ct_tibia) @ x_t)[:, None] * x_t, axis=1)))
-        tube = fit_tube(Q, axis0=x_t, point0=p_ct_tibia, radius0=r0)
+        r0 = float(np.median(np.linalg.norm((Q - pt_ct_tibia_mm) - ((Q - pt_ct_tibia_mm) @ x_t)[:, None] * x_t,
+                                            axis=1)))
+        tube = fit_tube(Q, axis0=x_t, point0=pt_ct_tibia_mm, radius0=r0)
         if abs(tube.axis @ x_t) > np.cos(np.radians(25.0)) and tube.radius_mm < 200.0:
             axis, radius, rms = tube.axis, tube.radius_mm, tube.rms_mm
-    return Tube(np.asarray(p_ct_tibia, float).copy(), axis, radius, rms)
+    return Tube(np.asarray(pt_ct_tibia_mm, float).copy(), axis, radius, rms)
 
 
 def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *, template=None,
@@ -236,62 +223,66 @@ def build_knee_model(femur_mesh, tibia_mesh, side: str, T_femur_from_tibia_ct, *
     -------
     KneeModel
     """
-    from core.knee.anatomy import femur_acs, tibia_acs
-
     side = "right" if str(side).lower().startswith("r") else "left"
-    Tfa = femur_acs(femur_mesh, side) if T_femur_from_facs is None else np.asarray(T_femur_from_facs, float)
-    Tta = tibia_acs(tibia_mesh, side) if T_tibia_from_tacs is None else np.asarray(T_tibia_from_tacs, float)
-    T_ct = np.asarray(T_femur_from_tibia_ct, float)
+    T_femur_from_facs = (femur_acs(femur_mesh, side) if T_femur_from_facs is None
+                         else np.asarray(T_femur_from_facs, float))
+    T_tibia_from_tacs = (tibia_acs(tibia_mesh, side) if T_tibia_from_tacs is None
+                         else np.asarray(T_tibia_from_tacs, float))
+    T_femur_from_tibia_ct = np.asarray(T_femur_from_tibia_ct, float)
     tori = {}
     for comp in COMPARTMENTS:
-        P = condyle_points(femur_mesh, Tfa, side, comp)
-        zc = float(np.median((P - Tfa[:3, 3]) @ Tfa[:3, 2]))
-        tori[comp] = fit_torus(P, axis0=Tfa[:3, 2], centre0=Tfa[:3, 3] + zc * Tfa[:3, 2])
-    up_t = Tta[:3, 1]
+        pts_femur_mm = condyle_points(femur_mesh, T_femur_from_facs, side, comp)
+        zc = float(np.median((pts_femur_mm - T_femur_from_facs[:3, 3]) @ T_femur_from_facs[:3, 2]))
+        tori[comp] = fit_torus(pts_femur_mm, axis0=T_femur_from_facs[:3, 2],
+                               centre0=T_femur_from_facs[:3, 3] + zc * T_femur_from_facs[:3, 2])
+    up_t = T_tibia_from_tacs[:3, 1]
     tubes = {}
-    Ti = np.linalg.inv(T_ct)
+    T_tibia_from_femur_ct = np.linalg.inv(T_femur_from_tibia_ct)
     for comp, tor in tori.items():
-        cf = contact_sphere_centres(tor, T_ct, up_t)
-        ct = Ti[:3, :3] @ cf + Ti[:3, 3]
-        tubes[comp] = _tube_for(tibia_mesh, Tta, side, comp, ct)
+        pt_femur_mm = contact_sphere_centres(tor, T_femur_from_tibia_ct, up_t)
+        pt_tibia_mm = T_tibia_from_femur_ct[:3, :3] @ pt_femur_mm + T_tibia_from_femur_ct[:3, 3]
+        tubes[comp] = _tube_for(tibia_mesh, T_tibia_from_tacs, side, comp, pt_tibia_mm)
     if ligaments is None:
         tpl = template or load_template(side)
         names = [n for n in LIGAMENTS if n in tpl.ligaments]
-        pf = transfer_endpoints(tpl.femur_mesh, np.array([tpl.ligaments[n][0] for n in names]),
-                                tpl.T_femur_from_facs, femur_mesh, Tfa)
-        pt = transfer_endpoints(tpl.tibia_mesh, np.array([tpl.ligaments[n][1] for n in names]),
-                                tpl.T_tibia_from_tacs, tibia_mesh, Tta)
-        ligaments = {n: (pf[i], pt[i]) for i, n in enumerate(names)}
+        pts_femur_mm = transfer_endpoints(tpl.femur_mesh, np.array([tpl.ligaments[n][0] for n in names]),
+                                          tpl.T_femur_from_facs, femur_mesh, T_femur_from_facs)
+        pts_tibia_mm = transfer_endpoints(tpl.tibia_mesh, np.array([tpl.ligaments[n][1] for n in names]),
+                                          tpl.T_tibia_from_tacs, tibia_mesh, T_tibia_from_tacs)
+        ligaments = {n: (pts_femur_mm[i], pts_tibia_mm[i]) for i, n in enumerate(names)}
     ligaments = {n: (np.asarray(a, float).reshape(3), np.asarray(b, float).reshape(3))
                  for n, (a, b) in ligaments.items()}
-    return KneeModel(side, Tfa, Tta, T_ct, ligaments, tori, tubes)
+    return KneeModel(side, T_femur_from_facs, T_tibia_from_tacs, T_femur_from_tibia_ct, ligaments, tori, tubes)
 
 
 def knee_model_for_trial(trial, *, T_femur_from_tibia_ct=None, endpoints=None, acs: dict | None = None,
                          template=None) -> KneeModel:
-    """The knee model of a trial's femur and tibia (meshes from :mod:`core.io.trial`).
+    """The knee model of a trial's femur and tibia: the one service MbMBT, the exports and the GUI use.
 
     Parameters
     ----------
-    trial : core.io.trial.Trial with bones 'femur' and 'tibia'.
-    T_femur_from_tibia_ct : CT relative pose; default identity (both meshes in the
-        CT scanner frame, as the trial format's model frames are), checked for
-        plausibility (tibial origin 5–60 mm below the femoral one, |flexion| < 60°).
-    endpoints : ligament endpoints ``{name: (pf, pt)}``, or a CSV path; default the
-        per-subject file ``ligament_endpoints.csv`` beside trial.toml when it
+    trial : core.io.trial.Trial with bones 'femur' and 'tibia' (meshes in their model frames, mm).
+    T_femur_from_tibia_ct : (4, 4) CT (reference) relative pose; default identity (both
+        meshes in the CT scanner frame, as the trial format's model frames are), checked
+        for plausibility (tibial origin 5–60 mm below the femoral one, |flexion| < 60°).
+        The exports and the GUI pass :func:`core.knee.export.reference_pose_for`.
+    endpoints : ligament endpoints ``{name: (pt_femur_mm, pt_tibia_mm)}``, or a CSV path;
+        default the per-subject file :data:`ENDPOINTS_FILE` beside trial.toml when it
         exists, else the template transfer.
-    acs : optional ``{'femur': T_model_from_acs, 'tibia': ...}`` overriding the automatic frames.
+    acs : optional ``{'femur': T_femur_from_facs, 'tibia': T_tibia_from_tacs}`` overriding
+        the automatic frames (either or both).
     template : :class:`KneeTemplate` (default :func:`load_template` of the trial's side).
-    """
-    from core.knee.anatomy import trial_acs
-    from core.knee.kinematics import grood_suntay
 
+    Returns
+    -------
+    KneeModel
+    """
     side = trial.side
-    fm, tm = trial.load_mesh("femur"), trial.load_mesh("tibia")
-    Tfa, Tta = trial_acs(trial, acs)
+    femur_mesh, tibia_mesh = trial.load_mesh("femur"), trial.load_mesh("tibia")
+    T_femur_from_facs, T_tibia_from_tacs = trial_acs(trial, acs)
     if T_femur_from_tibia_ct is None:
         T_femur_from_tibia_ct = np.eye(4)
-        jc = grood_suntay(np.eye(4), np.eye(4), Tfa, Tta, side)
+        jc = grood_suntay(np.eye(4), np.eye(4), T_femur_from_facs, T_tibia_from_tacs, side)
         if not (-60.0 < jc.proximal_mm < -5.0 and abs(jc.flexion_deg) < 60.0):
             raise InputError(f"{trial.path}: the femur and tibia meshes do not look like one CT scan "
                              f"(tibial origin {jc.proximal_mm:.1f} mm along the tibial axis, flexion "
@@ -302,5 +293,46 @@ def knee_model_for_trial(trial, *, T_femur_from_tibia_ct=None, endpoints=None, a
             endpoints = per_subject
     if endpoints is not None and not isinstance(endpoints, dict):
         endpoints = load_ligament_endpoints(endpoints)
-    return build_knee_model(fm, tm, side, T_femur_from_tibia_ct, template=template,
-                            T_femur_from_facs=Tfa, T_tibia_from_tacs=Tta, ligaments=endpoints)
+    return build_knee_model(femur_mesh, tibia_mesh, side, T_femur_from_tibia_ct, template=template,
+                            T_femur_from_facs=T_femur_from_facs, T_tibia_from_tacs=T_tibia_from_tacs,
+                            ligaments=endpoints)
+
+
+# ----------------------------------------------------------------------------- predicted lengths
+
+def predict_ligament_lengths_mm(model: KneeModel, ratio_models, T_femur_from_tibia) -> dict:
+    """Model-predicted 3-D lengths ``L3D* = phi_pred * L2D`` (MbMBT step 1 -> targets).
+
+    Parameters
+    ----------
+    model : the subject's :class:`KneeModel`.
+    ratio_models : ``{name: RatioModel}`` trained on other subjects (e.g.
+        :func:`default_ratio_model`); ligaments without one are left out. None:
+        constant ratio ``phi = phi_ct`` for every ligament.
+    T_femur_from_tibia : (4, 4) or (N, 4, 4) relative poses in the model frames (e.g.
+        single-body tracking); NaN poses give NaN lengths.
+
+    Returns
+    -------
+    ``{name: float or (N,)}`` (mm), in ``model.names`` order.
+    """
+    T_femur_from_tibia = np.asarray(T_femur_from_tibia, float)
+    single = T_femur_from_tibia.ndim == 2
+    T_femur_from_tibia = T_femur_from_tibia.reshape(-1, 4, 4)
+    L2 = ligament_lengths_2d_mm(model, T_femur_from_tibia)
+    if ratio_models is not None:
+        jc = joint_from_relative_pose(relative_acs_pose(T_femur_from_tibia, model.T_femur_from_facs,
+                                                        model.T_tibia_from_tacs), model.side)
+        jc_ct = joint_from_relative_pose(relative_acs_pose(model.T_femur_from_tibia_ct[None], model.T_femur_from_facs,
+                                                           model.T_tibia_from_tacs), model.side)
+    out = {}
+    for n in model.names:
+        if ratio_models is None:
+            phi = np.full(len(T_femur_from_tibia), model.phi_ct[n])
+        elif n in ratio_models:
+            phi = ratio_models[n].predict(ratio_features(model.phi_ct[n], jc, jc_ct))
+        else:
+            continue
+        L = phi * L2[n]
+        out[n] = float(L[0]) if single else L
+    return out

@@ -7,9 +7,11 @@
   (:func:`ratio_features`). One :class:`RatioModel` (a scikit-learn random
   forest) per ligament, trained leave-one-subject-out on other subjects
   (:func:`train_leave_one_subject_out`). Then ``L3D* = phi_pred * L2D``.
-* :func:`phantom_population` builds a training population (phantom knees of
-  different shapes, varied flexion and lunge motions); :func:`train_ratio_models`
-  trains one forest per ligament; :func:`predict_ligament_lengths_mm` gives
+* :func:`train_ratio_models` trains one forest per ligament on a training set
+  (``ratio_training.csv`` of the template, :func:`load_training_set`; it is
+  generated from phantom knees by :mod:`core.phantom.ratio_population`);
+  :func:`default_ratio_model` is the packaged one.
+  :func:`core.knee.model.predict_ligament_lengths_mm` gives
   ``L3D* = phi_pred * L2D`` at step-1 poses (MbMBT step 1).
 * :func:`fit_flexion_polynomial`: third-order polynomial of a value (ligament
   length, S_V) against flexion, used by the MbMBT step 3.
@@ -17,12 +19,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
+from core.errors import InputError
+from core.io.atomic import atomic_write_text
+from core.knee.template import TEMPLATE_DIR
+
 __all__ = ["FEATURES", "ratio_features", "RatioModel", "train_leave_one_subject_out",
-           "fit_flexion_polynomial", "FlexionPolynomial", "train_ratio_models",
-           "predict_ligament_lengths_mm", "phantom_population", "varied_joint", "RatioModelSet",
+           "fit_flexion_polynomial", "FlexionPolynomial", "train_ratio_models", "RatioModelSet",
            "save_training_set", "load_training_set", "default_ratio_model", "TRAINING_FILE"]
 
 #: Feature names (columns of :func:`ratio_features`).
@@ -70,6 +76,8 @@ class RatioModel:
 
     def fit(self, features, phi) -> "RatioModel":
         """Train on (N, 6) features and (N,) phi (rows with NaN are dropped)."""
+        # imported here: sklearn.ensemble takes ~2 s to import, and every CLI command
+        # imports this module (through core.knee.model) whether it trains a forest or not
         from sklearn.ensemble import RandomForestRegressor
 
         X = np.asarray(features, float)
@@ -150,121 +158,10 @@ def train_ratio_models(features: dict, phi: dict, **model_kw) -> dict:
     return {n: RatioModel(n, **model_kw).fit(features[n], phi[n]) for n in features}
 
 
-def predict_ligament_lengths_mm(model, ratio_models: dict, T_femur_from_tibia) -> dict:
-    """Model-predicted 3-D lengths ``L3D* = phi_pred * L2D`` (MbMBT step 1).
-
-    Parameters
-    ----------
-    model : :class:`core.knee.model.KneeModel` of the subject.
-    ratio_models : ``{name: RatioModel}`` trained on other subjects.
-    T_femur_from_tibia : (4, 4) or (N, 4, 4) relative poses (e.g. single-body tracking).
-
-    Returns
-    -------
-    ``{name: float or (N,)}`` (mm).
-    """
-    from core.knee.kinematics import grood_suntay
-    from core.knee.model import ligament_lengths_2d_mm
-
-    T = np.asarray(T_femur_from_tibia, float)
-    single = T.ndim == 2
-    T = T.reshape(-1, 4, 4)
-    eye = np.tile(np.eye(4), (len(T), 1, 1))
-    jc = grood_suntay(eye, T, model.T_femur_from_facs, model.T_tibia_from_tacs, model.side)
-    jc_ct = grood_suntay(np.eye(4), model.T_femur_from_tibia_ct, model.T_femur_from_facs,
-                         model.T_tibia_from_tacs, model.side)
-    L2 = ligament_lengths_2d_mm(model, T)
-    out = {}
-    for n, rm in ratio_models.items():
-        if n not in model.phi_ct:
-            continue
-        L = rm.predict(ratio_features(model.phi_ct[n], jc, jc_ct)) * L2[n]
-        out[n] = float(L[0]) if single else L
-    return out
-
-
-def varied_joint(profile: str, n: int, neutral_mm: float, rng) -> np.ndarray:
-    """(n, 6) Grood–Suntay values: the phantom's 'flexion'/'lunge' profile with per-trial variation.
-
-    Amplitudes (flexion x0.8–1.15, adduction, internal rotation, anterior x0.5–1.5,
-    proximal and medial x0.5–2) are scaled at random and smooth noise (three
-    harmonics, vanishing at both ends) is added to every component.
-    """
-    from core.phantom.motion import _profile
-
-    s = np.linspace(0.0, 1.0, n)
-    base = _profile(profile, s, neutral_mm)
-    base[:, 4] -= neutral_mm
-    k = np.array([rng.uniform(0.8, 1.15), rng.uniform(0.5, 1.5), rng.uniform(0.5, 1.5),
-                  rng.uniform(0.5, 1.5), rng.uniform(0.5, 2.0), rng.uniform(0.5, 2.0)])
-    out = base * k
-    amp = np.array([1.5, 0.8, 2.0, 0.8, 0.4, 0.6])
-    for c in range(6):
-        ph = rng.uniform(0, 2 * np.pi, 3)
-        out[:, c] += amp[c] * sum(np.sin((h + 1) * np.pi * s + ph[h]) / (h + 1) for h in range(3)) * np.sin(np.pi * s)
-    out[:, 0] = np.maximum(out[:, 0], 0.0)
-    out[:, 4] += neutral_mm
-    return out
-
-
-def phantom_population(n_subjects: int = 6, n_frames: int = 60, seed: int = 0, *,
-                       voxel_size_mm: float = 1.5, side: str = "right", progress=None) -> list:
-    """Phantom subjects of different shapes with knee models and planted motions.
-
-    Subject i has shape ``KneeShape.random(seed + 101 + i)``, a knee model built
-    from its meshes (automatic ACS, endpoints transferred from the template) and
-    two trials ('flexion', 'lunge', :func:`varied_joint`) of ``n_frames`` instants.
-
-    Returns
-    -------
-    list of dicts ``{subject, model, trials: [{profile, T (N,4,4), jc, L3, L2, phi, feats}]}``
-    where L3/L2/phi/feats are ``{ligament: array}``.
-    """
-    import time
-
-    from core.knee.kinematics import grood_suntay
-    from core.knee.model import build_knee_model, ligament_lengths_2d_mm, ligament_lengths_mm, load_template
-    from core.phantom.motion import relative_pose
-    from core.phantom.shapes import KneeShape, make_knee, neutral_proximal_mm
-
-    tpl = load_template(side)
-    rng = np.random.default_rng(seed)
-    subjects = []
-    for i in range(n_subjects):
-        t0 = time.perf_counter()
-        shape = KneeShape.random(seed + 101 + i)
-        knee = make_knee(shape, voxel_size_mm=voxel_size_mm, side=side)
-        neutral = neutral_proximal_mm(shape)
-        T_ct = relative_pose(0, 0, 0, 0, neutral, 0, side=side)
-        model = build_knee_model(knee.meshes["femur"], knee.meshes["tibia"], side, T_ct, template=tpl)
-        jc_ct = grood_suntay(np.eye(4), T_ct, model.T_femur_from_facs, model.T_tibia_from_tacs, side)
-        trials = []
-        for profile in ("flexion", "lunge"):
-            joint = varied_joint(profile, n_frames, neutral, rng)
-            T = np.stack([relative_pose(*row, side=side) for row in joint])
-            eye = np.tile(np.eye(4), (len(T), 1, 1))
-            jc = grood_suntay(eye, T, model.T_femur_from_facs, model.T_tibia_from_tacs, side)
-            L3 = ligament_lengths_mm(model, T)
-            L2 = ligament_lengths_2d_mm(model, T)
-            trials.append(dict(profile=profile, T=T, jc=jc, L3=L3, L2=L2,
-                               phi={n: L3[n] / L2[n] for n in model.names},
-                               feats={n: ratio_features(model.phi_ct[n], jc, jc_ct) for n in model.names}))
-        subjects.append(dict(subject=i, shape=shape, model=model, trials=trials))
-        if progress:
-            progress(f"  subject {i}: model + 2 motions in {time.perf_counter() - t0:.1f} s "
-                     f"(phi_CT {', '.join(f'{n} {v:.3f}' for n, v in model.phi_ct.items())})")
-    return subjects
-
-
 # ----------------------------------------------------------------------------- default model
 
 class RatioModelSet(dict):
-    """``{ligament: RatioModel}`` with the call MbMBT uses (:meth:`predict_phi`)."""
-
-    def predict_phi(self, name: str, phi_ct: float, deltas) -> np.ndarray:
-        """phi for one ligament from (N, 5) deviations [dFE, dAA, dIER, dAP, dPD] from the CT pose."""
-        d = np.atleast_2d(np.asarray(deltas, float))[:, :5]
-        return self[name].predict(np.column_stack([np.full(len(d), float(phi_ct)), d]))
+    """``{ligament: RatioModel}`` (what :func:`default_ratio_model` returns)."""
 
 
 #: Training set shipped with the template (generated by benchmarks/make_knee_template.py).
@@ -272,9 +169,11 @@ TRAINING_FILE = "ratio_training.csv"
 
 
 def save_training_set(path, subjects, *, overwrite: bool = False) -> None:
-    """Write a :func:`phantom_population` as CSV: ``subject,ligament,phi,<FEATURES>`` (atomic)."""
-    from core.io.atomic import atomic_write_text
+    """Write a training population as CSV: ``subject,ligament,phi,<FEATURES>`` (atomic).
 
+    ``subjects``: list of ``{subject, trials: [{feats: {name: (N, 6)}, phi: {name: (N,)}}]}``
+    (:func:`core.phantom.ratio_population.phantom_population`).
+    """
     lines = ["subject,ligament,phi," + ",".join(FEATURES)]
     for s in subjects:
         for tr in s["trials"]:
@@ -286,10 +185,6 @@ def save_training_set(path, subjects, *, overwrite: bool = False) -> None:
 
 def load_training_set(path):
     """Read :func:`save_training_set` output -> ``(features {n: (N, 6)}, phi {n: (N,)}, subjects {n: (N,)})``."""
-    from pathlib import Path
-
-    from core.errors import InputError
-
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: ratio-model training set not found")
@@ -312,8 +207,6 @@ def default_ratio_model(path=None, **model_kw) -> RatioModelSet:
 
     ``path`` defaults to ``resources/knee_template/ratio_training.csv``.
     """
-    from core.knee.model import TEMPLATE_DIR
-
     key = (str(path or TEMPLATE_DIR / TRAINING_FILE), tuple(sorted(model_kw.items())))
     if key not in _DEFAULT:
         feats, phi, _ = load_training_set(key[0])

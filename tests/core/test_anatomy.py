@@ -5,14 +5,23 @@ import functools
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+import trimesh
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
 
-from core.knee.anatomy import femur_acs, fit_cylinder, frames_from_landmarks, load_landmark_frames, tibia_acs
+import core.phantom.shapes as phantom
 from core.errors import InputError
 from core.geometry.transforms import invert, make_pose
+from core.knee.anatomy import (
+    _component_labels,
+    femur_acs,
+    fit_cylinder,
+    frames_from_landmarks,
+    load_landmark_frames,
+    tibia_acs,
+)
 from tests.conftest import shared_data_dir
-
-phantom = pytest.importorskip("core.phantom.shapes", reason="core.phantom not available")
 
 
 @functools.lru_cache(maxsize=None)
@@ -76,7 +85,6 @@ def test_cylinder_fit_planted():
 
 @pytest.mark.shared_data
 def test_dm_knee_opensim_frames():
-    trimesh = pytest.importorskip("trimesh")
     d = shared_data_dir("dm_knee")
     f = trimesh.load(d / "femur.stl")
     t = trimesh.load(d / "tibia.stl")
@@ -94,7 +102,6 @@ def test_dm_knee_opensim_frames():
 
 @pytest.mark.shared_data
 def test_staple_knees_femur_and_tibia_agree():
-    trimesh = pytest.importorskip("trimesh")
     d = shared_data_dir("staple_knees")
     for name, side in (("TLEM2_CT", "l"), ("MC22", "r")):
         f = trimesh.load(d / f"{name}_femur_{side}.stl")
@@ -136,9 +143,6 @@ def test_landmark_frames_toml_and_csv(tmp_path):
 
 def test_component_labels_match_scipy():
     # union-find components of a random edge list equal scipy's connected components
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-    from core.knee.anatomy import _component_labels
     rng = np.random.default_rng(3)
     n = 400
     pairs = rng.integers(0, n, size=(300, 2))

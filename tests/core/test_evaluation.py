@@ -8,13 +8,30 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from core.geometry.camera import Camera
+from app.cli import main
 from core.analysis.evaluation import (
-    KINEMATICS_COLUMNS, agreement, agreement_table, aggregate_tables, evaluate_output, evaluate_poses,
-    format_evaluation, format_table, mtre_mm, pose_errors_camera, summary_tre, surface_points_model_mm,
+    aggregate_tables,
+    agreement,
+    agreement_table,
+    compare_methods,
+    evaluate_output,
+    evaluate_poses,
+    format_evaluation,
+    format_table,
+    mtre_mm,
+    pose_errors_camera,
+    summary_tre,
+    surface_points_model_mm,
     wilcoxon_compare,
 )
+from core.geometry.camera import Camera
 from core.geometry.transforms import make_pose, perturb_about, translation_pose
+from core.io.calibration import write_mayacam2
+from core.io.kinematics_csv import JC_COLUMNS
+from core.io.meshes import write_mesh
+from core.io.radiographs import write_frames_png
+from core.io.tra import write_tra
+from core.io.trial import write_trial_toml
 
 
 def _camera() -> Camera:
@@ -128,10 +145,10 @@ def test_agreement_planted_bias_and_sd():
 
 
 def test_tables_and_format():
-    ref = {k: np.linspace(0, 10, 20) + i for i, k in enumerate(KINEMATICS_COLUMNS)}
+    ref = {k: np.linspace(0, 10, 20) + i for i, k in enumerate(JC_COLUMNS)}
     est = {k: v + 0.5 for k, v in ref.items()}
     t = agreement_table(est, ref)
-    assert list(t) == list(KINEMATICS_COLUMNS)
+    assert list(t) == list(JC_COLUMNS)
     assert t["medial_mm"]["bias"] == pytest.approx(0.5)
     text = format_table(t, title="Table")
     assert "flexion_deg" in text and "R²" in text and "0.50" in text
@@ -150,8 +167,6 @@ def test_wilcoxon():
 
 
 def test_compare_methods_across_trials():
-    from core.analysis.evaluation import compare_methods
-
     rng = np.random.default_rng(2)
     ref = np.linspace(0, 50, 100)
     ta, tb = [], []
@@ -174,7 +189,7 @@ def test_evaluate_poses_combines(sphere):
 # --- CLI on a tiny trial ------------------------------------------------------------
 
 def _write_kin(path, n, offset=0.0):
-    cols = ["index", "time_s", *KINEMATICS_COLUMNS]
+    cols = ["index", "time_s", *JC_COLUMNS]
     rows = [",".join(cols)]
     for i in range(n):
         vals = [i, i / 30.0] + [10.0 * i + j + offset for j in range(6)]
@@ -184,12 +199,6 @@ def _write_kin(path, n, offset=0.0):
 
 @pytest.fixture()
 def tiny(tmp_path):
-    trial_mod = pytest.importorskip("core.io.trial")
-    from core.io.calibration import write_mayacam2
-    from core.io.meshes import write_mesh
-    from core.io.radiographs import write_frames_png
-    from core.io.tra import write_tra
-
     n = 5
     root = tmp_path / "trial"
     cam = _camera()
@@ -201,7 +210,7 @@ def tiny(tmp_path):
         (root / "volumes").mkdir(exist_ok=True)
         (root / "volumes" / f"{b}.nii.gz").write_bytes(b"")  # not read by evaluate
         bones.append({"name": b, "volume": f"volumes/{b}.nii.gz", "mesh": f"models/{b}.stl"})
-    trial_mod.write_trial_toml(root, "tiny", "right",
+    write_trial_toml(root, "tiny", "right",
                                [{"name": "cam1", "calibration": "calibration/cam1.txt",
                                  "frames": "radiographs/cam1", "frame_rate_hz": 30.0}], bones)
     truth, out = tmp_path / "truth", tmp_path / "out"
@@ -219,8 +228,6 @@ def tiny(tmp_path):
 
 
 def test_evaluate_output_and_cli(tiny, capsys, tmp_path):
-    from app.cli import main
-
     root, truth, out = tiny
     res = evaluate_output(out, truth, root / "trial.toml", n_points=500)
     assert res["camera"] == "cam1" and res["n_instants"] == 5
@@ -244,9 +251,6 @@ def test_evaluate_output_and_cli(tiny, capsys, tmp_path):
 
 
 def test_cli_mismatched_lengths(tiny, capsys):
-    from app.cli import main
-    from core.io.tra import write_tra
-
     root, truth, out = tiny
     write_tra(out / "femur.tra", _true_poses(4), overwrite=True)
     rc = main(["evaluate", str(out), "--truth", str(truth), "--trial", str(root)])
@@ -255,8 +259,6 @@ def test_cli_mismatched_lengths(tiny, capsys):
 
 
 def test_cli_missing_folder(tiny, capsys):
-    from app.cli import main
-
     root, truth, _ = tiny
     rc = main(["evaluate", str(root / "nope"), "--truth", str(truth), "--trial", str(root)])
     assert rc == 2 and "not found" in capsys.readouterr().err

@@ -1,13 +1,28 @@
 """Exports: kinematics.csv round trip with NaN, ligaments.csv strains, OpenSim .mot, trial export + CLI."""
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
+from app.cli import main
 from core.errors import InputError, OutputExistsError
-from core.knee.export import (KINEMATICS_COLUMNS, read_kinematics_csv, write_kinematics_csv,
-                             write_ligaments_csv, write_mot)
-from core.knee.kinematics import JointCoordinates
+from core.io.kinematics_csv import (
+    JC_COLUMNS,
+    KINEMATICS_COLUMNS,
+    read_kinematics_csv,
+    write_kinematics_csv,
+    write_ligaments_csv,
+    write_mot,
+)
+from core.io.tra import read_tra
+from core.io.trial import load_trial
+from core.knee.export import export_kinematics_for_trial
+from core.knee.kinematics import JC_NAMES, JointCoordinates
+from core.knee.ligaments import load_ligament_endpoints
+from core.knee.model import knee_model_for_trial
+from core.phantom import writer
 
 
 def _jc(n=5):
@@ -25,15 +40,42 @@ def test_kinematics_csv_round_trip(tmp_path):
     head = p.read_text().splitlines()[0].split(",")
     assert tuple(head) == KINEMATICS_COLUMNS
     assert p.read_text().splitlines()[3].endswith(",,,,,")     # NaN row -> empty fields
-    t2, jc2 = read_kinematics_csv(p)
-    np.testing.assert_allclose(t2, t, atol=1e-6)
-    np.testing.assert_allclose(jc2.as_array(), jc.as_array(), atol=1e-6)
+    kin = read_kinematics_csv(p)
+    np.testing.assert_array_equal(kin.index, np.arange(5))
+    np.testing.assert_allclose(kin.times_s, t, atol=1e-6)
+    np.testing.assert_allclose(kin.values, jc.as_array(), atol=1e-6)
+    np.testing.assert_array_equal(kin.as_dict()["flexion_deg"], kin.values[:, 0])
     with pytest.raises(OutputExistsError):
         write_kinematics_csv(p, t, jc)
     write_kinematics_csv(p, t, jc, overwrite=True)
     (tmp_path / "bad.csv").write_text("index,time_s,flexion_deg\n0,0,1\n")
     with pytest.raises(InputError, match="missing"):
         read_kinematics_csv(tmp_path / "bad.csv")
+
+
+def test_kinematics_columns_are_the_joint_coordinates():
+    """core.io may not import core.knee: its column names are checked against JC_NAMES here."""
+    assert JC_COLUMNS == JC_NAMES
+    assert KINEMATICS_COLUMNS == ("index", "time_s") + JC_NAMES
+    assert tuple(f for f in JointCoordinates.__dataclass_fields__) == JC_COLUMNS
+
+
+@pytest.mark.parametrize("body, match", [
+    ("0,0.0,1,2,3,4,5\n", r"bad.csv:2: expected 8 fields, got 7"),
+    ("0,0.0,1,2,x,4,5,6\n", r"bad.csv:2: column internal_rotation_deg: not a number 'x'"),
+    ("0.5,0.0,1,2,3,4,5,6\n", "index must hold integers"),
+    ("", None),
+])
+def test_kinematics_csv_errors_name_file_and_line(tmp_path, body, match):
+    p = tmp_path / "bad.csv"
+    p.write_text(",".join(KINEMATICS_COLUMNS) + "\n" + body)
+    if match is None:                                    # header only: no instants
+        assert len(read_kinematics_csv(p)) == 0
+        return
+    with pytest.raises(InputError, match=match):
+        read_kinematics_csv(p)
+    with pytest.raises(InputError, match="not found"):
+        read_kinematics_csv(tmp_path / "nowhere.csv")
 
 
 def test_ligaments_csv_strain(tmp_path):
@@ -59,20 +101,19 @@ def test_mot_header_and_units(tmp_path):
 
 
 def test_trial_export_and_cli(tmp_path):
-    writer = pytest.importorskip("core.phantom.writer", reason="core.phantom not available")
-    from app.cli import main
     r = writer.write_phantom(tmp_path / "ph", n_frames=3, image_size_px=64, voxel_size_mm=1.5)
     out = tmp_path / "out"
     rc = main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "ph" / "truth"),
                "--out", str(out / "kin.csv"), "--ligaments", str(out / "lig.csv"), "--mot", str(out / "k.mot"),
                "--endpoints", str(tmp_path / "ph" / "truth" / "ligaments.csv")])
     assert rc == 0
-    _, jc = read_kinematics_csv(out / "kin.csv")
-    _, truth = read_kinematics_csv(tmp_path / "ph" / "truth" / "kinematics.csv")
+    jc = read_kinematics_csv(out / "kin.csv").as_dict()
+    truth = read_kinematics_csv(tmp_path / "ph" / "truth" / "kinematics.csv").as_dict()
     # automatic frames vs the phantom's anatomical frames: flexion and translations close
-    np.testing.assert_allclose(jc.flexion_deg, truth.flexion_deg, atol=2.0)
-    np.testing.assert_allclose(jc.anterior_mm, truth.anterior_mm, atol=2.0)
-    np.testing.assert_allclose(jc.proximal_mm, truth.proximal_mm, atol=2.0)
+    for c in ("flexion_deg", "anterior_mm", "proximal_mm"):
+        np.testing.assert_allclose(jc[c], truth[c], atol=2.0)
+    mot = (out / "k.mot").read_text().splitlines()
+    assert len(mot) == 7 + 3 and mot[6].startswith("time\tknee_flexion_r")
     lig = (out / "lig.csv").read_text().splitlines()
     assert lig[0].startswith("index,time_s,ACL_length_mm,ACL_strain")
     # the trial's meshes share the CT frame: strain 0 at the CT pose = first (extended) instant
@@ -80,10 +121,6 @@ def test_trial_export_and_cli(tmp_path):
     assert main(["kinematics", str(r.trial_toml), "--poses", str(tmp_path / "ph" / "truth"),
                  "--out", str(out / "kin.csv")]) == 2          # exists, no --force
     # the knee model of the trial uses a per-subject endpoint file beside trial.toml
-    import shutil
-
-    from core.io.trial import load_trial
-    from core.knee.model import knee_model_for_trial, load_ligament_endpoints
     shutil.copy(tmp_path / "ph" / "truth" / "ligaments.csv", r.trial_toml.parent / "ligament_endpoints.csv")
     model = knee_model_for_trial(load_trial(r.trial_toml))
     truth_lig = load_ligament_endpoints(tmp_path / "ph" / "truth" / "ligaments.csv")
@@ -94,11 +131,6 @@ def test_trial_export_and_cli(tmp_path):
 
 
 def test_export_for_trial_with_missing_pose(tmp_path):
-    writer = pytest.importorskip("core.phantom.writer", reason="core.phantom not available")
-    from core.knee.export import export_kinematics_for_trial
-    from core.io.tra import read_tra
-    from core.io.trial import load_trial
-    from core.knee.model import load_ligament_endpoints
     r = writer.write_phantom(tmp_path / "ph", n_frames=3, image_size_px=64, voxel_size_mm=1.5)
     trial = load_trial(r.trial_toml)
     truth = tmp_path / "ph" / "truth"

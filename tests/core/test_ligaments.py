@@ -1,18 +1,36 @@
 """Ligaments: lengths on known poses, L2D plane, endpoint files, CPD, template transfer between phantom shapes."""
 from __future__ import annotations
 
+import csv
 import functools
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
+import core.phantom.shapes as phantom
 from core.errors import InputError
-from core.knee.kinematics import JointCoordinates, relative_pose_from_joint
-from core.knee.model import KneeModel, ligament_lengths_2d_mm, ligament_lengths_mm, ligament_ratios
-from core.knee.ligaments import (cpd_deformable, lengths_3d_mm, load_ligament_endpoints,
-                                      save_ligament_endpoints)
 from core.geometry.transforms import make_pose
+from core.knee.anatomy import femur_acs
+from core.knee.kinematics import JointCoordinates, relative_pose_from_joint
+from core.knee.ligaments import (
+    cpd_deformable,
+    lengths_3d_mm,
+    load_ligament_endpoints,
+    save_ligament_endpoints,
+    transfer_endpoints,
+)
+from core.knee.model import (
+    KneeModel,
+    build_knee_model,
+    ligament_lengths_2d_mm,
+    ligament_lengths_mm,
+    ligament_ratios,
+    load_template,
+)
+from core.phantom.motion import relative_pose
+from tests.conftest import shared_data_dir
 
 LIG = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
        "PCL": (np.array([1.0, -3.0, -11.0]), np.array([-18.0, -11.0, 0.0])),
@@ -98,8 +116,6 @@ def test_cpd_recovers_smooth_deformation():
     assert np.linalg.norm(q + disp(q) - (q * 1.05 + 0.5 * np.sin(q / 20.0)), axis=1).max() < 1.0
 
 
-phantom = pytest.importorskip("core.phantom.shapes", reason="core.phantom not available")
-
 
 @functools.lru_cache(maxsize=None)
 def _knee(seed):
@@ -108,17 +124,13 @@ def _knee(seed):
 
 def test_template_transfer_to_another_phantom_shape():
     """Template (default phantom) -> another phantom shape: within 3 mm of its own endpoints."""
-    import trimesh
-
-    from core.knee.model import build_knee_model, load_template
     tpl = load_template("right")
     assert set(tpl.ligaments) == {"ACL", "PCL", "MCL"}
     left = load_template("left")
     assert left.ligaments["ACL"][0][2] == pytest.approx(-tpl.ligaments["ACL"][0][2])
     dst = _knee(2)
-    from core.phantom.motion import relative_pose
-    T_ct = relative_pose(0, 0, 0, 0, phantom.neutral_proximal_mm(dst.shape), 0)
-    model = build_knee_model(dst.meshes["femur"], dst.meshes["tibia"], "right", T_ct, template=tpl)
+    T_femur_from_tibia_ct = relative_pose(0, 0, 0, 0, phantom.neutral_proximal_mm(dst.shape), 0)
+    model = build_knee_model(dst.meshes["femur"], dst.meshes["tibia"], "right", T_femur_from_tibia_ct, template=tpl)
     for n, phantom_name in (("ACL", "ACL"), ("PCL", "PCL"), ("MCL", "MCLd")):
         for k, bone in ((0, "femur"), (1, "tibia")):
             assert np.linalg.norm(model.ligaments[n][k] - dst.ligaments[phantom_name][k]) < 3.0
@@ -135,15 +147,6 @@ def test_template_transfer_to_another_phantom_shape():
 def test_template_transfer_to_real_femur_dm_knee():
     """Phantom template -> the real DM femur: PCL and deep-MCL femoral attachments land
     within 8 mm of the OpenSim model's fibre-attachment centroids (ligaments.csv)."""
-    import csv
-
-    import trimesh
-
-    from core.knee.anatomy import femur_acs
-    from core.knee.model import load_template
-    from core.knee.ligaments import transfer_endpoints
-    from tests.conftest import shared_data_dir
-
     d = shared_data_dir("dm_knee")
     f = trimesh.load(d / "femur.stl")
     f.apply_scale(1000.0)

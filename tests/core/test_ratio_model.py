@@ -1,12 +1,29 @@
-"""Ratio model: features, forest fit/predict, leave-one-subject-out, flexion polynomials."""
+"""Ratio model: features, forest fit/predict, leave-one-subject-out, flexion polynomials, the
+ligament-length predictor MbMBT uses."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from core.knee.kinematics import JointCoordinates
-from core.knee.ratio_model import (FEATURES, RatioModel, fit_flexion_polynomial, ratio_features,
-                                        train_leave_one_subject_out)
+from core.geometry.transforms import make_pose
+from core.knee.kinematics import JointCoordinates, relative_pose_from_joint
+from core.knee.model import (
+    KneeModel,
+    default_ratio_model,
+    ligament_lengths_2d_mm,
+    ligament_lengths_mm,
+    ligament_ratios,
+    predict_ligament_lengths_mm,
+)
+from core.knee.ratio_model import (
+    FEATURES,
+    RatioModel,
+    fit_flexion_polynomial,
+    ratio_features,
+    train_leave_one_subject_out,
+    train_ratio_models,
+)
+from core.registration.mbmbt import KneeTerms, predict_target_lengths
 
 
 def test_features_are_deviations_from_ct():
@@ -65,11 +82,6 @@ def test_flexion_polynomial_known_cubic():
 
 def test_predict_lengths_wiring():
     """Forest trained on one knee's own (pose, phi) pairs predicts its L3D at new poses."""
-    from core.knee.kinematics import relative_pose_from_joint
-    from core.knee.model import KneeModel, ligament_lengths_mm, ligament_ratios
-    from core.knee.ratio_model import predict_ligament_lengths_mm, train_ratio_models
-    from core.geometry.transforms import make_pose
-
     lig = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
            "MCL": (np.array([2.0, 7.0, -38.0]), np.array([0.0, -10.0, -38.0]))}
     m = KneeModel("right", np.eye(4), np.eye(4), make_pose(np.eye(3), [0, -24.0, 0]), lig, {}, {})
@@ -93,12 +105,53 @@ def test_predict_lengths_wiring():
     assert one["ACL"] == pytest.approx(pred["ACL"][0])
 
 
+def _toy_model():
+    lig = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
+           "PCL": (np.array([1.0, -3.0, -11.0]), np.array([-18.0, -11.0, 0.0])),
+           "MCL": (np.array([2.0, 7.0, -38.0]), np.array([0.0, -10.0, -38.0]))}
+    return KneeModel("right", np.eye(4), np.eye(4), make_pose(np.eye(3), [0, -24.0, 0]), lig, {}, {})
+
+
 def test_default_ratio_model_shipped_training_set():
-    from core.knee.model import default_ratio_model
     rm = default_ratio_model()
     assert set(rm) == {"ACL", "PCL", "MCL"}
-    phi = rm.predict_phi("ACL", 1.08, np.array([[0, 0, 0, 0, 0], [60.0, 1.0, 10.0, 4.0, -0.5]]))
+    X = np.array([[1.08, 0, 0, 0, 0, 0], [1.08, 60.0, 1.0, 10.0, 4.0, -0.5]])
+    phi = rm["ACL"].predict(X)
     assert phi.shape == (2,)
     assert abs(phi[0] - 1.08) < 0.02          # at the CT pose phi ~ phi_CT
     assert np.all((phi > 1.0) & (phi < 1.5))
     assert default_ratio_model() is rm        # cached
+
+
+def test_predicted_lengths_at_ct_and_constant_ratio():
+    """At the CT pose the prediction is ~L_ref; without a ratio model it is phi_CT * L2D."""
+    m = _toy_model()
+    rm = default_ratio_model()
+    at_ct = predict_ligament_lengths_mm(m, rm, m.T_femur_from_tibia_ct)
+    for n in m.names:
+        assert at_ct[n] == pytest.approx(m.ref_lengths_mm[n], rel=0.02)
+    jc = JointCoordinates.from_array(np.array([[0, 0, 0, 0, -24.0, 0], [60.0, 1.0, 10.0, 3.0, -24.0, 0.5],
+                                               [np.nan] * 6]))
+    T = relative_pose_from_joint(jc, np.eye(4), np.eye(4), "right")
+    const = predict_ligament_lengths_mm(m, None, T)
+    L2 = ligament_lengths_2d_mm(m, T)
+    for n in m.names:
+        np.testing.assert_array_equal(const[n], m.phi_ct[n] * L2[n])
+    assert np.isnan(const["ACL"][2]) and np.isnan(predict_ligament_lengths_mm(m, rm, T)["ACL"][2])
+    partial = predict_ligament_lengths_mm(m, {"ACL": rm["ACL"]}, T)
+    assert list(partial) == ["ACL"]
+
+
+@pytest.mark.parametrize("with_forest", [True, False])
+def test_mbmbt_targets_are_the_predictor(with_forest):
+    """MbMBT's step-1 targets are predict_ligament_lengths_mm, column per ligament (bit for bit)."""
+    m = _toy_model()
+    rm = default_ratio_model() if with_forest else None
+    rng = np.random.default_rng(3)
+    a = np.column_stack([rng.uniform(0, 90, 7), rng.normal(0, 2, 7), rng.normal(0, 8, 7), rng.normal(0, 2, 7),
+                         rng.normal(-24, 2, 7), rng.normal(0, 1, 7)])
+    T = relative_pose_from_joint(JointCoordinates.from_array(a), np.eye(4), np.eye(4), "right")
+    targets = predict_target_lengths(KneeTerms(m), rm, T)
+    pred = predict_ligament_lengths_mm(m, rm, T)
+    assert targets.shape == (7, 3)
+    np.testing.assert_array_equal(targets, np.column_stack([pred[n] for n in m.names]))
