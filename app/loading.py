@@ -1,62 +1,26 @@
 """Qt-free glue: open a trial into a :class:`app.state.SessionState` plus the
-render resources (DRR bones, meshes) the views need.
-
-Optional core modules are probed here once (``features``) so the GUI can show
-an action disabled, with a tooltip, when its core method is not available yet.
+render resources (DRR bones, meshes, anatomical frames) the views need, and
+build the trial's knee model (in a worker: see :mod:`app.logic.workspace`).
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+import core.knee.anatomy as anatomy
+import core.knee.model as km
 from app.state import SessionState
 from core.errors import InputError
+from core.geometry.transforms import invert
+from core.io.tra import read_tra
+from core.io.trial import load_trial
+from core.knee.export import reference_pose_for
+from core.render.drr import DrrBone
 
-__all__ = ["Resources", "open_trial", "features", "feature_reason", "default_pose_for"]
-
-
-def _probe(module: str, *names: str) -> str | None:
-    """None if ``module`` imports and has ``names``; else a one-line reason."""
-    try:
-        mod = importlib.import_module(module)
-    except Exception as exc:  # noqa: BLE001 - anything that stops the import
-        return f"{module} is not available yet ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-    missing = [n for n in names if not hasattr(mod, n)]
-    if missing:
-        return f"{module} has no {', '.join(missing)} yet"
-    return None
-
-
-_FEATURES = {
-    "drr": ("core.render.drr", "DrrBone", "render_drr", "projected_bbox"),
-    "similarity": ("core.registration.similarity", "prepare_fixed"),
-    "tracking": ("core.registration.tracking", "Tracker", "TrackingConfig"),
-    "mbmbt": ("core.registration.mbmbt", "run_mbmbt"),
-    "mbmbt_model": ("core.knee.model", "knee_model_for_trial", "default_ratio_model"),
-    "kinematics": ("core.knee.kinematics", "grood_suntay", "relative_pose_from_joint"),
-    "anatomy": ("core.knee.anatomy", "femur_acs", "tibia_acs"),
-    "kneemodel": ("core.knee.model", "build_knee_model", "ligament_lengths_mm"),
-    "exports": ("core.knee.export", "write_kinematics_csv", "write_ligaments_csv", "write_mot"),
-    "demo": ("app.commands.demo", "generate_demo"),
-    "autoscoper_cfg": ("core.io.autoscoper_cfg", "read_autoscoper_cfg", "cfg_to_trial_dict"),
-    "trial_writer": ("core.io.trial", "write_trial_toml"),
-}
-_CACHE: dict[str, str | None] = {}
-
-
-def feature_reason(name: str) -> str | None:
-    """None when the feature's core API exists, else why not (tooltip text)."""
-    if name not in _CACHE:
-        mod, *names = _FEATURES[name]
-        _CACHE[name] = _probe(mod, *names)
-    return _CACHE[name]
-
-
-def features() -> dict[str, bool]:
-    return {k: feature_reason(k) is None for k in _FEATURES}
+__all__ = ["Resources", "open_trial", "default_pose_for", "knee_model_reason", "build_knee_model_for",
+           "knee_model_job", "load_init_dir", "reference_pose"]
 
 
 @dataclass
@@ -107,10 +71,6 @@ def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
     ``init_dir``: optional folder of ``<bone>.tra`` initial guesses (their
     filled instants become keyframes). Raises InputError with a one-line message.
     """
-    reason = _probe("core.io.trial", "load_trial")
-    if reason:
-        raise InputError(f"cannot open trials: {reason}")
-    from core.io.trial import load_trial
     p = Path(path)
     if p.is_dir():
         p = p / "trial.toml"
@@ -162,8 +122,7 @@ def _build_resources(trial) -> tuple[Resources, dict]:
             vol = trial.load_volume(b)
         except InputError as exc:
             res.messages.append(str(exc))
-        if vol is not None and feature_reason("drr") is None:
-            from core.render.drr import DrrBone
+        if vol is not None:
             try:
                 db = DrrBone.from_volume(vol, name=b)
                 res.drr_bones[b] = db
@@ -181,22 +140,17 @@ def _build_resources(trial) -> tuple[Resources, dict]:
                 centres[b] = vol.centre_model_mm()
             else:
                 centres[b] = np.zeros(3)
-    if feature_reason("anatomy") is None:
-        import core.knee.anatomy as anatomy
-        for b, fn in (("femur", "femur_acs"), ("tibia", "tibia_acs")):
-            if b in res.meshes:
-                try:
-                    res.acs[b] = np.asarray(getattr(anatomy, fn)(res.meshes[b], trial.side), float)
-                except Exception as exc:  # noqa: BLE001 - ACS fitting is best-effort for display
-                    res.messages.append(f"{b} ACS: {exc}")
+    for b, fn in (("femur", anatomy.femur_acs), ("tibia", anatomy.tibia_acs)):
+        if b in res.meshes:
+            try:
+                res.acs[b] = np.asarray(fn(res.meshes[b], trial.side), float)
+            except Exception as exc:  # noqa: BLE001 - ACS fitting is best-effort for display
+                res.messages.append(f"{b} ACS: {exc}")
     return res, centres
 
 
 def knee_model_reason(state: SessionState, res: Resources) -> str | None:
     """None if a knee model can be built for this trial, else why not."""
-    r = feature_reason("kneemodel") or feature_reason("anatomy")
-    if r:
-        return r
     if not {"femur", "tibia"} <= set(res.meshes) or not {"femur", "tibia"} <= set(res.acs):
         return "the knee model needs femur and tibia meshes with anatomical frames"
     return None
@@ -205,10 +159,8 @@ def knee_model_reason(state: SessionState, res: Resources) -> str | None:
 def reference_pose(res: Resources, side: str, poses: dict | None) -> np.ndarray:
     """Reference (CT) relative pose ``T_femur_from_tibia`` for strains, chosen as
     ``core.knee.export`` (and so ligaments.csv) chooses it; identity if unavailable."""
-    if poses is None or feature_reason("exports"):
+    if poses is None:
         return np.eye(4)
-    from core.knee.export import reference_pose_for
-    from core.geometry.transforms import invert
     Tf, Tt = np.asarray(poses["femur"], float), np.asarray(poses["tibia"], float)
     T_ft = np.array([invert(a) @ b if np.all(np.isfinite(a)) and np.all(np.isfinite(b)) else np.full((4, 4), np.nan)
                      for a, b in zip(Tf, Tt)])
@@ -221,14 +173,15 @@ def reference_pose(res: Resources, side: str, poses: dict | None) -> np.ndarray:
 def build_knee_model_for(trial, res: Resources, poses: dict | None = None):
     """The trial's knee model (slow: template transfer, seconds; run it in a worker).
 
-    The CT (reference) relative pose is chosen as the ligaments.csv export
-    chooses it (:func:`reference_pose`), so the 3D strain colours and the
-    exported strains agree.
+    Built by :func:`core.knee.model.knee_model_for_trial`, the function the
+    ligaments.csv export and MbMBT use (so a subject's own
+    ``ligament_endpoints.csv`` beside trial.toml is honoured), with the CT
+    (reference) relative pose chosen as the export chooses it
+    (:func:`reference_pose`): the 3D strain colours and the exported strains agree.
     """
-    import core.knee.model as km
-    T_ref = reference_pose(res, trial.side, poses)
-    return km.build_knee_model(res.meshes["femur"], res.meshes["tibia"], trial.side, T_ref,
-                               T_femur_from_facs=res.acs["femur"], T_tibia_from_tacs=res.acs["tibia"])
+    T_femur_from_tibia_ct = reference_pose(res, trial.side, poses)
+    return km.knee_model_for_trial(trial, T_femur_from_tibia_ct=T_femur_from_tibia_ct,
+                                   acs={"femur": res.acs["femur"], "tibia": res.acs["tibia"]})
 
 
 def knee_model_job(trial, res: Resources, poses: dict | None = None):
@@ -238,7 +191,6 @@ def knee_model_job(trial, res: Resources, poses: dict | None = None):
 
 def load_init_dir(state: SessionState, init_dir) -> list[str]:
     """Load ``<bone>.tra`` initial guesses from a folder; returns the bones loaded."""
-    from core.io.tra import read_tra
     d = Path(init_dir)
     loaded = []
     for b in state.bone_names:

@@ -13,8 +13,10 @@ from collections import OrderedDict
 import cv2
 import numpy as np
 
-from app.loading import Resources, feature_reason
+from app.loading import Resources
 from app.state import SessionState
+from core.registration.similarity import prepare_fixed
+from core.render.drr import render_drr
 
 __all__ = ["OverlayRenderer", "composite"]
 
@@ -106,8 +108,7 @@ class OverlayRenderer:
         self.res = resources
         self._frames_cache: OrderedDict = OrderedDict()
         self._norm: dict[tuple[str, str], float] = {}
-        self.has_drr = feature_reason("drr") is None and bool(resources.drr_bones)
-        self.has_filter = feature_reason("similarity") is None
+        self.has_drr = bool(resources.drr_bones)
         #: resolution factor of the fast ('splat') preview DRR, upsampled to the view
         self.preview_scale = 0.5
         self._weights: dict = {}
@@ -116,9 +117,11 @@ class OverlayRenderer:
         if self.has_drr:
             self.fallback_label = ""
         elif resources.meshes:
-            self.fallback_label = "FALLBACK: projected mesh vertices (DRR renderer not available)"
+            self.fallback_label = "FALLBACK: projected mesh vertices (no CT volume to render a DRR)"
+        elif not state.bone_names:
+            self.fallback_label = "no overlay: the trial has no bones"
         else:
-            self.fallback_label = "no overlay: neither DRR renderer nor meshes available"
+            self.fallback_label = "no overlay: the bones have neither a CT volume nor a mesh"
 
     # ---------------------------------------------------------------- images
     def frame_index(self, cam: str, i: int) -> int:
@@ -130,13 +133,12 @@ class OverlayRenderer:
         f = self.frame_index(cam, i)
         if f < 0 or self.state.trial is None:
             return None
-        filt = self.state.view.image_filter if self.has_filter else "raw"
+        filt = self.state.view.image_filter
         key = (cam, f, filt)
         img = self._frames_cache.get(key)
         if img is None:
             img = np.asarray(self.state.trial.frames(cam)[f], np.float32)
             if filt == "similarity":
-                from core.registration.similarity import prepare_fixed
                 fx = prepare_fixed(img)
                 im = np.asarray(fx.image, np.float32)
                 lo, hi = np.percentile(im, [0.5, 99.5])
@@ -173,7 +175,6 @@ class OverlayRenderer:
     def _bone_weight(self, cam: str, bone: str, T: np.ndarray, shape_hw, *, method: str = "splat") -> np.ndarray:
         camera = self.camera_for(cam, shape_hw)
         if self.has_drr and bone in self.res.drr_bones:
-            from core.render.drr import render_drr
             H, W = shape_hw
             if method == "splat" and self.preview_scale < 1.0 and max(H, W) * self.preview_scale >= 128:
                 # interactive preview: splat at reduced resolution (no holes, ~4x

@@ -5,16 +5,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from core.phantom import PhantomResult, write_phantom
+from app.demo_data import generate_demo
 
 DEFAULT_OUT = "kneetrack_demo"
-
-
-def generate_demo(out_dir=DEFAULT_OUT, force: bool = False, progress=None, *, n_frames: int = 30,
-                  image_size_px: int = 512) -> PhantomResult:
-    """Write the default demo phantom (ml view, 512 px, 30 frames, seed 0) into ``out_dir``."""
-    return write_phantom(Path(out_dir), views="ml", n_frames=n_frames, seed=0, image_size_px=image_size_px,
-                         motion="flexion", overwrite=force, progress=progress)
 
 
 def add_parser(subparsers) -> None:

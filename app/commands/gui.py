@@ -24,24 +24,6 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def demo_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "kneetrack" / "demo"
-
-
-def demo_trial_path() -> Path:
-    """The demo phantom's trial.toml (generated on first use)."""
-    out = demo_dir()
-    trial = out / "trial" / "trial.toml"
-    if not trial.is_file():
-        try:
-            from app.commands.demo import generate_demo
-        except ImportError as exc:
-            raise InputError(f"the demo phantom is not available yet ({exc})") from None
-        generate_demo(out, True)
-    return trial
-
-
 def run(args: argparse.Namespace) -> int:
     if args.screenshot and not os.environ.get("QT_QPA_PLATFORM") and not os.environ.get("DISPLAY"):
         os.environ["QT_QPA_PLATFORM"] = "offscreen"
@@ -60,8 +42,7 @@ def run(args: argparse.Namespace) -> int:
                      auto_answer=False, journal_dir=jdir)
     try:
         if args.demo:
-            tp = demo_trial_path()
-            win.open_trial(tp, init_dir=tp.parent.parent / "init")
+            win.open_demo()
         elif args.session:
             win.open_session(args.session)
         elif args.trial:

@@ -8,14 +8,19 @@ on scrubbing without recomputation.
 """
 from __future__ import annotations
 
+import textwrap
+
 import numpy as np
 from matplotlib.backends.backend_qtagg import FigureCanvasQTAgg
 from matplotlib.figure import Figure
 from qtpy.QtCore import QTimer
 from qtpy.QtWidgets import QLabel, QVBoxLayout, QWidget
 
-from app.loading import Resources, feature_reason
+from app.loading import Resources, knee_model_reason
 from app.state import SessionState
+from core.geometry.transforms import invert
+from core.knee.kinematics import grood_suntay
+from core.knee.model import ligament_lengths_mm
 
 __all__ = ["PlotsView", "compute_kinematics", "compute_ligaments"]
 
@@ -24,9 +29,6 @@ JC_LABELS = [("flexion_deg", "flexion"), ("adduction_deg", "adduction"), ("inter
 
 
 def kinematics_reason(state: SessionState, res: Resources) -> str | None:
-    r = feature_reason("kinematics") or feature_reason("anatomy")
-    if r:
-        return r
     if not {"femur", "tibia"} <= set(state.bone_names):
         return "the trial needs a femur and a tibia"
     if not {"femur", "tibia"} <= set(res.acs):
@@ -38,13 +40,11 @@ def compute_kinematics(state: SessionState, res: Resources) -> np.ndarray | None
     """(N, 6) joint coordinates (JC order, NaN where a pose is missing) or None."""
     if kinematics_reason(state, res):
         return None
-    from core.knee.kinematics import grood_suntay
     jc = grood_suntay(state.poses["femur"], state.poses["tibia"], res.acs["femur"], res.acs["tibia"], state.side)
     return np.atleast_2d(jc.as_array())
 
 
 def ligaments_reason(state, res) -> str | None:
-    from app.loading import knee_model_reason
     r = knee_model_reason(state, res)
     if r:
         return r
@@ -57,8 +57,6 @@ def compute_ligaments(state, res) -> dict | None:
     """name -> (N,) lengths in mm, or None."""
     if ligaments_reason(state, res):
         return None
-    from core.knee.model import ligament_lengths_mm
-    from core.geometry.transforms import invert
     out = {n: np.full(state.n_instants, np.nan) for n in res.knee_model.names}
     for i in range(state.n_instants):
         if not (state.has_pose("femur", i) and state.has_pose("tibia", i)):
@@ -122,10 +120,11 @@ class PlotsView(QWidget):
         self.ax_lig.set_title("ligament lengths (mm)", fontsize=8)
         r = kinematics_reason(st, self.res)
         if r:
-            notes.append(f"kinematics not available yet: {r}")
+            notes.append(f"no kinematics: {r}")
             self.kinematics = None
             for ax in (self.ax_ang, self.ax_tr):
-                ax.text(0.5, 0.5, "not available yet", ha="center", va="center", transform=ax.transAxes, fontsize=8)
+                ax.text(0.5, 0.5, textwrap.fill(r, 40), ha="center", va="center", transform=ax.transAxes,
+                        fontsize=8)
         else:
             try:
                 self.kinematics = jc = compute_kinematics(st, self.res)
@@ -138,9 +137,9 @@ class PlotsView(QWidget):
                 notes.append(f"kinematics: {type(exc).__name__}: {exc}")
         rl = ligaments_reason(st, self.res)
         if rl:
-            notes.append(f"ligament lengths not available yet: {rl}")
+            notes.append(f"no ligament lengths: {rl}")
             self.ligaments = None
-            self.ax_lig.text(0.5, 0.5, "not available yet", ha="center", va="center",
+            self.ax_lig.text(0.5, 0.5, textwrap.fill(rl, 40), ha="center", va="center",
                              transform=self.ax_lig.transAxes, fontsize=8)
         else:
             try:

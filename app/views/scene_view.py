@@ -14,8 +14,9 @@ from pyvistaqt import QtInteractor
 from qtpy.QtCore import QTimer
 from qtpy.QtWidgets import QLabel, QVBoxLayout, QWidget
 
-from app.loading import Resources
+from app.loading import Resources, knee_model_reason
 from app.state import SessionState
+from core.knee.model import ligament_lengths_mm
 
 __all__ = ["SceneView"]
 
@@ -97,11 +98,10 @@ class SceneView(QWidget):
         pl.camera.zoom(1.6)
 
     def _note_text(self) -> str:
-        from app.loading import knee_model_reason
         r = knee_model_reason(self.state, self.res)
         parts = ["bones at the current instant; yellow spheres: X-ray sources; textured quads: image planes"]
         if r:
-            parts.append(f"ligament strain colours not available yet: {r}")
+            parts.append(f"no ligament strain colours: {r}")
         elif self.res.knee_model is None:
             parts.append("ligaments: " + self.res.shared.get("knee_model_status", "building the knee model…"))
         else:
@@ -119,7 +119,6 @@ class SceneView(QWidget):
         m = self.res.knee_model
         if m is None:
             return {}
-        from core.knee.model import ligament_lengths_mm
         T = np.linalg.inv(self.state.display_pose("femur")) @ self.state.display_pose("tibia")
         out = {}
         for n, L in ligament_lengths_mm(m, T).items():

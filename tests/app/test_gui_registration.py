@@ -4,16 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.loading import feature_reason
 from app.state import InstantStatus, RunStatus
-
-pytestmark = pytest.mark.skipif(feature_reason("tracking") is not None,
-                                reason=f"core.registration.tracking not available: {feature_reason('tracking')}")
+from core.runs.config import PRESETS, load_run_config
 
 
 def _quick(w):
     """The GUI's Budget = quick (resources/presets/quick.toml): these tests check the GUI wiring, not accuracy."""
-    from core.runs.config import load_run_config
     w.reg_panel.speed.setCurrentText("quick")
     assert w.run_config() == load_run_config(preset="quick")
     assert all(lv.optimizer == "lm" for lv in w.run_config().tracking.stages_for(1))
@@ -79,13 +75,31 @@ def test_cancel_mid_run_leaves_consistent_state(make_window, small_trial, qtbot)
     assert w.reg_panel.fwd_btn.isEnabled() and not w.reg_panel.cancel_btn.isEnabled()
 
 
-def test_mbmbt_runs_in_background_when_available(make_window, small_trial, qtbot):
+def test_budget_preset_and_optimiser_reach_the_runner(make_window, small_trial, monkeypatch):
+    """Each Budget entry is a preset file; the runner gets exactly that RunConfig when a run starts."""
     w = make_window(small_trial)
-    r = w.mbmbt_reason()
-    if r:
-        assert not w.reg_panel.method.model().item(1).isEnabled()
-        assert "not available yet" in w.reg_panel.method.model().item(1).toolTip().lower()
-        pytest.skip(f"MbMBT not available: {r}")
+    assert [w.reg_panel.speed.itemText(k) for k in range(w.reg_panel.speed.count())] == list(PRESETS)
+    assert w.reg_panel.speed.currentText() == "normal"
+    started = []
+    monkeypatch.setattr(w.runner, "optimise_instant", lambda: started.append(w.runner.config))
+    got = {}
+    for preset in PRESETS:
+        for opt in ("cmaes", "ga"):
+            w.reg_panel.speed.setCurrentText(preset)
+            w.reg_panel.optimizer.setCurrentText(opt)
+            w.optimise_instant()
+            assert started[-1] == load_run_config(preset=preset, optimizer=opt)
+            got[preset, opt] = started[-1]
+    for opt in ("cmaes", "ga"):  # every preset changes what runs, not only the file names it came from
+        runs = [(got[p, opt].tracking, got[p, opt].mbmbt) for p in PRESETS]
+        assert len(set(map(repr, runs))) == len(PRESETS)
+    assert got["normal", "cmaes"].tracking != got["normal", "ga"].tracking
+
+
+def test_mbmbt_runs_in_background(make_window, small_trial, qtbot):
+    w = make_window(small_trial)
+    assert w.logic.mbmbt_reason() is None  # single-plane, femur and tibia
+    assert w.reg_panel.method.model().item(1).isEnabled()
     _quick(w)
     w.reg_panel.method.setCurrentIndex(1)
     with qtbot.waitSignal(w.runner.finished, timeout=180000) as blocker:

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from qtpy.QtCore import Qt
 
-from app.loading import feature_reason
 from app.session import journal_path_for, read_journal
 from core.errors import OutputExistsError
 
@@ -73,8 +72,8 @@ def test_kill_and_recover_from_journal(make_window, small_trial, qtbot, tmp_path
     with open(crash, "a") as fh:
         fh.write('{"op":"pose","bone":"femur","ind')
     expected = w.state
-    w.journal.detach()
-    w.journal = None
+    w.logic.journal.detach()
+    w.logic.journal = None
     shutil.copy(crash, jp)
     w2 = make_window()
     w2.auto_answer = True
@@ -123,8 +122,6 @@ def test_export_overlay_png_and_mp4(make_window, small_trial, tmp_path):
         export_overlay_png(w.renderer, tmp_path / "o.png")
 
 
-@pytest.mark.skipif(feature_reason("exports") is not None,
-                    reason=f"core.knee.export not available: {feature_reason('exports')}")
 def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, qtbot):
     """The GUI's kinematics.csv equals `kneetrack kinematics` on the same poses."""
     import subprocess
@@ -155,8 +152,6 @@ def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, q
 
 
 def test_import_autoscoper_cfg_opens_the_trial(make_window, small_trial, tmp_path):
-    if feature_reason("autoscoper_cfg"):
-        pytest.skip(feature_reason("autoscoper_cfg"))
     t = small_trial / "trial"
     cfg = tmp_path / "study.cfg"
     cfg.write_text(f"""Version 1.2
@@ -170,9 +165,9 @@ MeshFile {t}/models/femur.stl
     w = make_window()
     out = tmp_path / "kt" / "trial.toml"
     out.parent.mkdir()
-    w.import_cfg(cfg, out)
+    w.logic.import_cfg(cfg, out)
     assert out.is_file() and w.state is not None and w.state.n_instants == 4
     assert len(w.state.bone_names) == 1 and len(w.views) == 1
     assert any("frame rate" in m for m in w.messages)  # the cfg has none: the user is told
     with pytest.raises(OutputExistsError):  # never silently replaced
-        w.import_cfg(cfg, out)
+        w.logic.import_cfg(cfg, out)

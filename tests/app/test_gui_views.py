@@ -54,8 +54,7 @@ def test_state_model_events_and_journal_records():
 def test_plots_show_kinematics_with_marker(make_window, small_trial):
     w = make_window(small_trial)
     p = w.plots
-    if p.kinematics is None:
-        pytest.skip("kinematics not available: " + p.note.text())
+    assert p.kinematics is not None, p.note.text()
     assert p.kinematics.shape == (4, 6)
     assert np.all(np.isfinite(p.kinematics[0])) and np.all(np.isnan(p.kinematics[1]))
     w.state.set_current(2)
@@ -94,8 +93,6 @@ def test_knee_model_in_background_feeds_ligament_plot_and_3d(make_window, small_
     ligaments coloured. (The phantom's own ligament endpoints are used instead
     of the template transfer, which takes ~10 s.)"""
     from app import loading
-    if loading.knee_model_reason is None or loading.feature_reason("kneemodel"):
-        pytest.skip(f"knee model not available: {loading.feature_reason('kneemodel')}")
     import core.knee.model as km
 
     def quick_build(trial, res, poses=None):

@@ -139,8 +139,7 @@ def test_overlay_modes_and_display_settings(make_window, small_trial):
 
 def test_joint_mode_nudges_tibia_in_grood_suntay(make_window, small_trial, qtbot):
     w = make_window(small_trial)
-    if w.joint_reason():
-        pytest.skip(f"joint coordinates not available: {w.joint_reason()}")
+    assert w.logic.joint_reason() is None and w.pose_panel.joint.isEnabled()
     from core.knee.kinematics import grood_suntay
     st = w.state
     acs_f, acs_t = w.resources.acs["femur"], w.resources.acs["tibia"]
@@ -162,7 +161,7 @@ def test_bad_input_is_one_line_message(make_window, tmp_path):
 
 
 def test_help_keys_table_lists_every_binding():
-    from app.main_window import keybindings_markdown, load_keybindings
+    from app.logic import keybindings_markdown, load_keybindings
     kb = load_keybindings()
     md = keybindings_markdown(kb)
     for k in list(kb["nudge"].values()) + list(kb["actions"].values()):
@@ -170,14 +169,39 @@ def test_help_keys_table_lists_every_binding():
     assert md.startswith("| Keys (− / +) |") and "| Key | Action |" in md
 
 
-def test_unavailable_features_are_disabled_with_tooltip(make_window, small_trial):
-    from app.loading import feature_reason
-    w = make_window(small_trial)
-    for act, feat in ((w.a_demo, "demo"), (w.a_export_lig, "kneemodel")):
-        r = feature_reason(feat)
-        if r:
-            assert not act.isEnabled() and "not available yet" in act.toolTip().lower()
-    assert w.a_assemble.isEnabled()
+def camera_only_trial(small_trial, tmp_path):
+    """The small trial's camera and radiographs without bones (as a study before segmentation)."""
+    from core.io.trial import write_trial_toml
+    t = small_trial / "trial"
+    cams = [dict(name="cam1", calibration=t / "calibration" / "cam1.txt", frames=t / "radiographs" / "cam1",
+                 frame_rate_hz=30.0)]
+    return write_trial_toml(tmp_path / "cams_only", "cams_only", "right", cams, [])
+
+
+def test_every_command_exists_and_only_preconditions_disable(make_window, small_trial, tmp_path):
+    """No command is greyed out for want of code; a disabled one names the trial's missing precondition."""
+    w = make_window()
+    for name in ("open_trial", "import_cfg", "assemble", "open_demo", "open_session", "show_keys"):
+        assert w.commands[name].isEnabled(), name
+    assert not w.commands["export_tra"].isEnabled() and w.commands["export_tra"].toolTip() == "open a trial first"
+    w.open_trial(small_trial / "trial" / "trial.toml", init_dir=small_trial / "init")
+    disabled = {n for n, a in w.commands.items() if not a.isEnabled()}
+    assert disabled == {"undo", "redo", "cancel"}  # nothing edited, nothing running
+    for a in w.commands.values():
+        assert "not available" not in (a.text() + a.toolTip()).lower()
+    assert w.pose_panel.joint.isEnabled() and w.display_panel.filter.isEnabled()
+    assert w.reg_panel.method.model().item(1).isEnabled() and w.reg_panel.optimise_btn.isEnabled()
+    # a trial without bones: registration, kinematics and MbMBT say why they cannot run
+    w.open_trial(camera_only_trial(small_trial, tmp_path))
+    tips = {n: w.commands[n].toolTip() for n, a in w.commands.items() if not a.isEnabled()}
+    assert tips["optimise_instant"] == tips["track_forward"] == "the trial has no bones to register"
+    assert "femur and a tibia" in tips["export_kinematics"] and "femur and a tibia" in tips["export_ligaments"]
+    assert "export_tra" not in tips and "open_demo" not in tips
+    assert not w.reg_panel.optimise_btn.isEnabled() and "no bones" in w.reg_panel.optimise_btn.toolTip()
+    item = w.reg_panel.method.model().item(1)
+    assert not item.isEnabled() and "single-plane trial with a femur and a tibia" in item.toolTip()
+    assert not w.pose_panel.joint.isEnabled() and "femur and a tibia" in w.pose_panel.joint.toolTip()
+    assert "no bones" in w.views[0].renderer.fallback_label
 
 
 def test_assemble_trial_dialog_writes_a_loadable_trial(qtbot, small_trial, tmp_path):
@@ -212,9 +236,6 @@ def test_assemble_trial_dialog_writes_a_loadable_trial(qtbot, small_trial, tmp_p
 
 
 def test_similarity_filter_shows_the_scored_image(make_window, small_trial):
-    from app.loading import feature_reason
-    if feature_reason("similarity"):
-        pytest.skip(feature_reason("similarity"))
     w = make_window(small_trial)
     st, v = w.state, w.views[0]
     assert w.display_panel.filter.isEnabled()
@@ -248,7 +269,7 @@ def test_playback_zoom_pan_and_recent_files(make_window, small_trial, qtbot):
     assert v.transform().m11() == pytest.approx(s0 * 1.15 ** 2)
     v.fit()
     assert v.transform().m11() == pytest.approx(s0, rel=1e-3)
-    recent = [a.text() for a in w.recent_menu.actions()]
+    recent = [a.text() for a in w.recent.menu.actions()]
     assert st.trial_path in recent
 
 
