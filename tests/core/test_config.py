@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 
 import core.registration.helper_process as helper_process
+import core.registration.mbmbt as mbmbt_module
+import core.registration.tracking as tracking_module
 from core.errors import InputError
 from core.io.trial import load_trial
 from core.knee.model import knee_model_for_trial
@@ -119,7 +121,7 @@ PROBE_TRACKING = replace(
     multi_view_levels=(_stage(0.25, "cmaes", 16, 0.6), _stage(0.5, "lm", 8, 0.1)),
 )
 PROBE_MBMBT = replace(
-    MbmbtConfig(), processes=1, step2_max_evals=12, step3_max_evals=13, depth_max_pixel_mm=5.0,
+    MbmbtConfig(), processes=1, step2_max_evals=24, step3_max_evals=26, depth_max_pixel_mm=5.0,   # 2 iterations
     step1_levels=(_stage(0.25, "cmaes", 16, 0.6), _stage(0.5, "lm", 8, 0.25)),
 )
 
@@ -143,8 +145,9 @@ TRACKING_VARIANTS = {
     "levels": ({"single_view_levels": ()}, {"single_view_levels": (), "levels": (_stage(0.25, "cmaes", 16, 0.6),)}),
     "single_view_levels": ({}, {"single_view_levels": PROBE_TRACKING.single_view_levels[:2]}),
     "multi_view_levels": ({}, {"multi_view_levels": PROBE_TRACKING.multi_view_levels[:1]}),
-    "similarity": ({"single_view_levels": _sv(s3={"optimizer": "powell"})},
-                   {"single_view_levels": _sv(s3={"optimizer": "powell"}), "similarity": "ncc"}),
+    "similarity": ({"single_view_levels": _sv(s3={"optimizer": "powell"}), "multi_view_levels": ()},   # 'lm' needs gc
+                   {"single_view_levels": _sv(s3={"optimizer": "powell"}), "multi_view_levels": (),
+                    "similarity": "ncc"}),
     "polarity": ({"polarity": "dark_bone"}, {"polarity": "bright_bone"}),
     "prediction": ({}, {"prediction": "previous"}),
     "roi_margin_px": ({}, {"roi_margin_px": 40}),
@@ -168,9 +171,9 @@ LEVEL_VARIANTS = {
 MBMBT_VARIANTS = {
     "delta_mm": {"delta_mm": 0.05},
     "step2_optimizer": {"step2_optimizer": "powell", "step2_max_evals": 30},
-    "step2_max_evals": {"step2_max_evals": 24},
+    "step2_max_evals": {"step2_max_evals": 36},
     "step3_optimizer": {"step3_optimizer": "powell", "step3_max_evals": 30},
-    "step3_max_evals": {"step3_max_evals": 26},
+    "step3_max_evals": {"step3_max_evals": 39},
     "lm_solver": {"lm_solver": "normal"},
     "search_translation_mm": {"search_translation_mm": 1.0},
     "search_rotation_deg": {"search_rotation_deg": 1.0},
@@ -199,7 +202,7 @@ def test_every_setting_has_a_variant():
 def trials(tmp_path_factory):
     root = tmp_path_factory.mktemp("cfg")
     out = {}
-    for views, size, frames in (("ml", 256, 4), ("biplane", 160, 2)):
+    for views, size, frames in (("ml", 256, 12), ("biplane", 160, 2)):   # 12 frames: steps velocity predicts well
         write_phantom(root / views, views=views, n_frames=frames, seed=4, image_size_px=size)
         trial = load_trial(root / views / "trial")
         init = read_init_poses(root / views / "init", ["femur", "tibia"], trial.timeline().n_instants)
@@ -208,6 +211,7 @@ def trials(tmp_path_factory):
 
 
 def _track(trials, views, tracking, *, bones=("femur",), instants=(0, 1, 2)) -> RunResult:
+    """Run ``tracking`` over ``instants`` of the ``views`` phantom through the one run path."""
     trial, init = trials[views]
     *_, res = run_trial(trial, init, RunConfig(tracking=tracking), bones=list(bones), instants=list(instants))
     return res
@@ -218,29 +222,47 @@ def _differ(a: RunResult, b: RunResult) -> bool:
                or not np.array_equal(a.scores[k], b.scores[k], equal_nan=True) for k in a.bones)
 
 
+_PROBE_RUNS: dict = {}
+
+
+def _probe_run(trials, views, probe_change: dict, instants) -> RunResult:
+    """The probe's run (cached: several variants share it)."""
+    key = (views, repr(sorted(probe_change.items())), tuple(instants))
+    if key not in _PROBE_RUNS:
+        _PROBE_RUNS[key] = _track(trials, views, replace(PROBE_TRACKING, **probe_change), instants=instants)
+    return _PROBE_RUNS[key]
+
+
+def test_probe_runs_are_deterministic(trials):
+    """So that a difference below is the setting's, not noise."""
+    a = _probe_run(trials, "ml", {}, (0, 1, 2))
+    assert all(np.isfinite(a.scores["femur"][i]) for i in (0, 1, 2))
+    assert not _differ(a, _track(trials, "ml", PROBE_TRACKING))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [k for k, v in TRACKING_VARIANTS.items() if v is not None])
 def test_tracking_setting_changes_the_run(trials, name):
     probe_change, variant_change = TRACKING_VARIANTS[name]
     views = "biplane" if name == "multi_view_levels" else "ml"
-    instants = (0,) if name == "optimizer" else (0, 1, 2)     # the GA's 3000 evaluations: one instant
-    probe = replace(PROBE_TRACKING, **probe_change)
+    instants = {"optimizer": (0,), "prediction": (0, 1, 2, 3)}.get(name, (0, 1))   # velocity: from instant 2 on
+    a = _probe_run(trials, views, probe_change, instants)
     variant = replace(PROBE_TRACKING, **variant_change)
-    if name == "optimizer":
-        variant = probe.with_optimizer("ga")
-    a = _track(trials, views, probe, instants=instants)
+    if name == "optimizer":   # the papers' GA (as `optimizer = "ga"` in a file), 120 evaluations a stage here
+        ga = variant.with_optimizer("ga")
+        variant = replace(ga, levels=tuple(replace(lv, max_evals=120) if lv.optimizer == "ga" else lv
+                                           for lv in ga.levels), keyframe_levels=())
+        assert variant.stages_for(1) == variant.levels
     b = _track(trials, views, variant, instants=instants)
     assert all(np.isfinite(a.scores["femur"][i]) for i in instants)
     assert _differ(a, b), f"tracking.{name} did not change the run"
-    again = _track(trials, views, probe, instants=instants)
-    assert not _differ(a, again)            # the difference is the setting's, not noise
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(LEVEL_VARIANTS))
 def test_stage_setting_changes_the_run(trials, name):
-    a = _track(trials, "ml", PROBE_TRACKING)
-    b = _track(trials, "ml", replace(PROBE_TRACKING, single_view_levels=LEVEL_VARIANTS[name]))
+    a = _probe_run(trials, "ml", {}, (0, 1))
+    b = _track(trials, "ml", replace(PROBE_TRACKING, single_view_levels=LEVEL_VARIANTS[name]), instants=(0, 1))
     assert _differ(a, b), f"stage setting {name} did not change the run"
 
 
@@ -252,7 +274,8 @@ def mbmbt_probe(trials):
 
 
 def _mbmbt(trial, init, model, params) -> MbmbtResult:
-    *_, res = run_mbmbt(trial, init, range(trial.timeline().n_instants), PROBE_TRACKING, params, model=model)
+    """MbMBT over the probe's first 6 instants (a cubic in flexion needs at least 6)."""
+    *_, res = run_mbmbt(trial, init, range(6), PROBE_TRACKING, params, model=model)
     return res
 
 
@@ -261,7 +284,10 @@ def _mbmbt(trial, init, model, params) -> MbmbtResult:
 def test_mbmbt_setting_changes_the_run(mbmbt_probe, name):
     trial, init, model, probe = mbmbt_probe
     res = _mbmbt(trial, init, model, replace(PROBE_MBMBT, **MBMBT_VARIANTS[name]))
-    assert np.all(np.isfinite(probe.scores["femur"]))
+    assert np.all(np.isfinite(probe.scores["femur"][:6]))
+    for b in ("femur", "tibia"):   # steps 2 and 3 of the probe do move the bones
+        assert not np.array_equal(probe.steps["step1"][b][:6], probe.steps["step2"][b][:6])
+        assert not np.array_equal(probe.steps["step2"][b][:6], probe.poses[b][:6])
     assert any(not np.array_equal(res.poses[b], probe.poses[b]) for b in ("femur", "tibia")), \
         f"mbmbt.{name} did not change the run"
 
@@ -275,7 +301,8 @@ def test_processes_starts_a_helper(trials, monkeypatch):
             started.append(1)
             raise OSError("no helper in this test")     # the runs fall back to one process
 
-    monkeypatch.setattr(helper_process, "HelperProcess", NoHelper)
+    for module in (helper_process, tracking_module, mbmbt_module):   # wherever the name was imported
+        monkeypatch.setattr(module, "HelperProcess", NoHelper, raising=False)
     trial, init = trials["ml"]
     quick = replace(PROBE_TRACKING, single_view_levels=PROBE_TRACKING.single_view_levels[:1], keyframe_levels=())
     for processes, expected in ((1, 0), (2, 1)):
