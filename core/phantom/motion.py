@@ -31,6 +31,9 @@ Profiles (``s`` = normalised time 0..1, ``w = (1 - cos 2 pi s) / 2``):
 * ``'lunge'``: flexion 0 -> 95 -> 0 deg, 1.3 x the Walker rotation, anterior up to
   7 mm, larger adduction.
 
+``joint_offset`` adds a constant to every component (a knee built from real
+meshes starts from the meshes' own relative pose, not from zero).
+
 The femur moves in the world too (the whole leg moves): it rotates about its
 ML axis by 30 % of the flexion (the thigh tilts while the shank swings), a few
 degrees out of plane, and translates a few mm.
@@ -163,7 +166,7 @@ def _profile(profile: str, s: np.ndarray, neutral_proximal_mm: float) -> np.ndar
 
 
 def make_motion(times_s, *, profile: str = "flexion", side: str = "right",
-                neutral_proximal_mm: float = -24.5, seed: int = 0) -> Motion:
+                neutral_proximal_mm: float = -24.5, seed: int = 0, joint_offset=None) -> Motion:
     """Planted motion at the given instants.
 
     Parameters
@@ -174,6 +177,10 @@ def make_motion(times_s, *, profile: str = "flexion", side: str = "right",
     neutral_proximal_mm : ``proximal_mm`` at extension (see
         :func:`core.phantom.shapes.neutral_proximal_mm`).
     seed : seeds the small random part of the femur's world motion.
+    joint_offset : optional (6,) Grood-Suntay values (``Motion.JOINT_COLUMNS``)
+        added to every instant: a start pose other than the neutral one, e.g. a
+        real knee's relative pose in its CT (its proximal value is usually 0,
+        ``neutral_proximal_mm`` carrying that one).
 
     Returns
     -------
@@ -183,6 +190,8 @@ def make_motion(times_s, *, profile: str = "flexion", side: str = "right",
     span = float(t.max() - t.min()) if len(t) > 1 else 1.0
     s = (t - t.min()) / span if span > 0 else np.zeros_like(t)
     joint = _profile(profile, s, neutral_proximal_mm)
+    if joint_offset is not None:
+        joint = joint + np.asarray(joint_offset, float).reshape(1, 6)
     rng = np.random.default_rng(seed + 7919)
     # femur in the world: ML axis ~ world z (the mediolateral camera looks along it),
     # a fixed small mis-alignment plus a slow drift.

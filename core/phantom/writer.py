@@ -14,6 +14,14 @@ Layout of ``OUT_DIR``::
     truth/shape.toml                    shape parameters and geometry truths
     init/{femur,tibia}.tra              instant 0 only (others NaN), offset from the truth
 
+A knee from real meshes (``bones_dir`` / ``bones``, :mod:`core.phantom.mesh_knee`)
+writes the same trial with the model frame = the input mesh frame, the truth
+in the automatic anatomical frames (``truth/shape.toml`` [anatomical_frames]),
+no ``truth/ligaments.csv`` (real meshes have no analytic attachments; see
+shape.toml ``ligaments``), and, with a patella, ``truth/patella.{nii.gz,stl,tra}``
+(rendered, not a trial bone). ``truth/imaging.toml`` records the image-formation
+options when a realism level or knobs were given (always for mesh knees).
+
 Every file is written atomically; a non-empty ``OUT_DIR`` is refused unless
 ``overwrite=True``.
 """
@@ -37,7 +45,7 @@ from core.phantom.contact import seat_condyles
 from core.phantom.motion import MOTIONS, Motion, make_motion
 from core.phantom.setups import VIEWS, CameraSetup, make_setup
 from core.phantom.shapes import BONES, Knee, KneeShape, make_knee, neutral_proximal_mm
-from core.phantom.xray import simulate_radiograph
+from core.phantom.xray import realism_options, simulate_radiograph
 
 CONTACTS = ("prescribed", "seated")
 
@@ -56,6 +64,8 @@ class PhantomResult:
     init_poses : bone -> (N, 4, 4), NaN except instant 0 (model = CT frame).
     T_model_from_acs : bone -> (4, 4) anatomical frame in the written model frame.
     elapsed_s : generation time.
+    notes : extra summary lines (mesh knees: units, side, fragments, frames).
+    xray_options : the image-formation options used.
     """
 
     out_dir: Path
@@ -67,6 +77,8 @@ class PhantomResult:
     files: list = field(default_factory=list)
     elapsed_s: float = 0.0
     T_model_from_acs: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+    xray_options: dict = field(default_factory=dict)
 
     def summary(self) -> str:
         """Human-readable lines of what was written."""
@@ -79,12 +91,14 @@ class PhantomResult:
                  f"{n_img} radiographs, {len(tl)} timeline instants",
                  f"  motion:      {tl.profile}, flexion {tl.joint[:, 0].min():.0f}..{tl.joint[:, 0].max():.0f} deg, "
                  f"side {self.knee.side}"]
+        lines += [f"  note:        {n}" for n in self.notes]
         for b in BONES:
             v = self.knee.volumes[b]
             lines.append(f"  {b:6s}       volume {v.shape} @ {v.spacing_mm[0]:.2f} mm, "
                          f"mesh {len(self.knee.meshes[b].faces)} triangles")
-        lines.append(f"  truth:       {self.out_dir / 'truth'} (femur.tra, tibia.tra, kinematics.csv, "
-                     f"timeline.csv, ligaments.csv, shape.toml)")
+        truth = self.out_dir / "truth"
+        names = [f.name for f in self.files if f.parent == truth]
+        lines.append(f"  truth:       {truth} ({', '.join(names)})")
         lines.append(f"  init:        {self.out_dir / 'init'} (femur.tra, tibia.tra: instant 0 only)")
         return "\n".join(lines)
 
@@ -160,6 +174,36 @@ def _shape_toml(knee: Knee, views: str, profile: str, seed: int, voxel_size_mm: 
     return "\n".join(out) + "\n"
 
 
+def _mesh_shape_toml(knee, views: str, profile: str, seed: int, voxel_size_mm: float,
+                     T_model_from_acs: dict) -> str:
+    """truth/shape.toml of a knee built from meshes: sources, CT model, frames, start pose."""
+    from core.phantom.motion import Motion as _M
+    out = ["# Phantom knee from real bone meshes (core.phantom.mesh_knee); model frame = the input mesh frame",
+           'kind = "meshes"', f"side = {_toml_str(knee.side)}", f"views = {_toml_str(views)}",
+           f"motion = {_toml_str(profile)}", f"seed = {int(seed)}", f"voxel_size_mm = {float(voxel_size_mm)!r}",
+           "ligaments = " + _toml_str(
+               "none written: real meshes have no analytic attachments (transfer a template's with "
+               "core.knee.ligaments.transfer_endpoints)"),
+           "notes = " + _toml_val([str(n) for n in knee.notes]), "", "[sources]"]
+    out += [f"{b} = {_toml_str(p)}" for b, p in knee.sources.items()]
+    out += ["", "[ct]"] + [f"{k} = {_toml_val(v)}" for k, v in knee.params.items()]
+    out += ["", "[start_pose]", "# Grood-Suntay coordinates of the meshes' own relative pose (instant 0 of the motion)"]
+    out += [f"{k} = {float(v)!r}" for k, v in zip(_M.JOINT_COLUMNS, knee.joint_ct)]
+    out += ["", "[anatomical_frames]",
+            "# T_model_from_anatomical (row-major 4x4) per bone: the automatic ACS in the trial's model (mesh) frame"]
+    for b, T in T_model_from_acs.items():
+        out.append(f"{b} = {_toml_val(np.asarray(T).reshape(-1).tolist())}")
+    return "\n".join(out) + "\n"
+
+
+def _imaging_toml(realism, opts: dict) -> str:
+    out = ["# Image-formation options of the simulated radiographs (core.phantom.xray.simulate_radiograph)",
+           f"realism = {_toml_val(float(realism)) if realism is not None else _toml_str('default')}", "",
+           "[options]"]
+    out += [f"{k} = {_toml_val(list(v) if isinstance(v, tuple) else v)}" for k, v in sorted(opts.items())]
+    return "\n".join(out) + "\n"
+
+
 def _check_out_dir(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
@@ -169,9 +213,11 @@ def _check_out_dir(out: Path, overwrite: bool) -> None:
 
 def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int = 0,
                   image_size_px: int = 512, shape: KneeShape | None = None, motion: str = "flexion",
-                  voxel_size_mm: float = 0.8, side: str = "right", frame_rate_hz: float = 30.0,
+                  voxel_size_mm: float = 0.8, side: str | None = None, frame_rate_hz: float = 30.0,
                   init_offset_mm: float = 3.0, init_offset_deg: float = 3.0, overwrite: bool = False,
                   ct_frame: bool = True, contact: str = "prescribed", progress=None,
+                  bones_dir=None, bones: dict | None = None, bones_units: str = "auto",
+                  ct_options: dict | None = None, realism: float | None = None,
                   **xray_options) -> PhantomResult:
     """Generate and write a phantom trial (layout: module docstring).
 
@@ -190,12 +236,22 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         compartments keep their extension gap: weight-bearing contact, see
         :mod:`core.phantom.contact`).
     voxel_size_mm : CT voxel size.
-    side : 'right' | 'left'.
+    side : 'right' | 'left' (default right; for meshes: from the ``_r`` / ``_l``
+        tokens of the file names, else right).
+    bones_dir : a folder (or a path prefix ``DIR/NAME_``) of femur / tibia
+        (+ fibula, patella) meshes in one frame (:func:`core.phantom.mesh_knee.find_bone_files`);
+        builds the knee from them instead of the procedural shapes.
+    bones : bone -> path or Trimesh, the explicit form (overrides ``bones_dir`` entries).
+    bones_units : 'mm' | 'm' | 'auto' (metres detected from the extent).
+    ct_options : keyword arguments of :func:`core.phantom.mesh_knee.make_mesh_knee`
+        (``supersample``, ``cortical_thickness_mm``, ``cortical_hu``, ``acs``, ...).
+    realism : image-formation preset level 0..3 (:func:`core.phantom.xray.realism_options`;
+        1 = the defaults); ``xray_options`` override single knobs.
     frame_rate_hz : per camera.
     init_offset_mm, init_offset_deg : the initial guess at instant 0 is the truth
         moved by exactly this translation (random direction) and rotated by
         exactly this angle (random axis) about the bone's volume centre.
-    ct_frame : write both bones in one shared CT scanner frame (as a real CT of
+    ct_frame : (procedural knee) write both bones in one shared CT scanner frame (as a real CT of
         the knee: supine LPS-like axes, the bones at their extended relative
         pose), so the model frames are not the anatomical frames; the truth
         ``T_model_from_acs`` per bone goes to ``truth/shape.toml``. False keeps
@@ -223,14 +279,38 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     say = progress or (lambda s: None)
     n_frames = int(n_frames)
     rng = np.random.default_rng(seed)
-    shape = shape or KneeShape()
-    say("building the knee")
-    knee = make_knee(shape, voxel_size_mm, side=side, seed=int(rng.integers(2 ** 31)))
+    from_meshes = bones_dir is not None or bones is not None
+    opts = realism_options(realism) if realism is not None else {}
+    opts.update(xray_options)
+    if from_meshes:
+        from core.phantom.mesh_knee import find_bone_files, make_mesh_knee
+        if shape is not None:
+            raise InputError("give either a shape (procedural knee) or bone meshes, not both")
+        if contact != "prescribed":
+            raise InputError("contact 'seated' needs the procedural knee (its analytic surfaces)")
+        mapping = dict(find_bone_files(bones_dir, side)) if bones_dir is not None else {}
+        mapping.update(bones or {})
+        say("building the knee from meshes")
+        knee = make_mesh_knee(mapping, voxel_size_mm, side=side, seed=int(rng.integers(2 ** 31)),
+                              units=bones_units, progress=say, **(ct_options or {}))
+        side = knee.side
+        neutral = float(knee.joint_ct[4])
+        offset = np.array(knee.joint_ct, float)
+        offset[4] = 0.0
+    else:
+        side = side or "right"
+        shape = shape or KneeShape()
+        say("building the knee")
+        knee = make_knee(shape, voxel_size_mm, side=side, seed=int(rng.integers(2 ** 31)))
+        neutral, offset = neutral_proximal_mm(shape), None
     setup = make_setup(views, image_size_px=image_size_px, frame_rate_hz=frame_rate_hz)
+    if opts.get("focal_spot_mm", 0.0) > 0:
+        opts.setdefault("detector_distance_mm", setup.detector_distance_mm)
     tl = build_timeline([(c.name, n_frames, setup.frame_rate_hz[i], setup.first_frame_time_s[i])
                          for i, c in enumerate(setup.cameras)])
     mot = make_motion(tl.times_s, profile=motion, side=side,
-                      neutral_proximal_mm=neutral_proximal_mm(shape), seed=int(rng.integers(2 ** 31)))
+                      neutral_proximal_mm=neutral, seed=int(rng.integers(2 ** 31)), joint_offset=offset)
+    patella = from_meshes and "patella" in knee.volumes
     if contact == "seated":
         say("seating the condyles")
         mot = seat_condyles(mot, knee)
@@ -254,14 +334,21 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         for n in range(n_frames):
             i = tl.instant_of(cam.name, n)
             say(f"{cam.name} frame {n + 1}/{n_frames}")
-            img = simulate_radiograph(knee, {b: mot.poses[b][i] for b in BONES}, cam, rng, **xray_options)
+            poses_i = {b: mot.poses[b][i] for b in BONES}
+            if patella:
+                poses_i["patella"] = mot.T_world_from_femur[i] @ knee.patella_pose_in_femur(
+                    mot.joint[i, 0] - knee.joint_ct[0])
+            img = simulate_radiograph(knee, poses_i, cam, rng, **opts)
             p = fdir / f"frame_{n:04d}.png"
             with atomic_path(p, suffix=".png", overwrite=ow) as tmp:
                 if not cv2.imwrite(str(tmp), img):
                     raise OSError(f"{p}: could not write PNG")
             wrote(p)
     # model (CT) frames: T_model_from_acs per bone
-    T_model_from_acs = ct_frames(knee, shape, side) if ct_frame else {b: np.eye(4) for b in BONES}
+    if from_meshes:
+        T_model_from_acs = {b: knee.T_mesh_from_acs[b] for b in BONES}
+    else:
+        T_model_from_acs = ct_frames(knee, shape, side) if ct_frame else {b: np.eye(4) for b in BONES}
     T_acs_from_model = {b: np.linalg.inv(T_model_from_acs[b]) for b in BONES}
     truth_poses = {b: mot.poses[b] @ T_acs_from_model[b] for b in BONES}
     # volumes, meshes
@@ -300,18 +387,45 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     p = truth / "timeline.csv"
     atomic_write_text(p, "\n".join(rows) + "\n", overwrite=ow)
     wrote(p)
-    rows = ["ligament,bone,x_mm,y_mm,z_mm"]
-    for name, (pf, pt) in knee.ligaments.items():
-        pf = T_model_from_acs["femur"][:3, :3] @ pf + T_model_from_acs["femur"][:3, 3]
-        pt = T_model_from_acs["tibia"][:3, :3] @ pt + T_model_from_acs["tibia"][:3, 3]
-        rows.append(f"{name},femur," + ",".join(f"{x:.4f}" for x in pf))
-        rows.append(f"{name},tibia," + ",".join(f"{x:.4f}" for x in pt))
-    p = truth / "ligaments.csv"
-    atomic_write_text(p, "\n".join(rows) + "\n", overwrite=ow)
-    wrote(p)
+    if not from_meshes:
+        rows = ["ligament,bone,x_mm,y_mm,z_mm"]
+        for name, (pf, pt) in knee.ligaments.items():
+            pf = T_model_from_acs["femur"][:3, :3] @ pf + T_model_from_acs["femur"][:3, 3]
+            pt = T_model_from_acs["tibia"][:3, :3] @ pt + T_model_from_acs["tibia"][:3, 3]
+            rows.append(f"{name},femur," + ",".join(f"{x:.4f}" for x in pf))
+            rows.append(f"{name},tibia," + ",".join(f"{x:.4f}" for x in pt))
+        p = truth / "ligaments.csv"
+        atomic_write_text(p, "\n".join(rows) + "\n", overwrite=ow)
+        wrote(p)
     p = truth / "shape.toml"
-    atomic_write_text(p, _shape_toml(knee, views, motion, seed, voxel_size_mm, T_model_from_acs), overwrite=ow)
+    text = (_mesh_shape_toml(knee, views, motion, seed, voxel_size_mm, T_model_from_acs) if from_meshes
+            else _shape_toml(knee, views, motion, seed, voxel_size_mm, T_model_from_acs))
+    atomic_write_text(p, text, overwrite=ow)
     wrote(p)
+    if from_meshes or realism is not None or xray_options:
+        p = truth / "imaging.toml"
+        atomic_write_text(p, _imaging_toml(realism, opts), overwrite=ow)
+        wrote(p)
+    if patella:
+        # the rendered patella: volume, mesh (input mesh frame) and its true poses
+        T_m = knee.T_mesh_from_acs["patella"]
+        v = knee.volumes["patella"]
+        img = nib.Nifti1Image(np.rint(v.voxels_hu).astype(np.int16), T_m @ v.T_model_from_voxel)
+        img.header.set_xyzt_units("mm", "sec")
+        p = truth / "patella.nii.gz"
+        with atomic_path(p, suffix=".nii.gz", overwrite=ow) as tmp:
+            nib.save(img, str(tmp))
+        wrote(p)
+        p = truth / "patella.stl"
+        with atomic_path(p, suffix=".stl", overwrite=ow) as tmp:
+            knee.meshes["patella"].copy().apply_transform(T_m).export(str(tmp), file_type="stl")
+        wrote(p)
+        T_inv = np.linalg.inv(T_m)
+        P = np.stack([mot.T_world_from_femur[i] @ knee.patella_pose_in_femur(mot.joint[i, 0] - knee.joint_ct[0])
+                      @ T_inv for i in range(len(mot))])
+        p = truth / "patella.tra"
+        write_tra(p, P, overwrite=ow)
+        wrote(p)
     # initial guesses: instant 0 only
     init_poses = {}
     for b in BONES:
@@ -325,5 +439,6 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         write_tra(p, P, overwrite=ow)
         wrote(p)
     res = PhantomResult(out.resolve(), trial_toml.resolve(), knee, mot, setup, init_poses, files,
-                        time.perf_counter() - t_start, T_model_from_acs)
+                        time.perf_counter() - t_start, T_model_from_acs,
+                        list(getattr(knee, "notes", [])), dict(opts))
     return res

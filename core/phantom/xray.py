@@ -16,6 +16,19 @@ Deliberately *not* the registration's DRR (no inverse crime):
 * display: log-domain window (air white, the leg grey, bone dark), gamma, an
   optional circular image-intensifier field (black outside), 8-bit.
 
+Image-formation knobs (:func:`simulate_radiograph`; defaults = realism 1):
+focal-spot blur (``focal_spot_mm``, FWHM of the source, magnified by
+``(SID - SOD) / SOD``), detector blur (``blur_px`` sigma in image pixels, or
+``blur_mm`` sigma in mm in the plane of the knee), display curve
+(``display`` 'log' | 'linear', ``window_percentiles``, ``gamma``),
+``scatter_fraction``, noise (``photons``, ``read_noise_gray``), the
+intensifier field (``fov_diameter``, fraction of the image width), the
+soft-tissue envelope (``soft_tissue_density``, ``soft_tissue_scale``) and the
+heel effect. :func:`realism_options` maps a realism level 0..3 to them
+(:data:`REALISM_PRESETS`; levels in between are interpolated linearly):
+0 = bones only, sharp, noise-free, no field circle; 1 = the defaults; 2, 3 =
+more blur, scatter, noise, a thicker leg and a smaller field.
+
 Frames: poses are ``T_world_from_model`` (4, 4) per bone, the camera maps world
 to pixels (:class:`core.geometry.camera.Camera`); images are (H, W), row 0 at the top.
 """
@@ -29,7 +42,7 @@ from scipy.ndimage import gaussian_filter
 from core.geometry.camera import Camera
 from core.geometry.volume import MU_WATER_PER_MM, hu_to_mu_per_mm
 
-__all__ = ["simulate_radiograph", "line_integrals", "MU_SOFT_PER_MM"]
+__all__ = ["simulate_radiograph", "line_integrals", "MU_SOFT_PER_MM", "REALISM_PRESETS", "realism_options"]
 
 MU_SOFT_PER_MM = 0.95 * MU_WATER_PER_MM
 
@@ -241,7 +254,13 @@ def _inv(T):
     return out
 
 
-def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia):
+def _knee_scale(knee) -> float:
+    """Size factor of the soft-tissue envelope: the procedural shape's scale, or a mesh knee's estimate."""
+    s = getattr(knee, "soft_tissue_scale", None)
+    return float(s) if s is not None else knee.shape.scale
+
+
+def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia, size: float = 1.0):
     """Soft-tissue envelope (mm, scaled with the knee) for one pair of poses.
 
     A knee sphere of radius ``R_thigh`` centred on the femur-frame point
@@ -249,10 +268,12 @@ def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia):
     axis along femoral y through the sphere centre) for femoral y >= 0, the shank
     cylinder (radius R_shank < R_thigh, axis along tibial y through the sphere
     centre) below it. Both cylinders end in the sphere's equatorial planes, so
-    the envelope has no step edges.
+    the envelope has no step edges. ``size`` scales both radii (a thicker leg).
     """
-    s = knee.shape.scale
+    s = _knee_scale(knee)
     r_thigh, r_shank = 60.0 * s, 52.0 * s
+    if size != 1.0:
+        r_thigh, r_shank = r_thigh * size, r_shank * size
     c_f = np.array([-4.0 * s, 0.0, 0.0])
     c_w = T_world_from_femur[:3, :3] @ c_f + T_world_from_femur[:3, 3]
     Tt_inv = _inv(T_world_from_tibia)
@@ -263,8 +284,13 @@ def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia):
 
 
 def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, *,
-                   supersample: int = 2, step_mm: float = 0.4, soft_tissue: bool = True) -> np.ndarray:
+                   supersample: int = 2, step_mm: float = 0.4, soft_tissue: bool = True,
+                   soft_tissue_density: float = 1.0, soft_tissue_scale: float = 1.0) -> np.ndarray:
     """Total attenuation ``sum mu L`` (dimensionless) per sub-pixel ray.
+
+    ``poses`` may hold any bones of ``knee.volumes`` (e.g. a mesh knee's patella);
+    the soft tissue (attenuation x ``soft_tissue_density``, radii x
+    ``soft_tissue_scale``) needs the femur and the tibia.
 
     Returns
     -------
@@ -290,36 +316,98 @@ def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, 
         margin = 2.0 * float(np.max(vol.spacing_mm)) + 1.0
         _march_bone(np.ascontiguousarray(mu), np.ascontiguousarray(dist, dtype=np.float32), margin, Tvw, S,
                     Kinv, Rt, ss, float(step_mm), jitter, out)
-    if soft_tissue and "femur" in poses and "tibia" in poses:
+    if soft_tissue and soft_tissue_density > 0 and "femur" in poses and "tibia" in poses:
         L = np.zeros((Hs, Ws))
         Tf, Tt = poses["femur"], poses["tibia"]
-        thigh, shank, p_knee, kr = _soft_geometry(knee, Tf, Tt)
+        thigh, shank, p_knee, kr = _soft_geometry(knee, Tf, Tt, float(soft_tissue_scale))
         _soft_tissue(S, Kinv, Rt, ss, _inv(Tf), _inv(Tt), thigh, shank, p_knee, kr, L)
-        out += MU_SOFT_PER_MM * L
+        mu_soft = MU_SOFT_PER_MM if soft_tissue_density == 1.0 else MU_SOFT_PER_MM * float(soft_tissue_density)
+        out += mu_soft * L
     return out
+
+
+#: Image-formation presets per realism level (keyword arguments of :func:`simulate_radiograph`,
+#: with ``noise_level`` n standing for ``photons = 4000 / n**2``, ``read_noise_gray = n``).
+REALISM_PRESETS = {
+    0: dict(soft_tissue_density=0.0, soft_tissue_scale=1.0, blur_px=0.0, focal_spot_mm=0.0,
+            scatter_fraction=0.0, heel=0.0, noise_level=0.0, fov_diameter=1.5),
+    1: dict(soft_tissue_density=1.0, soft_tissue_scale=1.0, blur_px=0.7, focal_spot_mm=0.0,
+            scatter_fraction=0.06, heel=0.08, noise_level=1.0, fov_diameter=0.96),
+    2: dict(soft_tissue_density=1.0, soft_tissue_scale=1.1, blur_px=1.0, focal_spot_mm=0.8,
+            scatter_fraction=0.12, heel=0.10, noise_level=1.4, fov_diameter=0.90),
+    3: dict(soft_tissue_density=1.05, soft_tissue_scale=1.2, blur_px=1.3, focal_spot_mm=1.2,
+            scatter_fraction=0.2, heel=0.12, noise_level=2.0, fov_diameter=0.84),
+}
+
+
+def realism_options(level: float) -> dict:
+    """Keyword arguments of :func:`simulate_radiograph` for a realism level in [0, 3].
+
+    Integer levels are :data:`REALISM_PRESETS`; levels in between interpolate
+    every knob linearly. Level 1 gives exactly the defaults.
+    """
+    x = float(level)
+    if not 0.0 <= x <= 3.0:
+        raise ValueError(f"realism must be in 0..3, got {level}")
+    k = min(int(np.floor(x)), 2)
+    t = x - k
+    a, b = REALISM_PRESETS[k], REALISM_PRESETS[k + 1]
+    p = {key: (a[key] if t == 0.0 else b[key] if t == 1.0 else a[key] + (b[key] - a[key]) * t) for key in a}
+    n = p.pop("noise_level")
+    out = dict(p)
+    out["noise"] = n > 0
+    if n > 0:
+        out["photons"] = 4000.0 if n == 1.0 else 4000.0 / (n * n)
+        out["read_noise_gray"] = 1.0 * n
+    out["soft_tissue"] = p["soft_tissue_density"] > 0
+    out["fov_circle"] = p["fov_diameter"] < np.sqrt(2.0)
+    return out
+
+
+def _depth_mm(camera: Camera, poses: dict) -> float:
+    """Source-to-object distance (mm) along the optical axis: the femur's (or first bone's) origin."""
+    T = poses.get("femur", next(iter(poses.values())))
+    return float(camera.to_cam(np.asarray(T, float)[:3, 3][None])[0, 2])
 
 
 def simulate_radiograph(knee, poses: dict, camera: Camera, rng: np.random.Generator, *,
                         supersample: int = 2, step_mm: float = 0.4, soft_tissue: bool = True,
                         photons: float = 4000.0, scatter_fraction: float = 0.06, heel: float = 0.08,
                         blur_px: float = 0.7, read_noise_gray: float = 1.0, noise: bool = True,
-                        fov_circle: bool = True, gamma: float = 0.7) -> np.ndarray:
+                        fov_circle: bool = True, gamma: float = 0.7, focal_spot_mm: float = 0.0,
+                        detector_distance_mm: float | None = None, blur_mm: float | None = None,
+                        display: str = "log", window_percentiles=(1.0, 99.9), fov_diameter: float = 0.96,
+                        soft_tissue_density: float = 1.0, soft_tissue_scale: float = 1.0) -> np.ndarray:
     """Simulated 8-bit fluoroscopy frame, bone dark on a bright background.
 
     Parameters
     ----------
-    knee : :class:`core.phantom.shapes.Knee`.
+    knee : :class:`core.phantom.shapes.Knee` (or :class:`core.phantom.mesh_knee.MeshKnee`).
     poses : bone -> (4, 4) ``T_world_from_model``.
     camera : the view.
     rng : random generator (jitter and noise).
     supersample : rays per pixel along each axis.
     step_mm : ray-marching step.
-    soft_tissue : add the soft-tissue envelope.
+    soft_tissue : add the soft-tissue envelope; ``soft_tissue_density`` multiplies
+        its attenuation (0 = none), ``soft_tissue_scale`` its radii.
     photons : quanta per pixel in air (Poisson noise); ``noise=False`` disables noise.
-    scatter_fraction, heel : scatter (low-pass) fraction; heel-effect intensity gradient along v.
-    blur_px : Gaussian blur sigma in pixels.
-    fov_circle : black outside a centred circle of diameter 0.96 W.
-    gamma : display gamma of the log-domain window.
+    read_noise_gray : Gaussian read noise, sd in gray levels (of 255).
+    scatter_fraction, heel : scatter (low-pass, sigma W/10) fraction of the primary;
+        heel-effect intensity gradient along v.
+    blur_px : detector blur, Gaussian sigma in image pixels.
+    blur_mm : if given, the detector blur sigma in mm in the plane of the knee
+        (``blur_px = blur_mm * f_px / SOD``), overriding ``blur_px``.
+    focal_spot_mm : focal-spot size (FWHM, mm); its penumbra at the detector is
+        ``focal_spot_mm * (SID - SOD) / SOD``, a Gaussian of sigma FWHM / 2.355 in
+        detector mm, converted to pixels by ``f_px / SID`` and added in quadrature to
+        the detector blur. SOD = source-to-femur distance along the optical axis.
+    detector_distance_mm : SID (default SOD + 300 mm), used by the focal-spot blur only.
+    display : 'log' (window on -log I, the default) or 'linear' (window on I).
+    window_percentiles : (lo, hi) percentiles inside the field mapped to white / black
+        (hi x 1.05 for 'log').
+    gamma : display gamma of the window.
+    fov_circle : black outside a centred circle of diameter ``fov_diameter`` x W
+        (image-intensifier field).
 
     Returns
     -------
@@ -327,7 +415,10 @@ def simulate_radiograph(knee, poses: dict, camera: Camera, rng: np.random.Genera
     """
     H, W = camera.height_px, camera.width_px
     ss = int(supersample)
-    p = line_integrals(knee, poses, camera, rng, supersample=ss, step_mm=step_mm, soft_tissue=soft_tissue)
+    if display not in ("log", "linear"):
+        raise ValueError(f"display must be 'log' or 'linear', got {display!r}")
+    p = line_integrals(knee, poses, camera, rng, supersample=ss, step_mm=step_mm, soft_tissue=soft_tissue,
+                       soft_tissue_density=soft_tissue_density, soft_tissue_scale=soft_tissue_scale)
     I = np.exp(-p)
     I = I.reshape(H, ss, W, ss).mean(axis=(1, 3))
     v = (np.arange(H) + 0.5) / H - 0.5
@@ -338,22 +429,40 @@ def simulate_radiograph(knee, poses: dict, camera: Camera, rng: np.random.Genera
         small = cv2.resize(I, (max(W // f, 1), max(H // f, 1)), interpolation=cv2.INTER_AREA)
         small = gaussian_filter(small, sigma=W / 10.0 / f, mode="nearest")
         I = I + scatter_fraction * cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
-    if blur_px > 0:
-        I = cv2.GaussianBlur(I, (0, 0), sigmaX=blur_px, borderType=cv2.BORDER_REPLICATE)
+    sigma_px = float(blur_px)
+    if blur_mm is not None or focal_spot_mm > 0:
+        sod = _depth_mm(camera, poses)
+        f_px = float(camera.K[0, 0])
+        if blur_mm is not None:
+            sigma_px = float(blur_mm) * f_px / sod
+        if focal_spot_mm > 0:
+            sid = float(detector_distance_mm) if detector_distance_mm is not None else sod + 300.0
+            s_focal = float(focal_spot_mm) / 2.355 * (sid - sod) / sod * f_px / sid
+            sigma_px = float(np.hypot(sigma_px, s_focal))
+    if sigma_px > 0:
+        I = cv2.GaussianBlur(I, (0, 0), sigmaX=sigma_px, borderType=cv2.BORDER_REPLICATE)
     if noise and photons > 0:
         I = rng.poisson(np.maximum(I, 0) * photons) / float(photons)
-    pm = -np.log(np.maximum(I, 0.5 / max(photons, 1.0)))
     yy, xx = np.mgrid[0:H, 0:W]
     r = np.hypot(xx - (W - 1) / 2.0, yy - (H - 1) / 2.0)
-    inside = r <= 0.48 * W if fov_circle else np.ones((H, W), bool)
-    ref = pm[inside]
-    lo = float(np.percentile(ref, 1.0))
-    hi = float(np.percentile(ref, 99.9)) * 1.05
-    x = np.clip((pm - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    r_fov = 0.48 * W if fov_diameter == 0.96 else 0.5 * float(fov_diameter) * W
+    inside = r <= r_fov if fov_circle else np.ones((H, W), bool)
+    p_lo, p_hi = (float(q) for q in window_percentiles)
+    if display == "log":
+        pm = -np.log(np.maximum(I, 0.5 / max(photons, 1.0)))
+        ref = pm[inside]
+        lo = float(np.percentile(ref, p_lo))
+        hi = float(np.percentile(ref, p_hi)) * 1.05
+        x = np.clip((pm - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    else:
+        ref = I[inside]
+        bright = float(np.percentile(ref, 100.0 - p_lo))
+        dark = float(np.percentile(ref, 100.0 - p_hi))
+        x = np.clip((bright - I) / max(bright - dark, 1e-6), 0.0, 1.0)
     g = 255.0 * (1.0 - x) ** gamma
     if noise and read_noise_gray > 0:
         g += rng.normal(0.0, read_noise_gray, g.shape)
     if fov_circle:
-        edge = np.clip((0.48 * W - r) / 1.5 + 0.5, 0.0, 1.0)
+        edge = np.clip((r_fov - r) / 1.5 + 0.5, 0.0, 1.0)
         g *= edge
     return np.clip(np.rint(g), 0, 255).astype(np.uint8)
