@@ -40,13 +40,19 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from core.geometry import transforms as tf
-from core.render.drr import combined_bbox, render_drr
 from core.errors import InputError
+from core.geometry import transforms as tf
+from core.knee.kinematics import joint_from_relative_pose, relative_acs_pose
+from core.knee.model import (contact_shifts, ligament_lengths_2d_mm, ligament_lengths_mm,
+                             predict_ligament_lengths_mm)
+from core.registration.costs import gauss_newton_steps
+from core.registration.increment import PoseIncrement, viewing_ray_cam
 from core.registration.optimize import brent_scalar, least_squares_fd, minimize
-from core.registration.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
 from core.registration.settings import MbmbtConfig
-from core.registration.tracking import common_keyframes, gauss_newton_steps, profile_peak
+from core.registration.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
+from core.registration.stages import profile_peak
+from core.registration.tracking import common_keyframes
+from core.render.drr import combined_bbox, render_drr
 
 __all__ = ["hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt", "MbmbtProgress", "MbmbtResult",
            "step1_tracking_config"]
@@ -74,35 +80,42 @@ class KneeTerms:
     """
 
     def __init__(self, model):
-        from core.knee import model as km
         self.model = model
-        self._km = km
         self.ligaments = list(model.ligaments)
         self.compartments = ["medial", "lateral"]
 
     def lengths(self, T_femur_from_tibia: np.ndarray) -> np.ndarray:
-        L = self._km.ligament_lengths_mm(self.model, T_femur_from_tibia)
+        """(n_l,) 3D ligament lengths, mm."""
+        L = ligament_lengths_mm(self.model, T_femur_from_tibia)
         return np.array([float(np.asarray(L[n]).reshape(-1)[0]) for n in self.ligaments])
 
     def lengths_2d(self, T_femur_from_tibia: np.ndarray) -> np.ndarray:
-        L = self._km.ligament_lengths_2d_mm(self.model, T_femur_from_tibia)
+        """(n_l,) ligament lengths projected on the mid-sagittal plane, mm."""
+        L = ligament_lengths_2d_mm(self.model, T_femur_from_tibia)
         return np.array([float(np.asarray(L[n]).reshape(-1)[0]) for n in self.ligaments])
 
     def terms(self, T_femur_from_tibia: np.ndarray):
+        """(L3D (n_l,), S (n_c,), S_V (n_c,)), mm: ligament lengths, contact shifts, vertical contact shifts."""
         L = self.lengths(T_femur_from_tibia)
-        cs = self._km.contact_shifts(self.model, T_femur_from_tibia)
+        cs = contact_shifts(self.model, T_femur_from_tibia)
         S = np.array([float(np.asarray(cs[c][0]).reshape(-1)[0]) for c in self.compartments])
         SV = np.array([float(np.asarray(cs[c][1]).reshape(-1)[0]) for c in self.compartments])
         return L, S, SV
 
     def flexion_deg(self, T_femur_from_tibia: np.ndarray) -> float:
-        from core.knee.kinematics import joint_from_relative_pose, relative_acs_pose
-        T = relative_acs_pose(T_femur_from_tibia, self.model.T_femur_from_acs, self.model.T_tibia_from_acs)
-        return float(np.asarray(joint_from_relative_pose(T, self.model.side).flexion_deg).reshape(-1)[0])
+        """Grood-Suntay flexion (deg) of a relative pose."""
+        T_facs_from_tacs = relative_acs_pose(T_femur_from_tibia, self.model.T_femur_from_acs,
+                                             self.model.T_tibia_from_acs)
+        J = joint_from_relative_pose(T_facs_from_tacs, self.model.side)
+        return float(np.asarray(J.flexion_deg).reshape(-1)[0])
 
 
 class MultibodyRegistrar:
     """Steps 2 and 3 of MbMBT for one single-plane trial.
+
+    Poses are searched as increments (:class:`core.registration.increment.PoseIncrement`)
+    of each bone about its centre in the camera's axes: femur ``x[:6]``, tibia
+    the next 5 (step 2: all but its translation along the optical axis) or 6 (step 3).
 
     Parameters
     ----------
@@ -114,152 +127,168 @@ class MultibodyRegistrar:
 
     def __init__(self, tracker, terms: KneeTerms, params: MbmbtConfig):
         self.tracker = tracker
+        self.images = tracker.images
         self.terms = terms
         self.params = params
         self.bones = [tracker.drr_bones["femur"], tracker.drr_bones["tibia"]]
 
     # --- shared pieces ---------------------------------------------------------
-    def _setup(self, index: int, Tf0: np.ndarray, Tt0: np.ndarray):
-        tr = self.tracker
-        views = tr.views_at(index)
+    def _setup(self, index: int, T_world_from_femur_init: np.ndarray, T_world_from_tibia_init: np.ndarray):
+        """(level camera, fixed image, roi, femur increment, tibia increment) at the steps' ``scale``.
+
+        The roi is the union of the bones' projected boxes at the initial poses,
+        grown by the margin and the search range.
+        """
+        images = self.images
+        views = images.views_at(index)
         if len(views) != 1:
             raise InputError(f"instant {index}: MbMBT needs exactly one view, got {len(views)}")
-        cam_full = tr.trial.camera(views[0])
+        view = views[0]
+        cam_full = images.trial.camera(view)
         s = self.params.scale
-        cam = cam_full if s == 1.0 else cam_full.scaled(s)
-        fixed = tr.fixed_image(views[0], index, s)
-        pad = int(round((tr.config.roi_margin_px + 2 * self.params.search_translation_mm
+        cam = images.camera(view, s)
+        fixed = images.fixed_image(view, index, s)
+        pad = int(round((self.tracker.config.roi_margin_px + 2 * self.params.search_translation_mm
                          * cam_full.focal_length_px[0] / max(np.linalg.norm(cam_full.source_world_mm), 1.0)) * s)) + 2
-        roi = combined_bbox(self.bones, [Tf0, Tt0], cam, margin_px=pad)
+        roi = combined_bbox(self.bones, [T_world_from_femur_init, T_world_from_tibia_init], cam, margin_px=pad)
         if roi is None:
             raise InputError(f"instant {index}: femur and tibia project outside the image")
-        R_axes = cam_full.R.T
-        cf = tf.apply(Tf0, self.bones[0].centre_model_mm)
-        ct = tf.apply(Tt0, self.bones[1].centre_model_mm)
-        return cam, fixed, roi, R_axes, cf, ct
+        inc_femur = PoseIncrement.about_centre_of(T_world_from_femur_init, self.bones[0].centre_model_mm,
+                                                  cam_full, view)
+        inc_tibia = PoseIncrement.about_centre_of(T_world_from_tibia_init, self.bones[1].centre_model_mm,
+                                                  cam_full, view)
+        return cam, fixed, roi, inc_femur, inc_tibia
 
     def _combined_drr(self, cam, roi):
-        """``drr(Tf, Tt)``: the combined splatted DRR, each bone's image cached by its pose.
+        """``drr(T_world_from_femur, T_world_from_tibia)``: the combined splatted DRR, each bone's image cached.
 
         Finite-difference Jacobian columns move one bone at a time, so the
         other bone's DRR is reused (the sum is the same as rendering both).
         """
         caches = ({}, {})
 
-        def one(k, T):
-            key = T.tobytes()
+        def one(k, T_world_from_model):
+            key = T_world_from_model.tobytes()
             img = caches[k].get(key)
             if img is None:
                 if len(caches[k]) >= 16:
                     caches[k].clear()
-                img = render_drr([self.bones[k]], [T], cam, method="splat", roi=roi)
+                img = render_drr([self.bones[k]], [T_world_from_model], cam, method="splat", roi=roi)
                 caches[k][key] = img
             return img
 
-        def drr(Tf, Tt):
-            return one(0, np.ascontiguousarray(Tf, dtype=float)) + one(1, np.ascontiguousarray(Tt, dtype=float))
+        def drr(T_world_from_femur, T_world_from_tibia):
+            return (one(0, np.ascontiguousarray(T_world_from_femur, dtype=float))
+                    + one(1, np.ascontiguousarray(T_world_from_tibia, dtype=float)))
         return drr
 
     def _gc_residual(self, cam, fixed, roi):
-        """r(Tf, Tt) with ||r||^2 = 4 - 4 GC of the combined DRR (GC as in :meth:`_gc_sum` / 2)."""
+        """``r(T_world_from_femur, T_world_from_tibia)``, ``||r||^2 = 4 - 4 GC`` of the combined DRR (GC: mean NCC)."""
         fvec = gc_fixed_unit_vector(fixed, roi=roi)
         drr = self._combined_drr(cam, roi)
 
-        def r(Tf, Tt):
-            return gc_unit_vectors(fixed, drr(Tf, Tt), roi=roi, fixed_part=False)[0] - fvec
+        def r(T_world_from_femur, T_world_from_tibia):
+            moving = drr(T_world_from_femur, T_world_from_tibia)
+            return gc_unit_vectors(fixed, moving, roi=roi, fixed_part=False)[0] - fvec
         return r
 
-    def _gc_sum(self, cam, fixed, roi, Tf, Tt) -> float:
-        drr = render_drr(self.bones, [Tf, Tt], cam, method="splat", roi=roi)
+    def _gc_sum(self, cam, fixed, roi, T_world_from_femur, T_world_from_tibia) -> float:
+        """GC as the sum of the two gradient NCCs ([-2, 2]) of the combined splatted DRR."""
+        drr = render_drr(self.bones, [T_world_from_femur, T_world_from_tibia], cam, method="splat", roi=roi)
         return 2.0 * gradient_correlation(fixed, drr, roi=roi)
 
     # --- step 2 ------------------------------------------------------------------
-    def inner_tibial_z(self, Tf: np.ndarray, Tt_z0: np.ndarray, axis_world: np.ndarray,
+    def inner_tibial_z(self, T_world_from_femur: np.ndarray, T_world_from_tibia_z0: np.ndarray, axis_world: np.ndarray,
                        L_target: np.ndarray) -> tuple[float, float]:
         """Eq. (1): Brent search of the tibial translation along ``axis_world``.
 
-        ``Tt(z) = translate(z * axis_world) @ Tt_z0``. Returns (z_mm, cost_mm2).
+        ``T_world_from_tibia(z) = translate(z * axis_world) @ T_world_from_tibia_z0``.
+        Returns (z_mm, cost_mm2).
         """
-        T_f_inv = tf.invert(Tf)
-        base = T_f_inv @ Tt_z0
-        d = T_f_inv[:3, :3] @ axis_world
-        T = base.copy()
+        T_femur_from_world = tf.invert(T_world_from_femur)
+        T_femur_from_tibia_z0 = T_femur_from_world @ T_world_from_tibia_z0
+        axis_femur = T_femur_from_world[:3, :3] @ axis_world
+        T_femur_from_tibia = T_femur_from_tibia_z0.copy()
         terms = self.terms
 
-        def eq1(z: float) -> float:
-            T[:3, 3] = base[:3, 3] + z * d
-            L, S, _ = terms.terms(T)
+        def eq1(z_mm: float) -> float:
+            T_femur_from_tibia[:3, 3] = T_femur_from_tibia_z0[:3, 3] + z_mm * axis_femur
+            L, S, _ = terms.terms(T_femur_from_tibia)
             return float(np.sum((L - L_target) ** 2) + np.sum(S ** 2))
 
         r = self.params.brent_range_mm
         z, f, _ = brent_scalar(eq1, -r, r, xtol=self.params.brent_xtol_mm)
         return float(z), float(f)
 
-    def step2_instant(self, index: int, Tf1: np.ndarray, Tt1: np.ndarray, L_target: np.ndarray):
+    def step2_instant(self, index: int, T_world_from_femur_step1: np.ndarray, T_world_from_tibia_step1: np.ndarray,
+                      L_target: np.ndarray):
         """Two-level registration of one instant from the step-1 poses.
 
         Returns (T_world_from_femur, T_world_from_tibia, gc_sum).
         """
         p = self.params
-        cam, fixed, roi, R_axes, cf, ct = self._setup(index, Tf1, Tt1)
-        axis = R_axes[:, 2]
+        cam, fixed, roi, inc_femur, inc_tibia = self._setup(index, T_world_from_femur_step1, T_world_from_tibia_step1)
+        axis_world = inc_femur.R_world_from_axes[:, 2]
         lower, upper = p.box([range(6), [0, 1, 3, 4, 5]])
 
         def poses(x):
-            Tf = tf.perturb_about(Tf1, x[:6], cf, R_axes)
-            dt = np.array([x[6], x[7], 0.0, x[8], x[9], x[10]])
-            Tt0 = tf.perturb_about(Tt1, dt, ct, R_axes)
-            z, _ = self.inner_tibial_z(Tf, Tt0, axis, L_target)
-            Tt = Tt0.copy()
-            Tt[:3, 3] += z * axis
-            return Tf, Tt
+            T_world_from_femur = inc_femur.pose(x[:6])
+            delta_tibia = np.array([x[6], x[7], 0.0, x[8], x[9], x[10]])
+            T_world_from_tibia_z0 = inc_tibia.pose(delta_tibia)
+            z_mm, _ = self.inner_tibial_z(T_world_from_femur, T_world_from_tibia_z0, axis_world, L_target)
+            T_world_from_tibia = T_world_from_tibia_z0.copy()
+            T_world_from_tibia[:3, 3] += z_mm * axis_world
+            return T_world_from_femur, T_world_from_tibia
 
         if p.step2_optimizer == "lm":
             r = self._gc_residual(cam, fixed, roi)
-            h6 = gauss_newton_steps(cam, cf, roi, single_view=True)
+            h6 = gauss_newton_steps(cam, inc_femur.centre_world_mm, roi, single_view=True)
             h = np.concatenate([h6, h6[[0, 1, 3, 4, 5]]])
             res = least_squares_fd(lambda x: r(*poses(x)), np.zeros(11), lower, upper, h,
                                    max_evals=p.step2_max_evals, solver=p.lm_solver)
-            Tf, Tt = poses(res.x)
-            return Tf, Tt, self._gc_sum(cam, fixed, roi, Tf, Tt)
+            T_world_from_femur, T_world_from_tibia = poses(res.x)
+            return (T_world_from_femur, T_world_from_tibia,
+                    self._gc_sum(cam, fixed, roi, T_world_from_femur, T_world_from_tibia))
 
         def cost(x):
-            Tf, Tt = poses(x)
-            return -self._gc_sum(cam, fixed, roi, Tf, Tt)
+            return -self._gc_sum(cam, fixed, roi, *poses(x))
 
         res = minimize(cost, np.zeros(11), lower, upper, method=p.step2_optimizer,
                        seed=self.tracker.config.seed + 104729 + index, max_evals=p.step2_max_evals)
-        Tf, Tt = poses(res.x)
-        return Tf, Tt, -float(res.fun)
+        T_world_from_femur, T_world_from_tibia = poses(res.x)
+        return T_world_from_femur, T_world_from_tibia, -float(res.fun)
 
     # --- full-resolution depth of the pair --------------------------------------
-    def depth_profile(self, index: int, Tf: np.ndarray, Tt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def depth_profile(self, index: int, T_world_from_femur: np.ndarray,
+                      T_world_from_tibia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Both bones moved by one translation along the viewing ray through the knee.
 
         The combined splatted DRR is scored at full resolution every
         ``depth_scan_step_mm`` within +/- ``depth_scan_mm``; the pair goes to
-        the profile's peak (:func:`core.registration.tracking.profile_peak`). The relative
-        pose, hence the kinematics, is unchanged. Returns (Tf, Tt) in the world.
+        the profile's peak (:func:`core.registration.stages.profile_peak`). The relative
+        pose, hence the kinematics, is unchanged. Returns (T_world_from_femur, T_world_from_tibia).
         """
         p = self.params
-        tr = self.tracker
-        view = tr.views_at(index)[0]
-        cam = tr.trial.camera(view)
-        c = 0.5 * (tf.apply(Tf, self.bones[0].centre_model_mm) + tf.apply(Tt, self.bones[1].centre_model_mm))
-        if p.depth_scan_mm <= 0 or tr.pixel_mm(view, c, 1.0) > p.depth_max_pixel_mm:
-            return Tf, Tt
-        c_cam = cam.to_cam(c[None])[0]
-        ray_world = cam.R.T @ (c_cam / np.linalg.norm(c_cam))
-        step = max(float(p.depth_scan_step_mm), 1e-3)
-        offsets = np.arange(-float(p.depth_scan_mm), float(p.depth_scan_mm) + 0.5 * step, step)
-        fixed = tr.fixed_image(view, index, 1.0)
-        roi = combined_bbox(self.bones, [Tf, Tt], cam, margin_px=tr.config.roi_margin_px)
+        images = self.images
+        view = images.views_at(index)[0]
+        cam = images.trial.camera(view)
+        knee_world_mm = 0.5 * (tf.apply(T_world_from_femur, self.bones[0].centre_model_mm)
+                               + tf.apply(T_world_from_tibia, self.bones[1].centre_model_mm))
+        if p.depth_scan_mm <= 0 or images.pixel_mm(view, knee_world_mm, 1.0) > p.depth_max_pixel_mm:
+            return T_world_from_femur, T_world_from_tibia
+        ray_world = cam.R.T @ viewing_ray_cam(cam, knee_world_mm)
+        step_mm = max(float(p.depth_scan_step_mm), 1e-3)
+        offsets_mm = np.arange(-float(p.depth_scan_mm), float(p.depth_scan_mm) + 0.5 * step_mm, step_mm)
+        fixed = images.fixed_image(view, index, 1.0)
+        roi = combined_bbox(self.bones, [T_world_from_femur, T_world_from_tibia], cam,
+                            margin_px=self.tracker.config.roi_margin_px)
         if roi is None:
-            return Tf, Tt
-        shifted = [tf.translation_pose(o * ray_world) for o in offsets]
-        scores = np.array([self._gc_sum(cam, fixed, roi, D @ Tf, D @ Tt) for D in shifted])
-        D = tf.translation_pose(profile_peak(offsets, scores, step) * ray_world)
-        return D @ Tf, D @ Tt
+            return T_world_from_femur, T_world_from_tibia
+        # T_shift: (4, 4) a translation of both bones in the world frame (applied on the left)
+        scores = np.array([self._gc_sum(cam, fixed, roi, T_shift @ T_world_from_femur, T_shift @ T_world_from_tibia)
+                           for T_shift in (tf.translation_pose(o * ray_world) for o in offsets_mm)])
+        T_shift = tf.translation_pose(profile_peak(offsets_mm, scores, step_mm) * ray_world)
+        return T_shift @ T_world_from_femur, T_shift @ T_world_from_tibia
 
     # --- step 3 ------------------------------------------------------------------
     def model_residuals(self, T_femur_from_tibia: np.ndarray, F_lig: Sequence[Callable],
@@ -277,20 +306,26 @@ class MultibodyRegistrar:
         e = self.model_residuals(T_femur_from_tibia, F_lig, F_sv)
         return float(e @ e)
 
-    def step3_instant(self, index: int, Tf2: np.ndarray, Tt2: np.ndarray, F_lig, F_sv):
+    def step3_instant(self, index: int, T_world_from_femur_step2: np.ndarray, T_world_from_tibia_step2: np.ndarray,
+                      F_lig, F_sv):
         """12-DOF hybrid-objective registration of one instant from the step-2 poses.
 
         Returns (T_world_from_femur, T_world_from_tibia, objective).
         """
         p = self.params
-        cam, fixed, roi, R_axes, cf, ct = self._setup(index, Tf2, Tt2)
+        cam, fixed, roi, inc_femur, inc_tibia = self._setup(index, T_world_from_femur_step2, T_world_from_tibia_step2)
         n_terms = len(F_lig) + len(F_sv)
         lower, upper = p.box([range(6), range(6)])
         scale = np.array([1, 1, 1, 1, 1, 1.0] * 2) * 0.5  # step 3 refines around step 2
         lower, upper = lower * scale, upper * scale
 
         def poses(x):
-            return (tf.perturb_about(Tf2, x[:6], cf, R_axes), tf.perturb_about(Tt2, x[6:], ct, R_axes))
+            return inc_femur.pose(x[:6]), inc_tibia.pose(x[6:])
+
+        def objective(T_world_from_femur, T_world_from_tibia):
+            E = self.model_deviation(tf.invert(T_world_from_femur) @ T_world_from_tibia, F_lig, F_sv)
+            return hybrid_objective(self._gc_sum(cam, fixed, roi, T_world_from_femur, T_world_from_tibia), E,
+                                    n_terms, p.delta_mm)
 
         if p.step3_optimizer == "lm":
             # Eq. (2) as a sum of squares: (2 - 2 GC) = ||r||^2 / 2, and E / (E + K delta^2) is
@@ -299,56 +334,32 @@ class MultibodyRegistrar:
             K = n_terms * p.delta_mm ** 2
 
             def resid(x):
-                Tf, Tt = poses(x)
-                e = self.model_residuals(tf.invert(Tf) @ Tt, F_lig, F_sv)
+                T_world_from_femur, T_world_from_tibia = poses(x)
+                e = self.model_residuals(tf.invert(T_world_from_femur) @ T_world_from_tibia, F_lig, F_sv)
                 E = float(e @ e)
                 n = np.sqrt(E)
                 model = e * (np.sqrt(E / (E + K)) / n) if n > 0 else e
-                return np.concatenate([r(Tf, Tt) / np.sqrt(2.0), model])
+                return np.concatenate([r(T_world_from_femur, T_world_from_tibia) / np.sqrt(2.0), model])
 
-            h6 = gauss_newton_steps(cam, cf, roi, single_view=True)
+            h6 = gauss_newton_steps(cam, inc_femur.centre_world_mm, roi, single_view=True)
             res = least_squares_fd(resid, np.zeros(12), lower, upper, np.concatenate([h6, h6]),
                                    max_evals=p.step3_max_evals, solver=p.lm_solver)
-            Tf, Tt = poses(res.x)
-            E = self.model_deviation(tf.invert(Tf) @ Tt, F_lig, F_sv)
-            return Tf, Tt, hybrid_objective(self._gc_sum(cam, fixed, roi, Tf, Tt), E, n_terms, p.delta_mm)
+            T_world_from_femur, T_world_from_tibia = poses(res.x)
+            return T_world_from_femur, T_world_from_tibia, objective(T_world_from_femur, T_world_from_tibia)
 
-        def cost(x):
-            Tf, Tt = poses(x)
-            E = self.model_deviation(tf.invert(Tf) @ Tt, F_lig, F_sv)
-            return hybrid_objective(self._gc_sum(cam, fixed, roi, Tf, Tt), E, n_terms, p.delta_mm)
-
-        res = minimize(cost, np.zeros(12), lower, upper, method=p.step3_optimizer,
+        res = minimize(lambda x: objective(*poses(x)), np.zeros(12), lower, upper, method=p.step3_optimizer,
                        seed=self.tracker.config.seed + 1299709 + index, max_evals=p.step3_max_evals)
-        Tf, Tt = poses(res.x)
-        return Tf, Tt, float(res.fun)
+        T_world_from_femur, T_world_from_tibia = poses(res.x)
+        return T_world_from_femur, T_world_from_tibia, float(res.fun)
 
 
-def _joint_deltas(terms: KneeTerms, T_ft: np.ndarray, T_ft_ct: np.ndarray) -> np.ndarray:
-    """(N, 5) deviations [dFE, dAA, dIER, dAP, dPD] of joint coordinates from the CT pose."""
-    from core.knee.kinematics import joint_from_relative_pose, relative_acs_pose
-    m = terms.model
+def predict_target_lengths(terms: KneeTerms, ratio_model, T_femur_from_tibia_step1: np.ndarray) -> np.ndarray:
+    """Step 1 -> L3D targets (N, n_l): :func:`core.knee.model.predict_ligament_lengths_mm` as an array.
 
-    def jc(T):
-        J = joint_from_relative_pose(relative_acs_pose(T, m.T_femur_from_acs, m.T_tibia_from_acs), m.side)
-        return np.column_stack([np.atleast_1d(J.flexion_deg), np.atleast_1d(J.adduction_deg),
-                                np.atleast_1d(J.internal_rotation_deg), np.atleast_1d(J.anterior_mm),
-                                np.atleast_1d(J.proximal_mm)])
-
-    return jc(T_ft) - jc(T_ft_ct[None])
-
-
-def predict_target_lengths(terms: KneeTerms, ratio_model, T_ft_step1: np.ndarray) -> np.ndarray:
-    """Step 1 -> L3D targets (N, n_l): phi from the ratio model times L2D of the step-1 poses."""
-    m = terms.model
-    N = len(T_ft_step1)
-    L2 = np.array([terms.lengths_2d(T) for T in T_ft_step1])  # (N, n_l)
-    if ratio_model is None:  # constant phi_CT
-        phi = np.array([[m.phi_ct[n] for n in terms.ligaments]] * N)
-    else:
-        d = _joint_deltas(terms, T_ft_step1, m.T_femur_from_tibia_ct)
-        phi = np.column_stack([ratio_model.predict_phi(n, m.phi_ct[n], d) for n in terms.ligaments])
-    return phi * L2
+    ``ratio_model``: ``{ligament: RatioModel}``, or None for a constant phi_CT.
+    """
+    L = predict_ligament_lengths_mm(terms.model, ratio_model, T_femur_from_tibia_step1)
+    return np.column_stack([np.asarray(L[n], float).reshape(-1) for n in terms.ligaments])
 
 
 def step1_tracking_config(cfg, params: MbmbtConfig):

@@ -22,7 +22,7 @@ __all__ = ["REFERENCE_SIZE_PX", "LEVEL_OPTIMIZERS", "LevelConfig", "TrackingConf
 #: Image size (px) for which the configured pyramid scales hold.
 REFERENCE_SIZE_PX = 512
 
-#: Optimisers a stage can run (registry: :mod:`core.registration.tracking`).
+#: Optimisers a stage can run (registry: :data:`core.registration.stages.STAGES`).
 LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt")
 
 

@@ -203,7 +203,7 @@ def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: 
         secs = {b: np.full(n, np.nan) for b in bones}
         tracker = trackers.get(trial, bones, config.tracking) if trackers else Tracker(trial, bones, config.tracking)
         interrupted = False
-        gen = track_bones(tracker, init, instants, direction=direction)
+        gen = track_bones(tracker, init, instants, direction=direction, cancel=cancel)
         try:
             for r in gen:
                 for b in bones:
@@ -216,6 +216,7 @@ def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: 
             interrupted = True
         finally:
             gen.close()
+        interrupted = interrupted or (cancel is not None and cancel.is_set())   # also set within an instant
         yield RunResult(method, bones, instants, poses, scores, secs, {}, interrupted, time.perf_counter() - t0)
         return
     res = None

@@ -57,6 +57,7 @@ def test_demo_tracks_and_reports(tmp_path, capsys):
     assert (tmp_path / "demo" / "out_single" / "femur.tra").is_file()
 
 
+@pytest.mark.slow
 def test_two_processes_track_the_same_poses(tmp_path):
     # femur in this process, tibia in the helper process: identical to one process
     from core.io.trial import load_trial

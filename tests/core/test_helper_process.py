@@ -101,6 +101,7 @@ def test_a_helper_that_dies_is_reported_not_waited_for_forever():
             h.wait(t)
 
 
+@pytest.mark.slow
 def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, monkeypatch):
     # HelperProcess cannot start (OSError): track_bones falls back to this process, same poses
     import core.registration.helper_process as hp
@@ -124,3 +125,37 @@ def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, mo
     for i in got:
         for b in ("femur", "tibia"):
             np.testing.assert_array_equal(got[i][b], ref[i][b])
+
+
+def test_cancelled_two_process_tracking_stops_the_helper(tmp_path, monkeypatch):
+    # a cancel after the first instant: that instant comes back (as in one process), the helper is stopped
+    import core.registration.helper_process as hp
+    from core.cancel import CancelToken
+    from core.runs.config import load_run_config
+    from core.io.trial import load_trial
+    from core.phantom import write_phantom
+    from core.runs.pipeline import read_init_poses
+    from core.registration.tracking import Tracker, track_bones
+    d = tmp_path / "ph"
+    write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
+    trial = load_trial(d / "trial")
+    init = read_init_poses(d / "init", ["femur", "tibia"], 4)
+    cfg = load_run_config(preset="quick").tracking
+    assert cfg.processes == 2
+    closed = []
+    close = hp.HelperProcess.close
+
+    def recording_close(self, kill=False):
+        closed.append(kill)
+        close(self, kill)
+    monkeypatch.setattr(hp.HelperProcess, "close", recording_close)
+    token = CancelToken()
+    got = []
+    for r in track_bones(Tracker(trial, ["femur", "tibia"], cfg), init, range(4), cancel=token):
+        got.append(r)
+        token.cancel()
+    assert len(got) == 1 and closed == [True]
+    ref = next(iter(Tracker(trial, ["femur", "tibia"], cfg).track(init)))
+    assert got[0].index == ref.index
+    for b in ("femur", "tibia"):
+        np.testing.assert_array_equal(got[0].poses[b], ref.poses[b])

@@ -59,6 +59,7 @@ def _assert_same_endpoints(a, b):
             np.testing.assert_array_equal(a.ligaments[n][k], b.ligaments[n][k])
 
 
+@pytest.mark.slow
 def test_gui_export_and_mbmbt_use_the_subjects_endpoints(subject, monkeypatch, tmp_path):
     d, trial_toml, own = subject
     truth = {b: read_tra(d / "truth" / f"{b}.tra") for b in ("femur", "tibia")}

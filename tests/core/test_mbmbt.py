@@ -94,6 +94,7 @@ def mbmbt_run(phantom384):
     return _run(phantom384)   # default: with the helper process
 
 
+@pytest.mark.slow
 def test_mbmbt_reduces_out_of_plane_error(phantom384, mbmbt_run):
     phantom = phantom384
     poses, scores, secs, steps, interrupted = mbmbt_run
@@ -115,6 +116,7 @@ def test_mbmbt_reduces_out_of_plane_error(phantom384, mbmbt_run):
     assert np.all(np.isfinite(scores["tibia"]))
 
 
+@pytest.mark.slow
 def test_one_process_gives_the_same_poses(phantom384, mbmbt_run, tmp_path):
     cfg = tmp_path / "p1.toml"
     cfg.write_text("[mbmbt]\nprocesses = 1\n")

@@ -123,7 +123,7 @@ def test_fixed_dimension_held():
 
 
 def test_bobyqa_missing_gives_clear_error():
-    pytest.importorskip("scipy")
+    # pybobyqa is optional (not a dependency): without it, a one-line ImportError naming it
     try:
         import pybobyqa  # noqa: F401
     except ImportError:

@@ -13,6 +13,8 @@ from scipy.ndimage import map_coordinates
 from core.geometry.camera import Camera
 from core.errors import OutputExistsError
 from core.io.tra import read_tra
+from core.io.trial import load_trial, problems
+from core.knee.kinematics import joint_from_relative_pose
 from core.phantom import (BONES, SURFACE_HU, KneeShape, make_knee, make_motion, make_setup, relative_pose,
                           simulate_radiograph, walker_internal_rotation_deg, write_phantom)
 from core.phantom.motion import rotx, roty, rotz
@@ -179,11 +181,10 @@ def test_motion_profile_coupling_and_construction():
 
 
 def test_motion_agrees_with_core_kinematics():
-    kin = pytest.importorskip("core.knee.kinematics")
     t = np.arange(21) / 20.0
     for side in ("right", "left"):
         m = make_motion(t, profile="lunge", side=side)
-        jc = kin.joint_from_relative_pose(m.T_femur_from_tibia(), side).as_array()
+        jc = joint_from_relative_pose(m.T_femur_from_tibia(), side).as_array()
         assert np.allclose(jc, m.joint, atol=1e-9)
         Tl = relative_pose(*m.joint[10], side=side)
         assert np.allclose(Tl, m.T_femur_from_tibia()[10], atol=1e-12)
@@ -298,20 +299,17 @@ def test_write_phantom_trial_truth_and_init(tmp_path):
     assert sorted(p.name for p in (out / "trial/radiographs/cam1").iterdir()) == ["frame_0000.png",
                                                                                    "frame_0001.png"]
     # the written trial loads
-    trial_mod = pytest.importorskip("core.io.trial")
-    tr = trial_mod.load_trial(res.trial_toml)
+    tr = load_trial(res.trial_toml)
     assert tr.camera_names == ["cam1"] and len(tr.frames("cam1")) == 2
     assert tr.timeline().n_instants == 2
     cam: Camera = tr.camera("cam1")
     assert (cam.width_px, cam.height_px) == (32, 32)
-    if hasattr(trial_mod, "problems"):
-        assert trial_mod.problems(tr) == []
+    assert problems(tr) == []
 
 
 def test_write_phantom_interleaved_loads(tmp_path):
-    trial_mod = pytest.importorskip("core.io.trial")
     res = write_phantom(tmp_path / "p", views="interleaved", n_frames=3, image_size_px=48, voxel_size_mm=2.0)
-    tr = trial_mod.load_trial(res.trial_toml)
+    tr = load_trial(res.trial_toml)
     tl = tr.timeline()
     assert tl.n_instants == 6 and tl.kind == "interleaved"
     assert all(len(tr.frames(c)) == 3 for c in tr.camera_names)

@@ -6,22 +6,27 @@ soft tissue, noise, blur), so these are not inverse crimes.
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from core.errors import InputError
 from core.geometry import transforms as tf
 from core.runs.config import load_run_config
 from core.analysis.evaluation import mtre_mm, pose_errors_camera, surface_points_model_mm
 from core.io.tra import read_tra
 from core.io.trial import load_trial
 from core.phantom import write_phantom
-from core.registration.tracking import Tracker, predict_initial_pose, tracking_order
+from core.cancel import CancelToken
+from core.registration import stages
+from core.registration.settings import LEVEL_OPTIMIZERS
+from core.registration.tracking import LevelConfig, Tracker, predict_initial_pose, tracking_order
+from core.runs.pipeline import RunResult, read_init_poses, run_trial
 
 
 def test_stages_by_number_of_views(tmp_path):
     """Biplane instants run multi_view_levels, one view single_view_levels; [] or the GA give levels."""
-    from core.errors import InputError
-
     cfg = load_run_config().tracking
     assert cfg.stages_for(2) == cfg.multi_view_levels != cfg.levels
     assert [lv.optimizer for lv in cfg.multi_view_levels][-2:] == ["lm", "lm"]
@@ -79,6 +84,7 @@ def test_planted_pose_recovered(phantoms, views):
         assert abs(e["rx_deg"][0]) < 2.5 and abs(e["ry_deg"][0]) < 2.5, e  # 160 px image
 
 
+@pytest.mark.slow
 def test_track_generator_stops_cleanly(phantoms):
     d = phantoms["ml"]
     trial = load_trial(d / "trial")
@@ -90,6 +96,85 @@ def test_track_generator_stops_cleanly(phantoms):
     gen.close()  # no exception, no further work
     with pytest.raises(StopIteration):
         next(gen)
+
+
+def test_stage_registry_covers_every_configurable_optimizer():
+    """Each optimiser a stage may name has a stage function, and no other."""
+    assert set(stages.STAGES) == set(LEVEL_OPTIMIZERS)
+    assert len(LEVEL_OPTIMIZERS) == len(set(LEVEL_OPTIMIZERS))
+
+
+def test_profile_peak_is_unit_neutral():
+    """A parabola's vertex between samples, in the samples' unit; kept within one step of the best sample."""
+    offsets = np.arange(-4.0, 4.5, 1.0)
+    scores = -(offsets - 0.3) ** 2
+    assert stages.profile_peak(offsets, scores, 1.0) == pytest.approx(0.3, abs=1e-9)
+    assert stages.profile_peak(offsets * 2.0, -(offsets * 2.0 - 0.6) ** 2, 2.0) == pytest.approx(0.6, abs=1e-9)
+    # a vertex beyond the samples: one step past the best sample at most
+    assert stages.profile_peak(offsets, -(offsets - 10.0) ** 2, 1.0) == pytest.approx(5.0)
+
+
+class _CountingToken(CancelToken):
+    """A token that counts its checks and sets itself at check number ``at`` (None: never)."""
+
+    def __init__(self, at: int | None = None):
+        super().__init__()
+        self.at, self.checks = at, 0
+
+    def is_set(self) -> bool:
+        self.checks += 1
+        if self.at is not None and self.checks >= self.at:
+            self.cancel()
+        return super().is_set()
+
+
+@pytest.mark.slow
+def test_cancel_returns_exactly_the_finished_instants(phantoms):
+    """A cancel planted inside the second instant: only the first comes back, with the poses of a full run."""
+    d = phantoms["ml"]
+    trial = load_trial(d / "trial")
+    cfg = load_run_config(preset="quick").tracking
+    assert len(cfg.stages_for(1)) >= 2
+    tracker = Tracker(trial, ["femur", "tibia"], cfg)
+    init = {b: read_tra(d / "init" / f"{b}.tra", n_instants=3) for b in ("femur", "tibia")}
+    full = {r.index: r for r in tracker.track(init)}
+    assert sorted(full) == [0, 1, 2]
+    counter = _CountingToken()                  # the checks made up to the first instant's result
+    next(tracker.track(init, cancel=counter))
+    # checked before each instant and each stage: set before the second stage of the next instant
+    token = _CountingToken(at=counter.checks + 3)
+    got = list(tracker.track(init, cancel=token))
+    assert token.is_set()
+    assert [r.index for r in got] == [full[0].index]
+    for b in ("femur", "tibia"):
+        np.testing.assert_array_equal(got[0].poses[b], full[0].poses[b])
+    # set between instants by the consumer: the generator ends before the next instant
+    token = CancelToken()
+    gen = tracker.track(init, cancel=token)
+    first = next(gen)
+    token.cancel()
+    assert list(gen) == []
+    np.testing.assert_array_equal(first.poses["femur"], full[0].poses["femur"])
+
+
+def test_run_trial_passes_its_cancel_to_tracking(phantoms):
+    """run_trial: a cancel set inside an instant stops the tracking there; the result says interrupted."""
+    d = phantoms["ml"]
+    trial = load_trial(d / "trial")
+    config = load_run_config(preset="quick")
+    init = read_init_poses(d / "init", ["femur", "tibia"], 3)
+    counter = _CountingToken()
+    gen = run_trial(trial, init, config, cancel=counter)
+    first = next(gen)
+    gen.close()
+    token = _CountingToken(at=counter.checks + 3)           # inside the second instant
+    items = list(run_trial(trial, init, config, cancel=token))
+    result = items[-1]
+    assert isinstance(result, RunResult) and result.interrupted
+    assert [r.index for r in items[:-1]] == [first.index]
+    tracked = np.flatnonzero(np.all(np.isfinite(result.poses["tibia"].reshape(3, 16)), axis=1))
+    assert tracked.tolist() == [first.index]
+    np.testing.assert_array_equal(result.poses["femur"][first.index], first.poses["femur"])
 
 
 def test_constant_velocity_prediction():
@@ -115,8 +200,6 @@ def test_tracking_order_forward_then_backward():
 
 def test_fast_preset_gauss_newton_recovers_planted_pose(phantoms):
     """The fast preset's single-view schedule ('lm' stages) from a 1.5 mm / 1.5 deg prediction error."""
-    from resources import resource_path
-
     d = phantoms["ml"]
     trial = load_trial(d / "trial")
     cfg = load_run_config(preset="quick").tracking
@@ -139,8 +222,6 @@ def test_fast_preset_gauss_newton_recovers_planted_pose(phantoms):
 
 
 def test_lm_needs_gradient_correlation(tmp_path):
-    from core.errors import InputError
-
     p = tmp_path / "c.toml"
     p.write_text('[tracking]\nsimilarity = "ncc"\n[[tracking.single_view_levels]]\nscale = 0.5\noptimizer = "lm"\n')
     with pytest.raises(InputError, match="lm"):
@@ -163,10 +244,6 @@ def ml512(tmp_path_factory):
 @pytest.mark.parametrize("bone", ["femur", "tibia"])
 def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
     """6 mm off along the viewing ray: a local search stays far, the scan comes back."""
-    from dataclasses import replace
-
-    from core.registration.tracking import LevelConfig
-
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")
     truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
@@ -174,8 +251,8 @@ def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
     schedules = {"local": (LevelConfig(0.5, "lm", 36, 0.25, "splat"), final),
                  "scan": (LevelConfig(0.5, "scan", 15, 0.1, "splat", scan_mm=8.0, scan_step_mm=2.0), final)}
     z = {}
-    for name, stages in schedules.items():
-        tracker = Tracker(trial, [bone], replace(load_run_config().tracking, single_view_levels=stages))
+    for name, schedule in schedules.items():
+        tracker = Tracker(trial, [bone], replace(load_run_config().tracking, single_view_levels=schedule))
         db = tracker.drr_bones[bone]
         c = tf.apply(truth, db.centre_model_mm)
         ray = cam.to_cam(c[None])[0]
@@ -191,20 +268,19 @@ def test_ray_scan_recovers_out_of_plane_offset(ml512, bone):
 
 
 
+@pytest.mark.slow
 def test_default_single_view_schedule_recovers_out_of_plane_offsets(ml512):
     """Planted +/-3 mm offsets along the viewing ray: the default schedule's ray profiles bring them back.
 
     The same schedule without its 'ray' stages (coarse CMA-ES, full-resolution
     Gauss-Newton) keeps most of the offset: one view fixes the depth poorly.
     """
-    from dataclasses import replace
-
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")
     cfg = load_run_config().tracking
-    stages = cfg.stages_for(1)
-    assert any(lv.optimizer == "ray" for lv in stages)
-    schedules = {"default": stages, "without ray": tuple(lv for lv in stages if lv.optimizer != "ray")}
+    default = cfg.stages_for(1)
+    assert any(lv.optimizer == "ray" for lv in default)
+    schedules = {"default": default, "without ray": tuple(lv for lv in default if lv.optimizer != "ray")}
     z = {name: [] for name in schedules}
     for bone in ("femur", "tibia"):
         truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
@@ -229,10 +305,6 @@ def test_default_single_view_schedule_recovers_out_of_plane_offsets(ml512):
 
 def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
     """The 'ray' stage moves a bone only where a pixel spans <= max_pixel_mm at its depth."""
-    from dataclasses import replace
-
-    from core.registration.tracking import LevelConfig
-
     lv = LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0)
     for d, moved in ((ml512, True), (phantoms["ml"], False)):   # 0.47 mm and ~1.5 mm pixels at the knee
         trial = load_trial(d / "trial")
@@ -240,15 +312,13 @@ def test_ray_profile_skipped_on_coarse_pixels(phantoms, ml512):
         truth = read_tra(d / "truth" / "tibia.tra")[1]
         cam = trial.camera("cam1")
         start = _offset(truth, tracker.drr_bones["tibia"].centre_model_mm, [0.0, 0.0, 2.0, 0.0, 0.0, 0.0], cam)
-        T = tracker._ray_profile("tibia", start, 1, lv, pad=4)
+        T = stages.STAGES["ray"](tracker.stages, tracker.stages.job("tibia", 1, lv, roi_pad_px=4), start)
         assert (not np.allclose(T, start)) == moved
 
 
 @pytest.mark.parametrize("bone", ["femur", "tibia"])
 def test_tilt_profile_recovers_planted_out_of_plane_rotations(ml512, bone):
     """2.5 deg about the image's vertical axis and -2 deg about its horizontal axis: back within 0.8 deg."""
-    from core.registration.tracking import LevelConfig
-
     trial = load_trial(ml512 / "trial")
     cam = trial.camera("cam1")
     truth = read_tra(ml512 / "truth" / f"{bone}.tra")[1]
@@ -257,7 +327,7 @@ def test_tilt_profile_recovers_planted_out_of_plane_rotations(ml512, bone):
     c = tf.apply(truth, db.centre_model_mm)
     start = tf.perturb_about(truth, [0, 0, 0, -2.0, 2.5, 0], c, cam.R.T)
     lv = LevelConfig(0.5, "tilt", box_frac=0.25, drr_method="splat", scan_deg=4.0, scan_step_deg=1.0)
-    T = tracker._tilt_profile(bone, start, 1, lv, pad=4)
+    T = stages.STAGES["tilt"](tracker.stages, tracker.stages.job(bone, 1, lv, roi_pad_px=4), start)
     e0 = pose_errors_camera(start, truth, cam, db.centre_model_mm)["rotation_deg"][0]
     e = pose_errors_camera(T, truth, cam, db.centre_model_mm)
     assert e0 > 3.0 and e["rotation_deg"][0] < 0.8, (e0, e)     # measured 0.67 (femur), 1/2 resolution

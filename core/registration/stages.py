@@ -1,0 +1,204 @@
+"""The stages of one bone's registration at one instant, keyed by ``LevelConfig.optimizer``.
+
+Every stage has one signature, ``stage(context, job, T_world_from_model) ->
+T_world_from_model``: it searches the pose increment
+(:mod:`core.registration.increment`) of ``job.bone`` at ``job.index`` on the
+level ``job.level`` from the given pose and returns the pose it settles on.
+:data:`STAGES` maps each optimiser name of
+:data:`core.registration.settings.LEVEL_OPTIMIZERS` to its stage (tested).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from core.registration.costs import CostFactory
+from core.registration.increment import PoseIncrement
+from core.registration.optimize import least_squares_fd, minimize
+from core.registration.settings import LevelConfig, TrackingConfig
+
+__all__ = ["StageJob", "StageContext", "StageFn", "STAGES", "profile_peak"]
+
+
+@dataclass(frozen=True)
+class StageJob:
+    """One stage of one bone at one instant.
+
+    Attributes
+    ----------
+    bone : bone name.
+    index : timeline instant.
+    level : the stage's :class:`LevelConfig`.
+    seed : random seed of the stochastic optimisers.
+    lower, upper : (6,) search box of the increment (mm, mm, mm, deg, deg, deg).
+    roi_pad_px : growth (full-resolution px) of the roi for the search range.
+    """
+
+    bone: str
+    index: int
+    level: LevelConfig
+    seed: int
+    lower: np.ndarray
+    upper: np.ndarray
+    roi_pad_px: int
+
+
+class StageContext:
+    """What the stages share: the cost factory and the tracking config."""
+
+    def __init__(self, costs: CostFactory, config: TrackingConfig):
+        self.costs = costs
+        self.config = config
+
+    def job(self, bone: str, index: int, level: LevelConfig, k: int = 0, *,
+            roi_pad_px: int | None = None) -> StageJob:
+        """The job of stage number ``k`` of a schedule (its seed); roi pad from the level's search box by default."""
+        lower, upper = self.config.box(level.box_frac)
+        pad = int(np.ceil(self.search_pad_px(level.box_frac))) if roi_pad_px is None else int(roi_pad_px)
+        return StageJob(bone, index, level, self.config.seed + 7919 * index + k, lower, upper, pad)
+
+    def search_pad_px(self, box_frac: float) -> float:
+        """Rough roi growth (full-resolution px) for the in-plane search range of ``box_frac``."""
+        cam = self.costs.images.trial.cameras[0].camera
+        f = 0.5 * sum(cam.focal_length_px)
+        d = np.linalg.norm(cam.source_world_mm) or 1000.0
+        return self.config.search_translation_mm * box_frac * f / d * 1.5
+
+    def ray_pixel_mm(self, inc: PoseIncrement, level: LevelConfig) -> float:
+        """One pixel (mm) of the level's image of the increment's camera, at the bone's centre."""
+        return self.costs.images.pixel_mm(inc.view, inc.centre_world_mm, level.scale)
+
+    def cost(self, job: StageJob, T_world_from_model: np.ndarray):
+        """(cost, increment) of the job's level from a pose (:meth:`CostFactory.cost`)."""
+        lv = job.level
+        return self.costs.cost(job.bone, T_world_from_model, job.index, lv.scale, lv.drr_method,
+                               roi_pad_px=job.roi_pad_px, max_block_px=lv.max_block_px)
+
+
+#: A stage: (context, job, T_world_from_model (4, 4)) -> T_world_from_model (4, 4).
+StageFn = Callable[[StageContext, StageJob, np.ndarray], np.ndarray]
+
+
+def profile_peak(offsets: np.ndarray, scores: np.ndarray, step: float) -> float:
+    """Peak of a sampled similarity profile, in the unit of ``offsets`` (mm or deg).
+
+    The best sample, moved to the vertex of a quadratic through it and up to
+    two neighbours each side, at most one ``step`` (same unit) away.
+    """
+    k = int(np.argmax(scores))
+    lo, hi = max(k - 2, 0), min(k + 3, len(offsets))
+    best = float(offsets[k])
+    if hi - lo >= 3:
+        a, b, _ = np.polyfit(offsets[lo:hi] - best, scores[lo:hi], 2)
+        if a < 0:
+            best += float(np.clip(-b / (2 * a), -step, step))
+    return best
+
+
+def _ray_offsets_mm(level: LevelConfig) -> tuple[np.ndarray, float]:
+    """(offsets_mm every ``scan_step_mm`` within +/- ``scan_mm``, step_mm) of a 'scan' / 'ray' stage."""
+    step_mm = max(float(level.scan_step_mm), 1e-3)
+    return np.arange(-float(level.scan_mm), float(level.scan_mm) + 0.5 * step_mm, step_mm), step_mm
+
+
+def optimiser_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """A derivative-free search of the increment ('cmaes', 'ga', 'powell', 'nelder-mead', 'bobyqa').
+
+    :func:`core.registration.optimize.minimize` in the job's box; its result is
+    kept only if it scores at least as well as the start.
+    """
+    lv = job.level
+    cost, inc = ctx.cost(job, T_world_from_model)
+    res = minimize(cost, np.zeros(6), job.lower, job.upper, method=lv.optimizer, seed=job.seed,
+                   max_evals=lv.max_evals)
+    return inc.pose(res.x) if res.fun <= cost(np.zeros(6)) else T_world_from_model
+
+
+def lm_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """An 'lm' stage: trust-region Gauss-Newton on the GC residual; the best pose seen (never worse than the start)."""
+    lv = job.level
+    resid, inc, steps = ctx.costs.residual(job.bone, T_world_from_model, job.index, lv.scale, lv.drr_method,
+                                           roi_pad_px=job.roi_pad_px, max_block_px=lv.max_block_px)
+    res = least_squares_fd(resid, np.zeros(6), job.lower, job.upper, steps, max_evals=lv.max_evals)
+    return inc.pose(res.x) if np.any(res.x != 0.0) else T_world_from_model
+
+
+def scan_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """A 'scan' stage: candidates along the viewing ray, each refined by 'lm'; the best similarity wins.
+
+    Moving a bone along the ray through its centre leaves its projection
+    almost unchanged, so one view's similarity is flat and bumpy there: a
+    local optimiser stays in the nearest bump, a scan finds the best one.
+    """
+    lv = job.level
+    inc = ctx.costs.increment(job.bone, T_world_from_model, job.index)
+    offsets_mm, _ = _ray_offsets_mm(lv)
+    T_best, best_score = T_world_from_model, -np.inf
+    for offset_mm in offsets_mm:
+        T_candidate = lm_stage(ctx, job, inc.pose(inc.along_ray(offset_mm)))
+        score = ctx.costs.similarity(job.bone, T_candidate, job.index, scale=lv.scale, method=lv.drr_method)
+        if score > best_score:
+            T_best, best_score = T_candidate, score
+    return T_best
+
+
+def ray_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """A 'ray' stage: similarity sampled along the viewing ray, the bone moved to the parabola's vertex.
+
+    Samples every ``scan_step_mm`` within +/- ``scan_mm`` along the ray from
+    the first view's source through the bone's centre (other DOF fixed); a
+    quadratic fitted to the best sample and its neighbours gives the vertex,
+    kept within one step of the best sample (:func:`profile_peak`). At full
+    resolution this profile is smooth and peaks near the true depth (within
+    ~1 mm on the phantom), where coarse levels are biased (sub-pixel edge
+    shifts from the radiograph's blur and display curve read as
+    magnification) and a local 6-DOF search barely moves along the ray.
+    Skipped (the pose returned unchanged) where a pixel of the level spans
+    more than ``max_pixel_mm`` at the bone's centre.
+    """
+    lv = job.level
+    if ctx.ray_pixel_mm(ctx.costs.increment(job.bone, T_world_from_model, job.index), lv) > lv.max_pixel_mm:
+        return T_world_from_model
+    offsets_mm, step_mm = _ray_offsets_mm(lv)
+    cost, inc = ctx.cost(job, T_world_from_model)
+    scores = np.array([-cost(inc.along_ray(o)) for o in offsets_mm])
+    return inc.pose(inc.along_ray(profile_peak(offsets_mm, scores, step_mm)))
+
+
+def tilt_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """A 'tilt' stage: similarity profiles of the rotation about the camera's y, then x axis.
+
+    Rotations about the image axes (through the bone's centre) turn the
+    bone out of the image plane: its silhouette changes little, and a
+    local search stops short of the similarity's peak. Each profile (every
+    ``scan_step_deg`` within +/- ``scan_deg``) moves the bone to its peak
+    (:func:`profile_peak`); the result is kept only if it scores at least as
+    well as the start.
+    """
+    lv = job.level
+    cost, inc = ctx.cost(job, T_world_from_model)
+    step_deg = max(float(lv.scan_step_deg), 1e-3)
+    offsets_deg = np.arange(-float(lv.scan_deg), float(lv.scan_deg) + 0.5 * step_deg, step_deg)
+    delta = np.zeros(6)
+    for axis in (4, 3):
+        e = np.zeros(6)
+        e[axis] = 1.0
+        scores = np.array([-cost(delta + o * e) for o in offsets_deg])
+        delta[axis] += profile_peak(offsets_deg, scores, step_deg)
+    return inc.pose(delta) if cost(delta) <= cost(np.zeros(6)) else T_world_from_model
+
+
+#: Stage function per ``LevelConfig.optimizer`` (keys equal :data:`core.registration.settings.LEVEL_OPTIMIZERS`).
+STAGES: dict[str, StageFn] = {
+    "cmaes": optimiser_stage,
+    "ga": optimiser_stage,
+    "powell": optimiser_stage,
+    "nelder-mead": optimiser_stage,
+    "bobyqa": optimiser_stage,
+    "lm": lm_stage,
+    "scan": scan_stage,
+    "ray": ray_stage,
+    "tilt": tilt_stage,
+}
