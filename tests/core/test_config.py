@@ -233,6 +233,7 @@ def _probe_run(trials, views, probe_change: dict, instants) -> RunResult:
     return _PROBE_RUNS[key]
 
 
+@pytest.mark.slow
 def test_probe_runs_are_deterministic(trials):
     """So that a difference below is the setting's, not noise."""
     a = _probe_run(trials, "ml", {}, (0, 1, 2))
