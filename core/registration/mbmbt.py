@@ -26,8 +26,8 @@ Method of ../shared/papers/000 §2.3 (Eq. 1-3), three steps:
    returns their mean, so GC = 2 * mean).
 
 Poses are searched as increments about each bone's attenuation centroid in the
-camera axes (x, y in-plane, z along the optical axis), as in
-:mod:`core.registration.tracking`. Femur and tibia volumes are assumed to come from one CT
+camera axes (x, y in-plane, z along the optical axis): one
+:class:`core.registration.increment.PoseIncrement` per bone, as in single-body tracking. Femur and tibia volumes are assumed to come from one CT
 scan (shared scanner frame) unless ``T_femur_from_tibia_ct`` is given.
 """
 from __future__ import annotations
