@@ -20,6 +20,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from core.analysis.review import suspect_instants
+from core.errors import InputError
 from core.geometry.transforms import invert, perturb_about
 
 __all__ = ["Signal", "InstantStatus", "RunStatus", "ViewSettings", "StepSizes",
@@ -362,7 +364,6 @@ class SessionState:
     # ------------------------------------------------------------------ suspects
     def update_suspects(self, config=None) -> list:
         """Recompute :attr:`suspects` (:func:`core.analysis.review.suspect_instants`) from the stored poses and scores."""
-        from core.analysis.review import suspect_instants
         self.suspects = suspect_instants(self.scores, self.poses, self.centres_model_mm, config)
         self.suspects_changed.emit()
         return self.suspects
@@ -552,7 +553,6 @@ class SessionState:
 
     def load_dict(self, d: dict[str, Any]) -> None:
         """Restore a snapshot written by :meth:`to_dict` (clears undo history)."""
-        from core.errors import InputError
         if int(d.get("n_instants", self.n_instants)) != self.n_instants:
             raise InputError(f"session has {d.get('n_instants')} instants but the trial has {self.n_instants}")
         for b, bd in d.get("bones", {}).items():

@@ -34,24 +34,37 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from core.errors import InputError
 from core.geometry import transforms as tf
+from core.io.trial import load_trial
 from core.knee.kinematics import joint_from_relative_pose, relative_acs_pose
-from core.knee.model import (contact_shifts, ligament_lengths_2d_mm, ligament_lengths_mm,
-                             predict_ligament_lengths_mm)
+from core.knee.model import (
+    contact_shifts,
+    default_ratio_model,
+    fit_flexion_polynomial,
+    knee_model_for_trial,
+    ligament_lengths_2d_mm,
+    ligament_lengths_mm,
+    predict_ligament_lengths_mm,
+)
 from core.registration.costs import gauss_newton_steps
+from core.registration.helper_process import HelperProcess, numba_threads
 from core.registration.increment import PoseIncrement, viewing_ray_cam
 from core.registration.optimize import brent_scalar, least_squares_fd, minimize
 from core.registration.settings import MbmbtConfig
-from core.registration.similarity import gc_fixed_unit_vector, gc_unit_vectors, gradient_correlation
+from core.registration.similarity import (
+    gc_fixed_unit_vector,
+    gc_unit_vectors,
+    gradient_correlation,
+)
 from core.registration.stages import profile_peak
-from core.registration.tracking import common_keyframes
+from core.registration.tracking import Tracker, common_keyframes
 from core.render.drr import combined_bbox, render_drr
 
 __all__ = ["hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt", "MbmbtProgress", "MbmbtResult",
@@ -408,8 +421,6 @@ def _step3(reg: "MultibodyRegistrar", *, items, F_lig, F_sv):
 
 def helper_setup(state: dict, emit, *, trial_path, cfg, params) -> None:
     """Helper-process task: load the trial and build its step-1 Tracker (see :mod:`core.registration.helper_process`)."""
-    from core.io.trial import load_trial
-    from core.registration.tracking import Tracker
     state["tracker"] = Tracker(load_trial(trial_path), ["femur", "tibia"], cfg)
     state["params"] = params
 
@@ -438,7 +449,6 @@ def _start_helper(trial, cfg, params: "MbmbtConfig", n_instants: int):
     """A :class:`core.registration.helper_process.HelperProcess` set up for this trial, or None (one process)."""
     if params.processes < 2 or n_instants < 4 or (os.cpu_count() or 1) < 2:
         return None
-    from core.registration.helper_process import HelperProcess
     try:
         h = HelperProcess()
     except OSError:              # no second interpreter to start here: one process
@@ -508,8 +518,6 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
     are the same as in one process (``processes = 1``). Closing the generator
     early stops the helper.
     """
-    from core.registration.helper_process import numba_threads
-    from core.registration.tracking import Tracker
 
     if len(trial.cameras) != 1:
         raise InputError(f"{trial.path}: method mbmbt needs a single-plane trial ({len(trial.cameras)} cameras)")
@@ -587,14 +595,12 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
             yield from run_local(_track(tracker, bones=["femur"] if helper else ["femur", "tibia"], init=init,
                                         instants=inst, keyframes=keyframes))
             if model is None:  # built while the helper (started later) finishes the tibia
-                from core.knee.model import knee_model_for_trial
                 model = knee_model_for_trial(trial)
             if helper:
                 yield from run_local((), task)
                 helper.wait(helper.submit("core.registration.mbmbt:helper_model", model=model), on_item=record)
             terms = KneeTerms(model)
             if ratio_model == "default":
-                from core.knee.model import default_ratio_model
                 ratio_model = default_ratio_model()
             reg = MultibodyRegistrar(tracker, terms, params)
 
@@ -605,7 +611,6 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
             task = helper.submit("core.registration.mbmbt:helper_step2", items=items[1::2]) if helper else None
             yield from run_local(_step2(reg, items=items[0::2] if helper else items), task)
 
-            from core.knee.model import fit_flexion_polynomial
             flex2, L2s, SV2 = [], [], []
             for i in inst:
                 T_femur_from_tibia = tf.invert(step2["femur"][i]) @ step2["tibia"][i]

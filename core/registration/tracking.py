@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -31,6 +31,7 @@ import numpy as np
 from core.cancel import CancelToken
 from core.errors import InputError
 from core.geometry import transforms as tf
+from core.io.trial import load_trial
 from core.registration.costs import CostFactory, gauss_newton_steps
 from core.registration.helper_process import HelperProcess, numba_threads
 from core.registration.images import ImagePyramid
@@ -165,7 +166,8 @@ class Tracker:
                 raise InputError(f"{trial.path}: no bone named {b!r} (trial has {', '.join(names)})")
         self.images = ImagePyramid(trial, polarity=self.config.polarity)
         self.timeline = self.images.timeline
-        self.drr_bones: dict[str, DrrBone] = {b: DrrBone.from_volume(trial.load_volume(b)) for b in self.bones}
+        self.drr_bones: dict[str, DrrBone] = {
+            b: DrrBone.from_volume(trial.load_volume(b), **self.config.drr_bone_options()) for b in self.bones}
         uses_lm = any(lv.optimizer in ("lm", "scan") for lv in self.config.all_levels())
         if uses_lm and self.config.similarity != "gc":
             raise InputError("tracking: the 'lm' and 'scan' stages work on gradient correlation only (similarity = 'gc')")
@@ -351,7 +353,6 @@ class Tracker:
 # --- two processes ----------------------------------------------------------------
 def helper_setup(state: dict, emit, *, trial_path, cfg, bones) -> None:
     """Helper-process task (:mod:`core.registration.helper_process`): this trial's Tracker of ``bones``."""
-    from core.io.trial import load_trial
     state["tracker"] = Tracker(load_trial(trial_path), bones, cfg)
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from core.errors import InputError
 from core.registration.settings import LevelConfig, MbmbtConfig, TrackingConfig
+from resources import resource_path
 
 __all__ = ["RunConfig", "load_run_config", "default_config_path", "preset_path", "PRESETS", "config_from_dict"]
 
@@ -60,13 +61,11 @@ _SECTIONS = {"tracking": TrackingConfig, "mbmbt": MbmbtConfig}
 
 def default_config_path() -> Path:
     """Path of the packaged defaults."""
-    from resources import resource_path
     return resource_path("kneetrack.toml")
 
 
 def preset_path(name: str) -> Path:
     """Path of the packaged preset ``name`` (one of :data:`PRESETS`)."""
-    from resources import resource_path
     if name not in PRESETS:
         raise InputError(f"preset {name!r}: unknown (choose {', '.join(PRESETS)})")
     return resource_path(f"presets/{name}.toml")
