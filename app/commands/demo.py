@@ -1,11 +1,12 @@
-"""``kneetrack demo``: generate the built-in phantom, track it and report accuracy against the truth."""
+"""``kneetrack demo``: generate the built-in phantom (the shipped real knee), track it and report
+accuracy against the truth (tracking errors in the same anatomical frames, and the frames' difference)."""
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
 
-from app.demo_data import generate_demo
+from app.demo_data import DEMO_VOXEL_MM, generate_demo, is_stale_demo
 
 DEFAULT_OUT = "kneetrack_demo"
 
@@ -13,8 +14,10 @@ DEFAULT_OUT = "kneetrack_demo"
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "demo", help="run the demo on the built-in phantom",
-        description="Generate the built-in knee phantom (single-plane mediolateral view) into DIR, track "
-                    "femur and tibia (DIR/out_<method>), and print the accuracy against the planted truth.")
+        description="Generate the built-in knee phantom (a real knee shipped in resources/real_knee: CT "
+                    "sub-volumes and a simulated single-plane mediolateral fluoroscopy of a 0-70-0 deg "
+                    "flexion) into DIR, track femur and tibia (DIR/out_<method>), and print the accuracy "
+                    "against the planted truth.")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default ./{DEFAULT_OUT})")
     p.add_argument("--method", default="single", choices=["single", "mbmbt", "none"],
                    help="tracking method (default single; none = only generate the phantom)")
@@ -22,6 +25,8 @@ def add_parser(subparsers) -> None:
                         "fewer frames mean faster motion between frames and tracking may lose the bones "
                         "below about 20)")
     p.add_argument("--size", type=int, default=512, metavar="PX", help="image size (default 512)")
+    p.add_argument("--voxel", type=float, default=DEMO_VOXEL_MM, metavar="MM",
+                   help=f"CT voxel size of the phantom volumes (default {DEMO_VOXEL_MM:g})")
     p.add_argument("--force", action="store_true", help="write into a non-empty DIR, replacing files")
     p.set_defaults(func=run)
 
@@ -37,10 +42,16 @@ def run(args: argparse.Namespace) -> int:
     prog = (lambda msg: print(f"\r  {msg:<40s}", end="", file=sys.stderr, flush=True)) if tty else None  # noqa: E731
     out = Path(args.out)
     trial_toml = out / "trial" / "trial.toml"
-    if trial_toml.exists() and not args.force:
+    older = is_stale_demo(out)
+    if trial_toml.exists() and not args.force and not older:
         print(f"using the phantom already in {out} (--force regenerates it)")
     else:
-        res = generate_demo(out, args.force, progress=prog, n_frames=args.frames, image_size_px=args.size)
+        force = args.force
+        if trial_toml.exists() and not force:
+            print(f"{out} holds a phantom of an earlier demo version: regenerating it")
+            force = True
+        res = generate_demo(out, force, progress=prog, n_frames=args.frames, image_size_px=args.size,
+                            voxel_size_mm=args.voxel)
         if prog:
             print("\r" + " " * 44 + "\r", end="", file=sys.stderr)
         print(res.summary())

@@ -15,7 +15,7 @@ def add_parser(sub) -> None:
                        description="Open the review and correction GUI on a trial.toml, a session file, "
                                    "or the built-in demo phantom.")
     p.add_argument("trial", nargs="?", default=None, help="trial.toml (or its folder) or a session .json")
-    p.add_argument("--demo", action="store_true", help="open the built-in demo phantom (generated once, cached)")
+    p.add_argument("--demo", action="store_true", help="open the built-in demo phantom (the shipped real knee; generated once into the cache)")
     p.add_argument("--init", default=None, metavar="INIT_DIR", help="folder of <bone>.tra initial guesses")
     p.add_argument("--session", default=None, help="session .json to open")
     p.add_argument("--screenshot", default=None, metavar="FILE",

@@ -8,6 +8,9 @@ import sys
 from core.errors import InputError
 from core.phantom import MOTIONS, VIEWS, write_phantom
 
+#: ``--bones builtin``: the shipped real knee (resources/real_knee).
+BUILTIN = "builtin"
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
@@ -35,7 +38,9 @@ def add_parser(subparsers) -> None:
                       "made from the surfaces, the model frame of the trial is the mesh frame")
     g.add_argument("--bones", metavar="DIR", default=None,
                    help="folder of femur.*, tibia.*, fibula.*, patella.* (STL/PLY/OBJ; names may carry a prefix "
-                        "and _l/_r, e.g. TLEM2_CT_femur_r.stl), or a path prefix DIR/NAME_ selecting DIR/NAME_*")
+                        "and _l/_r, e.g. TLEM2_CT_femur_r.stl), or a path prefix DIR/NAME_ selecting DIR/NAME_*; "
+                        f"'{BUILTIN}': the real knee shipped with kneetrack (resources/real_knee, the demo's knee; "
+                        "its ligament endpoints are copied beside trial.toml)")
     for b in ("femur", "tibia", "fibula", "patella"):
         g.add_argument(f"--{b}", metavar="FILE", default=None, help=f"{b} mesh file (overrides --bones)")
     g.add_argument("--bones-units", choices=("auto", "mm", "m"), default="auto",
@@ -119,13 +124,24 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--realism must be in 0..3, got {args.realism}")
     files = {b: getattr(args, b) for b in ("femur", "tibia", "fibula", "patella") if getattr(args, b)}
     mesh_kw = {}
-    if args.bones or files:
-        mesh_kw = dict(bones_dir=args.bones, bones=files or None, bones_units=args.bones_units,
+    bones_dir = args.bones
+    builtin = bones_dir == BUILTIN
+    if builtin:
+        from resources import resource_path
+        bones_dir = resource_path("real_knee")
+    if bones_dir or files:
+        mesh_kw = dict(bones_dir=bones_dir, bones=files or None, bones_units=args.bones_units,
                        ct_options={"cortical_thickness_mm": args.cortex})
     res = write_phantom(args.out_dir, views=args.views, n_frames=args.frames, seed=args.seed,
                         image_size_px=args.size, motion=args.motion, contact=args.contact, side=args.side,
                         voxel_size_mm=args.voxel, overwrite=args.force, progress=prog,
                         realism=args.realism, **mesh_kw, **xray_options(args))
+    if builtin:
+        import shutil
+        src = bones_dir / "ligament_endpoints.csv"
+        if src.is_file() and not files:
+            shutil.copyfile(src, res.trial_toml.parent / src.name)
+            res.notes.append(f"ligament endpoints: {src.name} of the built-in knee, copied beside trial.toml")
     if prog:
         print("\r" + " " * 44 + "\r", end="", file=sys.stderr)
     print(res.summary())

@@ -19,6 +19,13 @@ Metrics (papers 000 §2.4 and 001):
   regression in MATLAB reports it; insensitive to bias and scale). ``R2_identity``
   = 1 - Σd² / Σ(ref - mean ref)² (agreement with the identity line) is also given.
 * **Wilcoxon signed-rank test** between two methods' per-trial errors.
+* **Like with like** (:func:`evaluate_output`): the tracking error of the
+  tibiofemoral kinematics is computed with *one* pair of anatomical frames for
+  the estimate and the truth (the trial's automatic ACS, applied to both pose
+  series), so it holds only the tracking error; the difference between those
+  frames and the truth's own (``truth/shape.toml`` [anatomical_frames], where the
+  truth has them) is reported separately, as angles / mm between the frames and
+  as the kinematics change it causes on the true poses.
 
 All functions ignore instants where either side is NaN (no pose).
 """
@@ -38,6 +45,7 @@ __all__ = [
     "error_stats", "agreement", "agreement_table", "aggregate_tables", "format_table",
     "wilcoxon_compare", "compare_methods", "evaluate_poses",
     "evaluate_output", "format_evaluation", "to_jsonable", "dumps_json",
+    "kinematics_same_frames", "acs_difference", "read_truth_frames",
 ]
 
 #: Keys of :func:`pose_errors_camera` summarised per bone.
@@ -358,6 +366,84 @@ def compare_methods(tables_a: list, tables_b: list, metric: str = "precision") -
     return out
 
 
+# --- kinematics in the same frames; ACS differences ------------------------------------
+
+def kinematics_same_frames(est: dict, truth: dict, T_femur_from_facs, T_tibia_from_tacs, side: str) -> dict:
+    """Agreement of estimated and true tibiofemoral kinematics, both computed in one pair of ACS.
+
+    Parameters
+    ----------
+    est, truth : ``{'femur': (N, 4, 4), 'tibia': (N, 4, 4)}`` ``T_world_from_model`` (NaN = no pose).
+    T_femur_from_facs, T_tibia_from_tacs : (4, 4) anatomical frames in the model frames
+        (e.g. the trial's automatic ACS), applied to both series.
+    side : 'right' | 'left'.
+
+    Returns
+    -------
+    :func:`agreement_table` of the six Grood-Suntay components (``flexion_deg`` ...
+    ``medial_mm``): estimate minus truth, so it holds the tracking error only (planting
+    the truth as the estimate gives 0 whatever the frames).
+    """
+    from core.knee.kinematics import JC_NAMES, grood_suntay
+
+    je = grood_suntay(est["femur"], est["tibia"], T_femur_from_facs, T_tibia_from_tacs, side).as_array()
+    jt = grood_suntay(truth["femur"], truth["tibia"], T_femur_from_facs, T_tibia_from_tacs, side).as_array()
+    je, jt = np.atleast_2d(je), np.atleast_2d(jt)
+    return agreement_table({k: je[:, i] for i, k in enumerate(JC_NAMES)},
+                           {k: jt[:, i] for i, k in enumerate(JC_NAMES)})
+
+
+def acs_difference(T_model_from_acs, T_model_from_ref) -> dict:
+    """How far an anatomical frame is from a reference frame of the same bone (same model frame).
+
+    Parameters
+    ----------
+    T_model_from_acs : (4, 4) frame evaluated (e.g. the automatic ACS).
+    T_model_from_ref : (4, 4) reference frame (e.g. the truth's own ACS).
+
+    Returns
+    -------
+    dict: ``angle_deg`` (angle of the rotation between the frames), ``x_axis_deg``,
+    ``y_axis_deg``, ``z_axis_deg`` (angle between corresponding axes), ``rotvec_ref_deg``
+    (3,) (rotation vector of ``R_ref^T R_acs`` in the reference axes, degrees: about its
+    x anterior, y proximal, z right), ``origin_mm`` (distance of the origins) and
+    ``origin_ref_mm`` (3,) (the ACS origin in the reference frame, mm).
+    """
+    from scipy.spatial.transform import Rotation
+
+    A, B = np.asarray(T_model_from_acs, float), np.asarray(T_model_from_ref, float)
+    R = B[:3, :3].T @ A[:3, :3]
+    rv = Rotation.from_matrix(R).as_rotvec()
+    ax = [float(np.degrees(np.arctan2(np.linalg.norm(np.cross(A[:3, i], B[:3, i])), A[:3, i] @ B[:3, i])))
+          for i in range(3)]
+    o = B[:3, :3].T @ (A[:3, 3] - B[:3, 3])
+    return {"angle_deg": float(np.degrees(np.linalg.norm(rv))), "x_axis_deg": ax[0], "y_axis_deg": ax[1],
+            "z_axis_deg": ax[2], "rotvec_ref_deg": np.degrees(rv), "origin_mm": float(np.linalg.norm(o)),
+            "origin_ref_mm": o}
+
+
+def read_truth_frames(truth_dir) -> dict | None:
+    """The truth's own anatomical frames ``{bone: T_model_from_acs (4, 4)}`` from
+    ``truth_dir/shape.toml`` [anatomical_frames] (row-major 16 numbers), or None if absent."""
+    import tomllib
+
+    p = Path(truth_dir) / "shape.toml"
+    if not p.is_file():
+        return None
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise InputError(f"{p}: cannot read ({exc})") from None
+    frames = data.get("anatomical_frames") or {}
+    out = {}
+    for b, v in frames.items():
+        a = np.asarray(v, float)
+        if a.size != 16:
+            raise InputError(f"{p}: [anatomical_frames] {b} must hold 16 numbers, got {a.size}")
+        out[b] = a.reshape(4, 4)
+    return out or None
+
+
 # --- files ---------------------------------------------------------------------------
 
 def evaluate_poses(est: dict, truth: dict, meshes: dict, camera=None, *, n_points: int = 2000,
@@ -403,7 +489,7 @@ def evaluate_poses(est: dict, truth: dict, meshes: dict, camera=None, *, n_point
 
 
 def evaluate_output(out_dir, truth_dir, trial, *, n_points: int = 2000, success_mm: float = 1.5,
-                    camera: str | None = None, seed: int = 0) -> dict:
+                    camera: str | None = None, seed: int = 0, acs: dict | None = None) -> dict:
     """Evaluate a tracking output folder against a truth folder.
 
     Parameters
@@ -412,13 +498,26 @@ def evaluate_output(out_dir, truth_dir, trial, *, n_points: int = 2000, success_
     trial : path of ``trial.toml`` (or its folder), or a loaded ``core.io.trial.Trial``.
     n_points, success_mm, seed : see :func:`evaluate_poses`.
     camera : name of the camera whose axes express per-DOF errors (default: the first).
+    acs : optional ``{'femur': T_model_from_acs, 'tibia': ...}`` frames for the
+        like-with-like kinematics (default: the trial's automatic ACS,
+        :func:`core.knee.anatomy.trial_acs`, as ``kneetrack track`` uses them).
 
     Returns
     -------
     dict: ``trial`` name, ``camera`` name, ``n_instants``, ``bones`` (per bone,
     see :func:`evaluate_poses`), ``not_evaluated`` (trial bones lacking a truth
     or an output file, with the reason), ``kinematics`` (agreement table of
-    :data:`core.io.kinematics_csv.JC_COLUMNS`, or None if either folder lacks kinematics.csv).
+    :data:`core.io.kinematics_csv.JC_COLUMNS` between the two folders'
+    ``kinematics.csv`` as written, each in its own frames, so it mixes the tracking
+    error with the ACS difference; None if either folder lacks the file), and, when
+    femur and tibia were both evaluated:
+    ``kinematics_same_frames`` (:func:`kinematics_same_frames` with the trial's ACS:
+    the tracking error; None if the frames could not be found, reason in
+    ``kinematics_same_frames_skipped``), ``acs_source`` ('automatic' | 'given'),
+    ``acs_difference`` (bone -> :func:`acs_difference` of the ACS used from the
+    truth's own frames, :func:`read_truth_frames`; None when the truth has none) and
+    ``kinematics_acs_effect`` (agreement of the true poses' kinematics in the ACS used
+    vs in the truth's own frames: what the ACS difference alone does; None likewise).
 
     Raises
     ------
@@ -481,8 +580,39 @@ def evaluate_output(out_dir, truth_dir, trial, *, n_points: int = 2000, success_
             raise InputError(f"{ke}: index column differs from {kt}'s")
         kin = agreement_table(E.as_dict(), R.as_dict())
     n_inst = len(next(iter(truth.values())))
-    return {"trial": getattr(trial, "name", ""), "camera": cam_spec.name, "n_instants": int(n_inst),
-            "bones": bones, "not_evaluated": skipped, "kinematics": kin}
+    result = {"trial": getattr(trial, "name", ""), "camera": cam_spec.name, "n_instants": int(n_inst),
+              "bones": bones, "not_evaluated": skipped, "kinematics": kin}
+    if "femur" in est and "tibia" in est:
+        result.update(_same_frames(trial, est, truth, truth_dir, meshes, acs))
+    return result
+
+
+def _same_frames(trial, est: dict, truth: dict, truth_dir: Path, meshes: dict, acs: dict | None) -> dict:
+    """The like-with-like entries of :func:`evaluate_output` (see there)."""
+    from core.knee.anatomy import femur_acs, tibia_acs
+    from core.knee.kinematics import JC_NAMES, grood_suntay
+
+    side = getattr(trial, "side", "right")
+    out = {"kinematics_same_frames": None, "acs_source": "given" if acs else "automatic",
+           "acs_difference": None, "kinematics_acs_effect": None}
+    acs = dict(acs or {})
+    try:
+        T_fa = np.asarray(acs["femur"], float) if "femur" in acs else femur_acs(meshes["femur"], side)
+        T_ta = np.asarray(acs["tibia"], float) if "tibia" in acs else tibia_acs(meshes["tibia"], side)
+    except (InputError, ValueError, IndexError, RuntimeError, np.linalg.LinAlgError) as exc:
+        out["kinematics_same_frames_skipped"] = f"no anatomical frames on the trial's meshes ({exc})"
+        return out
+    out["acs_model"] = {"femur": T_fa, "tibia": T_ta}
+    out["kinematics_same_frames"] = kinematics_same_frames(est, truth, T_fa, T_ta, side)
+    ref = read_truth_frames(truth_dir)
+    if ref and "femur" in ref and "tibia" in ref:
+        out["acs_difference"] = {"femur": acs_difference(T_fa, ref["femur"]),
+                                 "tibia": acs_difference(T_ta, ref["tibia"])}
+        ja = np.atleast_2d(grood_suntay(truth["femur"], truth["tibia"], T_fa, T_ta, side).as_array())
+        jr = np.atleast_2d(grood_suntay(truth["femur"], truth["tibia"], ref["femur"], ref["tibia"], side).as_array())
+        out["kinematics_acs_effect"] = agreement_table({k: ja[:, i] for i, k in enumerate(JC_NAMES)},
+                                                       {k: jr[:, i] for i, k in enumerate(JC_NAMES)})
+    return out
 
 
 def format_evaluation(result: dict, *, digits: int = 2) -> str:
@@ -504,9 +634,30 @@ def format_evaluation(result: dict, *, digits: int = 2) -> str:
                                        columns=("MAD", "bias", "precision", "n"))]
     if result.get("not_evaluated"):
         lines += ["", "Not evaluated: " + "; ".join(f"{k} ({v})" for k, v in result["not_evaluated"].items())]
-    if result.get("kinematics"):
-        lines += ["", format_table(result["kinematics"], title="Tibiofemoral kinematics (estimate vs truth)",
-                                   digits=digits)]
+    same = result.get("kinematics_same_frames")
+    if same:
+        how = "the trial's automatic" if result.get("acs_source", "automatic") == "automatic" else "the given"
+        lines += ["", format_table(same, digits=digits, title=(
+            f"Tibiofemoral kinematics: tracking error (estimate - truth, both computed in {how} "
+            f"anatomical frames)"))]
+    diff = result.get("acs_difference")
+    if diff:
+        rows = {b: {"angle_deg": d["angle_deg"], "x_axis_deg": d["x_axis_deg"], "y_axis_deg": d["y_axis_deg"],
+                    "z_axis_deg": d["z_axis_deg"], "origin_mm": d["origin_mm"]} for b, d in diff.items()}
+        lines += ["", format_table(rows, digits=digits, first="bone",
+                                   columns=("angle_deg", "x_axis_deg", "y_axis_deg", "z_axis_deg", "origin_mm"),
+                                   title="Anatomical frames used vs the truth's own (not a tracking error)")]
+        eff = result.get("kinematics_acs_effect")
+        if eff:
+            lines += ["", format_table(eff, digits=digits, columns=("MAD", "bias", "precision", "n"),
+                                       title="Kinematics change from that frame difference alone "
+                                             "(true poses: frames used - truth's own frames)")]
+    if result.get("kinematics") and not same:
+        lines += ["", format_table(result["kinematics"], digits=digits,
+                                   title="Tibiofemoral kinematics (kinematics.csv files as written: estimate vs "
+                                         "truth, each in its own anatomical frames)")]
+    if result.get("kinematics_same_frames_skipped"):
+        lines += ["", f"Kinematics in the same frames: not evaluated ({result['kinematics_same_frames_skipped']})"]
     return "\n".join(lines)
 
 
