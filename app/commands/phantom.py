@@ -80,28 +80,19 @@ def _progress(quiet: bool):
     return lambda msg: print(f"\r  {msg:<40s}", end="", file=sys.stderr, flush=True)
 
 
+#: command-line option (argparse dest) -> simulate_radiograph keyword, for the knobs passed as they are
+_DIRECT_KNOBS = {"blur_px": "blur_px", "blur_mm": "blur_mm", "focal_spot": "focal_spot_mm",
+                 "scatter": "scatter_fraction", "photons": "photons", "gamma": "gamma", "display": "display"}
+
+
 def xray_options(args: argparse.Namespace) -> dict:
     """Single image-formation knobs given on the command line -> simulate_radiograph keywords."""
-    o = {}
-    if args.blur_px is not None:
-        o["blur_px"] = args.blur_px
-    if args.blur_mm is not None:
-        o["blur_mm"] = args.blur_mm
-    if args.focal_spot is not None:
-        o["focal_spot_mm"] = args.focal_spot
-    if args.scatter is not None:
-        o["scatter_fraction"] = args.scatter
-    if args.noise is not None:
+    o = {kw: getattr(args, dest) for dest, kw in _DIRECT_KNOBS.items() if getattr(args, dest) is not None}
+    if args.noise is not None:           # N: 4000 / N^2 photons and N gray levels of read noise; 0 = none
         o["noise"] = args.noise > 0
         if args.noise > 0:
-            o["photons"] = 4000.0 / args.noise ** 2
+            o.setdefault("photons", 4000.0 / args.noise ** 2)
             o["read_noise_gray"] = 1.0 * args.noise
-    if args.photons is not None:
-        o["photons"] = args.photons
-    if args.gamma is not None:
-        o["gamma"] = args.gamma
-    if args.display is not None:
-        o["display"] = args.display
     if args.window is not None:
         try:
             lo, hi = (float(t) for t in args.window.split(","))
