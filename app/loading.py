@@ -18,6 +18,7 @@ from core.io.tra import read_tra
 from core.io.trial import load_trial
 from core.knee.export import reference_pose_for
 from core.render.drr import DrrBone
+from core.runs.config import load_run_config
 
 __all__ = ["Resources", "open_trial", "default_pose_for", "knee_model_reason", "build_knee_model_for",
            "knee_model_job", "load_init_dir", "reference_pose"]
@@ -116,6 +117,7 @@ def _build_resources(trial) -> tuple[Resources, dict]:
     """DRR bones, meshes, ACS and nudge centres of a trial (the slow part of opening)."""
     res = Resources()
     centres = {}
+    drr_options = load_run_config().tracking.drr_bone_options()   # the bone model runs use (one source)
     for b in trial.bone_names:
         vol = None
         try:
@@ -124,7 +126,7 @@ def _build_resources(trial) -> tuple[Resources, dict]:
             res.messages.append(str(exc))
         if vol is not None:
             try:
-                db = DrrBone.from_volume(vol, name=b)
+                db = DrrBone.from_volume(vol, name=b, **drr_options)
                 res.drr_bones[b] = db
                 centres[b] = np.asarray(db.centre_model_mm, float)
             except ValueError as exc:

@@ -54,7 +54,7 @@ from core.io.meshes import MESH_SUFFIXES, read_mesh
 from core.phantom.shapes import AIR_HU
 
 __all__ = ["MeshKnee", "make_mesh_knee", "find_bone_files", "load_bone_meshes", "clean_mesh",
-           "occupancy_grid", "ct_volume_from_mesh", "MESH_BONES"]
+           "occupancy_grid", "ct_volume_from_mesh", "ct_blur", "MESH_BONES"]
 
 #: Bones that can be given (fibula joins the tibia; patella is an extra rendered body).
 MESH_BONES = ("femur", "tibia", "fibula", "patella")
@@ -217,7 +217,7 @@ def _parity_inside(tri_idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.nd
 
 
 def occupancy_grid(parts: list, voxel_size_mm: float, *, supersample: int = 2, margin_vox: int = 3,
-                   max_fine_voxels: int = 24_000_000):
+                   max_fine_voxels: int = 24_000_000, bounds_mm=None):
     """Fraction of each CT voxel inside the bone (partial volume), on an axis-aligned grid.
 
     Parameters
@@ -227,6 +227,8 @@ def occupancy_grid(parts: list, voxel_size_mm: float, *, supersample: int = 2, m
     supersample : fine points per CT voxel and axis (``supersample ** 3`` per voxel).
     margin_vox : empty voxels around the bone.
     max_fine_voxels : the fine grid is processed in slabs along its longest axis of at most this size.
+    bounds_mm : optional (2, 3) box (mesh frame) the grid is cropped to (e.g. the
+        part of a long bone the camera sees); None: the whole bone.
 
     Returns
     -------
@@ -239,6 +241,11 @@ def occupancy_grid(parts: list, voxel_size_mm: float, *, supersample: int = 2, m
         raise InputError(f"supersample must be >= 1, got {supersample}")
     V = np.vstack([np.asarray(q.vertices, float) for q in parts])
     lo_mm, hi_mm = V.min(0), V.max(0)
+    if bounds_mm is not None:
+        b = np.asarray(bounds_mm, float)
+        lo_mm, hi_mm = np.maximum(lo_mm, b[0]), np.minimum(hi_mm, b[1])
+        if np.any(hi_mm <= lo_mm):
+            raise InputError("occupancy_grid: the crop box misses the bone")
     # grid origin off the mesh's round coordinates (no column exactly on an edge)
     origin = lo_mm - margin_vox * v - np.array([0.1234, 0.2345, 0.3456]) * v
     n = np.ceil((hi_mm - origin) / v).astype(int) + margin_vox + 1
@@ -297,7 +304,8 @@ def _outside_distance_mm(occ: np.ndarray, v: float) -> np.ndarray:
 def ct_volume_from_mesh(parts: list, voxel_size_mm: float, rng: np.random.Generator, *,
                         T_mesh_from_acs=None, bone: str = "femur", supersample: int = 2,
                         cortical_thickness_mm: float = 1.5, cortical_hu: float = 1500.0,
-                        cancellous_hu: float = 300.0, marrow_hu: float = 40.0):
+                        cancellous_hu: float = 300.0, marrow_hu: float = 40.0, bounds_mm=None,
+                        texture=None, return_texture: bool = False):
     """CT sub-volume (HU) of one bone from its surface components (module docstring).
 
     Parameters
@@ -310,14 +318,21 @@ def ct_volume_from_mesh(parts: list, voxel_size_mm: float, rng: np.random.Genera
         patella-free proximally for the femur); None: no diaphysis.
     bone : 'femur' | 'tibia' | 'patella'.
     cortical_thickness_mm, cortical_hu, cancellous_hu, marrow_hu : tissue model.
+    bounds_mm : optional (2, 3) crop box in the mesh frame (:func:`occupancy_grid`).
+    texture : optional ``(tex, tex2, T_mesh_from_voxel)`` of another grid (the
+        ``return_texture`` output of an earlier call): its texture fields are
+        sampled (trilinear) here instead of drawing new ones from ``rng``, so a
+        finer "anatomy" volume carries the same trabecular pattern as the CT.
+    return_texture : also return that ``(tex, tex2, T_mesh_from_voxel)``.
 
     Returns
     -------
     hu : (I, J, K) float32; T_mesh_from_voxel : (4, 4); sdf_mm : (I, J, K) float32
-    (approximate signed distance to the surface, < 0 inside); occ : (I, J, K) float32.
+    (approximate signed distance to the surface, < 0 inside); occ : (I, J, K) float32;
+    (+ the texture tuple when ``return_texture``).
     """
     v = float(voxel_size_mm)
-    occ, A = occupancy_grid(parts, v, supersample=supersample)
+    occ, A = occupancy_grid(parts, v, supersample=supersample, bounds_mm=bounds_mm)
     inside = occ >= 0.5
     depth = distance_transform_edt(inside, sampling=v).astype(np.float32) - np.float32(0.5 * v)
     sdf = np.where(inside, -np.maximum(depth, 0.0), _outside_distance_mm(occ, v)).astype(np.float32)
@@ -335,17 +350,58 @@ def ct_volume_from_mesh(parts: list, voxel_size_mm: float, rng: np.random.Genera
     else:
         w_dia = np.zeros(occ.shape, np.float32)
     t = np.float32(cortical_thickness_mm) * (1.0 + 2.0 * w_dia)
-    tex = gaussian_filter(rng.standard_normal(occ.shape).astype(np.float32), 1.0)
-    tex /= max(float(tex.std()), 1e-6)
-    tex2 = gaussian_filter(rng.standard_normal(occ.shape).astype(np.float32), 3.0)
-    tex2 /= max(float(tex2.std()), 1e-6)
+    if texture is None:
+        tex = gaussian_filter(rng.standard_normal(occ.shape).astype(np.float32), 1.0)
+        tex /= max(float(tex.std()), 1e-6)
+        tex2 = gaussian_filter(rng.standard_normal(occ.shape).astype(np.float32), 3.0)
+        tex2 /= max(float(tex2.std()), 1e-6)
+    else:
+        tex, tex2 = _sample_texture(texture, A, occ.shape)
     canc = cancellous_hu + 70.0 * tex + 40.0 * tex2
     interior = canc + (marrow_hu + 15.0 * tex - canc) * w_dia
     cort = cortical_hu + 40.0 * tex2
     cfrac = np.clip((depth - t) / np.float32(0.5 * v) + 0.5, 0.0, 1.0)
     tissue = cort + (interior - cort) * cfrac
     hu = (AIR_HU + occ * (tissue - AIR_HU)).astype(np.float32)
+    if return_texture:
+        return hu, A, sdf, occ, (tex, tex2, A)
     return hu, A, sdf, occ
+
+
+def _sample_texture(texture, A, shape):
+    """Texture fields of another grid ``(tex, tex2, A_src)`` sampled at this grid's voxel centres."""
+    from scipy.ndimage import map_coordinates
+    tex_s, tex2_s, A_src = texture
+    M = np.linalg.inv(np.asarray(A_src, float)) @ np.asarray(A, float)    # this voxel -> source voxel
+    out = []
+    for f in (tex_s, tex2_s):
+        idx = [np.arange(n, dtype=np.float32) for n in shape]
+        # axis-aligned grids (diagonal M): separable coordinates
+        c = [M[a, a] * idx[a] + M[a, 3] for a in range(3)]
+        g = np.meshgrid(*c, indexing="ij", sparse=False)
+        out.append(map_coordinates(f, g, order=1, mode="nearest").astype(np.float32))
+        del g
+    return out[0], out[1]
+
+
+def ct_blur(hu: np.ndarray, sigma_vox: float) -> np.ndarray:
+    """A CT's point-spread function: Gaussian blur (sigma in voxels) of the attenuation, in HU."""
+    if sigma_vox <= 0:
+        return hu
+    return gaussian_filter(hu.astype(np.float32), float(sigma_vox), mode="nearest").astype(np.float32)
+
+
+def _visible_box(parts: list, T_mesh_from_acs, crop_mm: float):
+    """(2, 3) mesh-frame box of the vertices within ``crop_mm`` of the ACS origin along the ACS y axis."""
+    V = np.vstack([np.asarray(q.vertices, float) for q in parts])
+    if T_mesh_from_acs is None or crop_mm is None or crop_mm <= 0:
+        return np.array([V.min(0), V.max(0)])
+    T = np.asarray(T_mesh_from_acs, float)
+    y = (V - T[:3, 3]) @ T[:3, 1]
+    sel = V[np.abs(y) <= crop_mm]
+    if len(sel) == 0:
+        return np.array([V.min(0), V.max(0)])
+    return np.array([sel.min(0), sel.max(0)])
 
 
 # ----------------------------------------------------------------------------- knee
@@ -368,6 +424,10 @@ class MeshKnee:
     sdf_grids : bone -> approximate signed distance grids (mm) for the simulator's empty-space skipping.
     soft_tissue_scale : size factor of the simulated soft-tissue envelope.
     occupancy : bone -> (I, J, K) float32 fraction of each voxel inside the bone.
+    anatomy_volumes : bone -> Volume (same frames) the radiographs are rendered from when given
+        (a finer "anatomy" than the CT, :func:`make_mesh_knee` ``anatomy_voxel_mm``); empty: the
+        radiographs come from ``volumes`` themselves (an "inverse crime" for a DRR of ``volumes``).
+    anatomy_sdf_grids : bone -> signed distance grids (mm) of ``anatomy_volumes``.
     """
 
     side: str
@@ -383,6 +443,8 @@ class MeshKnee:
     sdf_grids: dict = field(default_factory=dict, repr=False)
     soft_tissue_scale: float = 1.0
     occupancy: dict = field(default_factory=dict, repr=False)
+    anatomy_volumes: dict = field(default_factory=dict, repr=False)
+    anatomy_sdf_grids: dict = field(default_factory=dict, repr=False)
     shape = None
 
     def anatomical_frames(self) -> dict:
@@ -414,7 +476,10 @@ def _check_one_frame(meshes: dict) -> None:
 def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None = None, seed: int = 0,
                    units: str = "auto", acs: dict | None = None, supersample: int = 2,
                    cortical_thickness_mm: float = 1.5, cortical_hu: float = 1500.0,
-                   min_component_area_frac: float = 0.02, progress=None) -> MeshKnee:
+                   min_component_area_frac: float = 0.02, anatomy_voxel_mm: float | None = None,
+                   anatomy_crop_mm: float = 130.0, anatomy_supersample: int = 1,
+                   ct_blur_sigma_vox: float = 0.0,
+                   progress=None) -> MeshKnee:
     """Build a :class:`MeshKnee` from meshes in one frame (module docstring).
 
     Parameters
@@ -428,6 +493,17 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
         the automatic ACS of :mod:`core.knee.anatomy` on the cleaned meshes).
     supersample, cortical_thickness_mm, cortical_hu : CT model (:func:`ct_volume_from_mesh`).
     min_component_area_frac : fragments smaller than this fraction of the largest component are dropped.
+    anatomy_voxel_mm : None (default): the radiographs are rendered from the CT volumes
+        themselves. A size (e.g. ``voxel_size_mm / 2``): they are rendered from a finer
+        "anatomy" volume per bone instead (same tissue model and trabecular pattern, its own
+        partial volume at this voxel, cropped to ``anatomy_crop_mm`` either side of the ACS
+        origin along the long axis: what a ~250 mm field of view sees), so the CT the DRR
+        uses is a sampled copy of the anatomy, not the anatomy itself (no "inverse crime").
+    anatomy_crop_mm : half-length of the anatomy crop along each bone's ACS y axis.
+    anatomy_supersample : inside-test points per anatomy voxel and axis (1: the anatomy's own
+        surface is resolved to its voxel, trilinear between voxels; 2 costs 8x the time).
+    ct_blur_sigma_vox : Gaussian point-spread blur (sigma, CT voxels) of the CT volumes
+        (0 = none; e.g. 0.6 for a clinical CT's resolution); the CT mask grows with it.
     progress : optional callable(str).
 
     Returns
@@ -482,17 +558,33 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
     J0 = joint_from_relative_pose(np.linalg.inv(T_acs["femur"]) @ T_acs["tibia"], side).as_array()
     J0 = np.asarray(J0, float).reshape(-1)
     rng = np.random.default_rng(seed)
-    volumes, out_meshes, grids, occs = {}, {}, {}, {}
+    volumes, out_meshes, grids, occs, anat, anat_grids = {}, {}, {}, {}, {}, {}
     for b in ("femur", "tibia", "patella"):
         if b not in parts:
             continue
         say(f"{b} CT volume")
-        hu, A, sdf, occ = ct_volume_from_mesh(parts[b], voxel_size_mm, rng, T_mesh_from_acs=T_acs[b], bone=b,
-                                              supersample=supersample,
-                                              cortical_thickness_mm=cortical_thickness_mm,
-                                              cortical_hu=cortical_hu)
+        hu, A, sdf, occ, tex = ct_volume_from_mesh(parts[b], voxel_size_mm, rng, T_mesh_from_acs=T_acs[b],
+                                                   bone=b, supersample=supersample,
+                                                   cortical_thickness_mm=cortical_thickness_mm,
+                                                   cortical_hu=cortical_hu, return_texture=True)
         T_acs_from_mesh = np.linalg.inv(T_acs[b])
-        volumes[b] = Volume(hu, T_acs_from_mesh @ A, mask=occ > 0.0, source=f"mesh phantom {b}")
+        if anatomy_voxel_mm is not None:
+            say(f"{b} anatomy volume ({float(anatomy_voxel_mm):g} mm)")
+            box = _visible_box(parts[b], T_acs[b] if b != "patella" else None, anatomy_crop_mm)
+            ahu, aA, asdf, _ = ct_volume_from_mesh(parts[b], float(anatomy_voxel_mm), rng, T_mesh_from_acs=T_acs[b],
+                                                   bone=b, supersample=anatomy_supersample,
+                                                   cortical_thickness_mm=cortical_thickness_mm,
+                                                   cortical_hu=cortical_hu, bounds_mm=box, texture=tex)
+            anat[b] = Volume(ahu, T_acs_from_mesh @ aA, source=f"mesh phantom {b} anatomy")
+            anat_grids[b] = asdf
+        mask = occ > 0.0
+        if ct_blur_sigma_vox > 0:
+            if b not in anat:          # the radiographs keep the sharp tissue model
+                anat[b] = Volume(hu, T_acs_from_mesh @ A, source=f"mesh phantom {b} anatomy")
+                anat_grids[b] = sdf
+            hu = ct_blur(hu, ct_blur_sigma_vox)
+            mask = hu > np.float32(AIR_HU + 1.0)
+        volumes[b] = Volume(hu, T_acs_from_mesh @ A, mask=mask, source=f"mesh phantom {b}")
         grids[b] = sdf
         occs[b] = occ
         out_meshes[b] = body[b].copy().apply_transform(T_acs_from_mesh)
@@ -504,4 +596,11 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
                   cortical_thickness_mm=float(cortical_thickness_mm), cortical_hu=float(cortical_hu),
                   cancellous_hu=300.0, marrow_hu=40.0, air_hu=float(AIR_HU),
                   min_component_area_frac=float(min_component_area_frac), soft_tissue_scale=scale)
-    return MeshKnee(side, volumes, out_meshes, T_acs, J0, sources, notes, params, {}, {}, grids, scale, occs)
+    if anatomy_voxel_mm is not None or ct_blur_sigma_vox > 0:
+        params.update(anatomy_voxel_mm=float(anatomy_voxel_mm) if anatomy_voxel_mm is not None else 0.0,
+                      anatomy_crop_mm=float(anatomy_crop_mm), anatomy_supersample=int(anatomy_supersample),
+                      ct_blur_sigma_vox=float(ct_blur_sigma_vox))
+        notes.append("radiographs rendered from a finer anatomy volume than the CT" if anatomy_voxel_mm is not None
+                     else "radiographs rendered from the (unblurred) CT tissue model")
+    return MeshKnee(side, volumes, out_meshes, T_acs, J0, sources, notes, params, {}, {}, grids, scale, occs,
+                    anat, anat_grids)

@@ -303,12 +303,15 @@ def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, 
     Kinv = np.linalg.inv(camera.K)
     Rt = np.ascontiguousarray(camera.R.T)
     jitter = rng.random((Hs, Ws))
+    anatomy = getattr(knee, "anatomy_volumes", None) or {}
     for bone, T in poses.items():
-        vol = knee.volumes[bone]
+        # a mesh knee's finer "anatomy" when it has one (the CT volumes are then only the DRR's input)
+        vol = anatomy.get(bone, knee.volumes[bone])
         mu = hu_to_mu_per_mm(vol.voxels_hu) - np.float32(MU_SOFT_PER_MM)
         np.maximum(mu, 0.0, out=mu)
         Tvw = vol.T_voxel_from_model @ _inv(T)
-        grids = getattr(knee, "sdf_grids", None) or {}
+        grids = (getattr(knee, "anatomy_sdf_grids", None) or {}) if bone in anatomy else \
+            (getattr(knee, "sdf_grids", None) or {})
         dist = grids.get(bone)
         if dist is None or dist.shape != mu.shape:
             dist = np.zeros((1, 1, 1), np.float32)

@@ -118,6 +118,13 @@ class TrackingConfig:
     seed : random seed of the stochastic optimisers.
     processes : 2 (default): :func:`track_bones` (the CLI's ``track``) tracks
         half of the bones in a helper process; 1: all in this process.
+    drr_threshold_hu : the DRR's bone model: CT voxels below this HU contribute
+        nothing (:func:`core.render.drr.DrrBone.from_volume` ``threshold_hu``).
+        A high threshold cuts the partial-volume rim of a real CT's bone surface,
+        so the DRR is smaller than the bone; -1000 keeps every voxel.
+    drr_subtract_hu : the DRR renders ``max(mu - mu(drr_subtract_hu), 0)``: the
+        bone's contrast against the tissue it displaces (e.g. 40 HU for soft
+        tissue); -1000 (default) renders mu itself.
     """
 
 
@@ -151,6 +158,13 @@ class TrackingConfig:
     roi_margin_px: int = _f(12, min=0)
     seed: int = _f(0, min=0)
     processes: int = _f(2, min=1, max=2)
+    drr_threshold_hu: float = _f(150.0, min=-1000.0, max=3000.0)
+    drr_subtract_hu: float = _f(-1000.0, min=-1000.0, max=1000.0)
+
+    def drr_bone_options(self) -> dict:
+        """Keyword arguments of :meth:`core.render.drr.DrrBone.from_volume` for this bone model."""
+        return dict(threshold_hu=float(self.drr_threshold_hu),
+                    subtract_hu=None if self.drr_subtract_hu <= -1000.0 else float(self.drr_subtract_hu))
 
     def all_levels(self) -> tuple[LevelConfig, ...]:
         """Every stage of every schedule."""
