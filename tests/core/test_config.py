@@ -141,7 +141,7 @@ TRACKING_VARIANTS = {
     "search_translation_mm": ({}, {"search_translation_mm": 2.0}),
     "search_rotation_deg": ({}, {"search_rotation_deg": 2.0}),
     "out_of_plane_factor": ({}, {"out_of_plane_factor": 0.5}),
-    "keyframe_levels": ({}, {"keyframe_levels": (_stage(0.25, "cmaes", 12, 1.0),)}),
+    "keyframe_levels": ({}, {"keyframe_levels": (_stage(0.5, "powell", 24, 0.5),)}),   # a local search: it moves
     "levels": ({"single_view_levels": ()}, {"single_view_levels": (), "levels": (_stage(0.25, "cmaes", 16, 0.6),)}),
     "single_view_levels": ({}, {"single_view_levels": PROBE_TRACKING.single_view_levels[:2]}),
     "multi_view_levels": ({}, {"multi_view_levels": PROBE_TRACKING.multi_view_levels[:1]}),

@@ -17,6 +17,7 @@ from core.io.tra import read_tra
 from core.io.trial import load_trial
 from core.knee.ligaments import load_ligament_endpoints, save_ligament_endpoints
 from core.phantom import write_phantom
+import core.registration.mbmbt as mbmbt_module
 from core.registration.mbmbt import run_mbmbt
 from core.runs.config import load_run_config
 from core.runs.pipeline import read_init_poses
@@ -74,7 +75,7 @@ def test_gui_export_and_mbmbt_use_the_subjects_endpoints(subject, monkeypatch, t
     assert len(exported) == 1
 
     # MbMBT (stopped as soon as its model is built; one process, one instant)
-    mbmbt_built = _spy(monkeypatch, km, stop=True)
+    mbmbt_built = _spy(monkeypatch, mbmbt_module, stop=True)   # the name MbMBT calls
     trial = load_trial(trial_toml)
     cfg = load_run_config()
     init = read_init_poses(d / "init", ["femur", "tibia"], trial.timeline().n_instants)
