@@ -9,17 +9,21 @@ transferred from the knee template when the knee was built) are copied beside th
 trial's ``trial.toml`` so the knee model, the ligament display and ``ligaments.csv``
 use them.
 
-This is the one app module that imports the test-data generator
-(:mod:`core.phantom`): the demo is test data by design.
+This is the one app module that uses the test-data generator (:mod:`core.phantom`):
+the demo is test data by design. It imports it only inside :func:`generate_demo`, so
+opening the GUI or any other command never loads the generator.
 """
 from __future__ import annotations
 
 import os
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from core.phantom import PhantomResult, write_phantom
 from resources import resource_path
+
+if TYPE_CHECKING:
+    from core.phantom import PhantomResult
 
 __all__ = [
     "DEMO_VERSION",
@@ -60,6 +64,8 @@ def generate_demo(out_dir, force: bool = False, progress=None, *, n_frames: int 
     PhantomResult (its trial folder also holds ``ligament_endpoints.csv``).
     """
     out = Path(out_dir)
+    from core.phantom import write_phantom    # the test-data generator: loaded only to make the demo
+
     res = write_phantom(out, views="ml", n_frames=n_frames, seed=seed, image_size_px=image_size_px,
                         motion="flexion", voxel_size_mm=voxel_size_mm, overwrite=force, progress=progress,
                         bones_dir=REAL_KNEE_DIR, bones_units="mm", side="right")
