@@ -35,11 +35,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
+import tests.conftest as conftest
 from app.cli import main
-from core.analysis.evaluation import mtre_mm, pose_errors_camera, surface_points_model_mm
-from core.io.tra import read_tra, write_tra
+from core.analysis.evaluation import (
+    mtre_mm,
+    pose_errors_camera,
+    surface_points_model_mm,
+)
+from core.io.tra import read_tra
 from core.io.trial import load_trial
 
 #: Every test here tracks a phantom: tens of seconds each (`pytest -m "not slow"` leaves them out).
@@ -67,28 +71,9 @@ def mesh_centre_model_mm(trial, bone: str) -> np.ndarray:
 
 def write_offset_init(ph: Path, init_dir: Path, *, seed: int, offset_mm: float = OFFSET_MM,
                       offset_deg: float = OFFSET_DEG) -> dict:
-    """Every instant a keyframe: the truth moved by exactly ``offset_mm`` and turned by exactly
-    ``offset_deg`` about the bone's mesh centre (random directions per instant and bone).
-
-    Returns bone -> (N, 4, 4) the initial guesses written to ``init_dir/<bone>.tra``.
-    """
-    trial = load_trial(ph / "trial")
-    rng = np.random.default_rng(seed)
-    out = {}
-    for b in BONES:
-        truth = read_tra(ph / "truth" / f"{b}.tra")
-        c_model = mesh_centre_model_mm(trial, b)
-        P = np.empty_like(truth)
-        for i, T in enumerate(truth):
-            u, w = rng.normal(size=3), rng.normal(size=3)
-            R = Rotation.from_rotvec(np.deg2rad(offset_deg) * w / np.linalg.norm(w)).as_matrix()
-            c_world = T[:3, :3] @ c_model + T[:3, 3]
-            P[i] = np.eye(4)
-            P[i, :3, :3] = R @ T[:3, :3]
-            P[i, :3, 3] = R @ (T[:3, 3] - c_world) + c_world + offset_mm * u / np.linalg.norm(u)
-        write_tra(init_dir / f"{b}.tra", P)
-        out[b] = P
-    return out
+    """:func:`tests.conftest.write_offset_init` with this file's offsets and bones."""
+    return conftest.write_offset_init(ph, init_dir, seed=seed, offset_mm=offset_mm, offset_deg=offset_deg,
+                                      bones=BONES)
 
 
 def track(ph: Path, init_dir: Path, out_dir: Path, *args) -> Path:

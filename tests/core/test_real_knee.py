@@ -7,18 +7,17 @@ import csv
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial.transform import Rotation
 
 from app.cli import main
 from app.demo_data import REAL_KNEE_DIR, generate_demo
 from core.analysis.evaluation import evaluate_output
 from core.io.meshes import read_mesh
-from core.io.tra import read_tra, write_tra
 from core.io.trial import load_trial
 from core.knee.anatomy import femur_acs, tibia_acs
 from core.knee.kinematics import grood_suntay
 from core.knee.ligaments import load_ligament_endpoints
 from core.knee.model import knee_model_for_trial
+from tests.conftest import write_offset_init
 
 SIDE = "right"
 #: Tracking tolerances of the small single-plane demo phantom (160 px, every instant a keyframe
@@ -106,22 +105,8 @@ def test_cli_phantom_bones_builtin(tmp_path, capsys):
 
 
 def _keyframe_init(ph, out_dir, offset_mm=2.0, offset_deg=2.0, seed=5):
-    """Every instant a keyframe: the truth moved by exactly ``offset_mm`` and turned by exactly
-    ``offset_deg`` about the bone's mesh centre (random directions)."""
-    trial = load_trial(ph / "trial")
-    rng = np.random.default_rng(seed)
-    for b in ("femur", "tibia"):
-        truth = read_tra(ph / "truth" / f"{b}.tra")
-        c = np.asarray(trial.load_mesh(b).vertices, float).mean(axis=0)
-        P = np.empty_like(truth)
-        for i, T in enumerate(truth):
-            u, w = rng.normal(size=3), rng.normal(size=3)
-            R = Rotation.from_rotvec(np.deg2rad(offset_deg) * w / np.linalg.norm(w)).as_matrix()
-            cw = T[:3, :3] @ c + T[:3, 3]
-            P[i] = np.eye(4)
-            P[i, :3, :3] = R @ T[:3, :3]
-            P[i, :3, 3] = R @ (T[:3, 3] - cw) + cw + offset_mm * u / np.linalg.norm(u)
-        write_tra(out_dir / f"{b}.tra", P)
+    """Every instant a keyframe 2 mm / 2 deg off the truth (:func:`tests.conftest.write_offset_init`)."""
+    write_offset_init(ph, out_dir, seed=seed, offset_mm=offset_mm, offset_deg=offset_deg)
 
 
 @pytest.mark.slow
