@@ -277,10 +277,15 @@ def training_lines(knees: list[str]) -> tuple[list[str], bool]:
     if p.is_file():
         with open(p, newline="") as fh:
             subjects = {row["subject"] for row in csv.DictReader(fh)}
-    procedural = bool(subjects) and all(s.strip().lstrip("-").isdigit() for s in subjects)
+    # integer subject ids: a generated population (real-knee variants / procedural), never a staple person
+    generated = bool(subjects) and all(s.strip().lstrip("-").isdigit() for s in subjects)
     overlap = sorted(s for s in tested if any(s.lower() in t.lower() for t in subjects))
-    if procedural:
-        lines.append(f"ratio model (L3D/L2D forests): trained on {len(subjects)} procedural phantom subjects "
+    t = tdir / "template.toml"
+    made_from = ""
+    if t.is_file():
+        made_from = tomllib.loads(t.read_text()).get("generated_from", {}).get("ratio_training", "")
+    if generated:
+        lines.append(f"ratio model (L3D/L2D forests): trained on {made_from or f'{len(subjects)} generated subjects'} "
                      f"({p.relative_to(REPO)}), none of the tested subjects ({', '.join(tested)}): every tested "
                      "subject is left out (leave-one-subject-out holds trivially)")
     elif overlap:
@@ -296,7 +301,7 @@ def training_lines(knees: list[str]) -> tuple[list[str], bool]:
         lines.append("knee template (ligament endpoints): " + " ".join(head))
     lines.append("subjects for leave-one-subject-out: " + "; ".join(
         f"{s} = {', '.join(k for k in KNEES if SUBJECT[k] == s)}" for s in sorted(set(SUBJECT.values()))))
-    return lines, procedural or not overlap
+    return lines, generated or not overlap
 
 
 def header(title: str, data_dir: Path, knees: list[str], extra: list[str]) -> str:

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 import core.phantom.shapes as phantom
 from core.errors import InputError
 from core.geometry.transforms import make_pose
-from core.knee.anatomy import femur_acs
+from core.knee.anatomy import femur_acs, tibia_acs
 from core.knee.kinematics import JointCoordinates, relative_pose_from_joint
 from core.knee.ligaments import (
     cpd_deformable,
@@ -29,8 +29,12 @@ from core.knee.model import (
     ligament_ratios,
     load_template,
 )
+from core.knee.template import KneeTemplate
+from resources import resource_path
 from core.phantom.motion import relative_pose
 from tests.conftest import shared_data_dir
+
+REAL_KNEE_DIR = resource_path("real_knee")
 
 LIG = {"ACL": (np.array([-10.0, 2.0, 11.0]), np.array([8.0, 0.0, -2.0])),
        "PCL": (np.array([1.0, -3.0, -11.0]), np.array([-18.0, -11.0, 0.0])),
@@ -122,12 +126,18 @@ def _knee(seed):
     return phantom.make_knee(phantom.KneeShape.random(seed), voxel_size_mm=1.5)
 
 
+def _phantom_template(seed=None):
+    """A knee template made of a procedural phantom knee (its endpoints are the analytic truth)."""
+    knee = phantom.make_knee(phantom.KneeShape() if seed is None else phantom.KneeShape.random(seed),
+                             voxel_size_mm=1.5)
+    lig = {("MCL" if k == "MCLd" else k): v for k, v in knee.ligaments.items()}
+    return KneeTemplate(knee.meshes["femur"], knee.meshes["tibia"], "right", lig,
+                        femur_acs(knee.meshes["femur"], "right"), tibia_acs(knee.meshes["tibia"], "right"))
+
+
 def test_template_transfer_to_another_phantom_shape():
-    """Template (default phantom) -> another phantom shape: within 3 mm of its own endpoints."""
-    tpl = load_template("right")
-    assert set(tpl.ligaments) == {"ACL", "PCL", "MCL"}
-    left = load_template("left")
-    assert left.ligaments["ACL"][0][2] == pytest.approx(-tpl.ligaments["ACL"][0][2])
+    """Phantom template -> another phantom shape: within 3 mm of its own (analytic) endpoints."""
+    tpl = _phantom_template()
     dst = _knee(2)
     T_femur_from_tibia_ct = relative_pose(0, 0, 0, 0, phantom.neutral_proximal_mm(dst.shape), 0)
     model = build_knee_model(dst.meshes["femur"], dst.meshes["tibia"], "right", T_femur_from_tibia_ct, template=tpl)
@@ -143,6 +153,39 @@ def test_template_transfer_to_another_phantom_shape():
     assert m2.ref_lengths_mm["ACL"] != pytest.approx(model.ref_lengths_mm["ACL"])
 
 
+def test_packaged_template_is_the_real_knee():
+    """The packaged template is the shipped real knee (same bones, same endpoints), mirrored for a left knee."""
+    tpl = load_template("right")
+    assert set(tpl.ligaments) == {"ACL", "PCL", "MCL"}
+    real_femur = trimesh.load(REAL_KNEE_DIR / "femur.stl")
+    _, d, _ = trimesh.proximity.closest_point(real_femur, tpl.femur_mesh.vertices[::50])
+    assert d.max() < 1e-3
+    shipped = load_ligament_endpoints(REAL_KNEE_DIR / "ligament_endpoints.csv")
+    for n in tpl.ligaments:
+        np.testing.assert_allclose(tpl.ligaments[n][0], shipped[n][0], atol=1e-5)
+        np.testing.assert_allclose(tpl.ligaments[n][1], shipped[n][1], atol=1e-5)
+    left = load_template("left")
+    assert left.ligaments["ACL"][0][2] == pytest.approx(-tpl.ligaments["ACL"][0][2])
+    # real ligament geometry: femoral ACL lateral of the notch centre, PCL medial, MCL on the medial side
+    z_lat = tpl.T_femur_from_facs[:3, 2]
+    rel = {n: (p[0] - tpl.T_femur_from_facs[:3, 3]) @ z_lat for n, p in tpl.ligaments.items()}
+    assert rel["ACL"] > 3.0 and rel["PCL"] < -3.0 and rel["MCL"] < -35.0
+
+
+def test_real_template_transfer_to_a_scaled_real_knee():
+    """Real template -> the same knee scaled 1.08 x 0.95 x 1.05: CPD finds the scaled endpoints within 3 mm (as between phantom shapes)."""
+    tpl = load_template("right")
+    S = np.array([1.08, 0.95, 1.05])
+    f = tpl.femur_mesh.copy()
+    f.apply_transform(np.diag([*S, 1.0]))
+    t = tpl.tibia_mesh.copy()
+    t.apply_transform(np.diag([*S, 1.0]))
+    model = build_knee_model(f, t, "right", np.eye(4), template=tpl)
+    for n, (pf, pt) in tpl.ligaments.items():
+        assert np.linalg.norm(model.ligaments[n][0] - pf * S) < 3.0, n
+        assert np.linalg.norm(model.ligaments[n][1] - pt * S) < 3.0, n
+
+
 @pytest.mark.shared_data
 def test_template_transfer_to_real_femur_dm_knee():
     """Phantom template -> the real DM femur: PCL and deep-MCL femoral attachments land
@@ -150,7 +193,7 @@ def test_template_transfer_to_real_femur_dm_knee():
     d = shared_data_dir("dm_knee")
     f = trimesh.load(d / "femur.stl")
     f.apply_scale(1000.0)
-    tpl = load_template("right")
+    tpl = _phantom_template()
     names = ["PCL", "MCL"]
     out = transfer_endpoints(tpl.femur_mesh, np.array([tpl.ligaments[n][0] for n in names]),
                              tpl.T_femur_from_facs, f, femur_acs(f, "right"))

@@ -155,3 +155,21 @@ def test_mbmbt_targets_are_the_predictor(with_forest):
     pred = predict_ligament_lengths_mm(m, rm, T)
     assert targets.shape == (7, 3)
     np.testing.assert_array_equal(targets, np.column_stack([pred[n] for n in m.names]))
+
+
+def test_constant_ratio_for_the_template_declared_ligaments():
+    """Ligaments the template lists as ratio_constant return phi_CT exactly; the others are forests."""
+    import tomllib
+
+    from core.knee.ratio_model import ConstantRatio, RatioModel
+    from core.knee.template import TEMPLATE_DIR
+    declared = tomllib.loads((TEMPLATE_DIR / "template.toml").read_text())["ratio_constant"]
+    rm = default_ratio_model()
+    X = np.array([[1.031, 0, 0, 0, 0, 0], [1.031, 70.0, 2.0, 12.0, 5.0, -1.0], [np.nan] * 6])
+    for n in rm:
+        if n in declared:
+            assert isinstance(rm[n], ConstantRatio)
+            out = rm[n].predict(X)
+            assert out[:2].tolist() == [1.031, 1.031] and np.isnan(out[2])
+        else:
+            assert isinstance(rm[n], RatioModel)
