@@ -238,20 +238,20 @@ def real_main(a, cfg) -> int:
     print(rk.header("bench_mbmbt: SbMBT vs MbMBT on real knees (single plane)", data, knees, extra), flush=True)
     all_sb, all_mb, walls, per_inst = [], [], [], []
     for motion in motions:
-        for level in levels:
+        for level, ct, lab in rk.realism_ct_cases(levels, a.ct):
             res = {}
             for k in knees:
-                spec = rk.PhantomSpec(k, "ml", motion, level, a.frames, a.size, a.seed)
+                spec = rk.PhantomSpec(k, "ml", motion, level, a.frames, a.size, a.seed, ct=ct)
                 d, gen_s = rk.ensure_phantom(root, spec, data)
                 t0 = time.perf_counter()
                 r = res[k] = evaluate_case(d, cfg, a.reuse_sbmbt)
-                print(f"  {k} {motion} realism {level:g}: " + (f"phantom {gen_s:.0f} s, " if gen_s else
+                print(f"  {k} {motion} {lab}: " + (f"phantom {gen_s:.0f} s, " if gen_s else
                                                                "phantom cached, ")
                       + f"max flexion step {rk.max_flexion_step_deg(d):.1f} deg per instant, "
                       + f"SbMBT + MbMBT in {time.perf_counter() - t0:.0f} s; L/M precision SbMBT "
                       f"{r['sb']['medial_mm']['precision']:.2f} -> MbMBT {r['mb']['medial_mm']['precision']:.2f} mm",
                       flush=True)
-            group = f"{motion}, realism {level:g}, {a.frames} frames at {a.size}^2"
+            group = f"{motion}, {lab}, {a.frames} frames at {a.size}^2"
             for k, r in res.items():
                 print()
                 print(side_by_side({"SbMBT": r["sb"], "MbMBT": r["mb"]}, f"{k} ({group})"))
@@ -348,7 +348,7 @@ def main(argv=None) -> int:
     rk.add_real_knee_options(ap)
     a = ap.parse_args(argv)
     cfg = load_run_config(a.config, preset=a.preset)
-    rk.refuse_real_only(a, ("realism",))
+    rk.refuse_real_only(a, ("realism", "ct"))
     if a.knees:
         return real_main(a, cfg)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_mbmbt_"))

@@ -189,31 +189,31 @@ def real_main(a, cfg) -> int:
     summary = {}
     for v in views:
         for motion in motions:
-            for level in levels:
+            for level, ct, lab in rk.realism_ct_cases(levels, a.ct):
                 results = {}
                 for k in knees:
-                    spec = rk.PhantomSpec(k, v, motion, level, a.frames, a.size, a.seed)
+                    spec = rk.PhantomSpec(k, v, motion, level, a.frames, a.size, a.seed, ct=ct)
                     d, gen_s = rk.ensure_phantom(root, spec, data)
                     t0 = time.perf_counter()
                     results[k] = run_real_case(d, cfg)
                     r = results[k]
-                    print(f"  {k} {v} {motion} realism {level:g}: "
+                    print(f"  {k} {v} {motion} {lab}: "
                           + (f"phantom {gen_s:.0f} s, " if gen_s else "phantom cached, ")
                           + f"max flexion step {rk.max_flexion_step_deg(d):.1f} deg per instant, "
                           + f"tracked in {time.perf_counter() - t0:.0f} s; mmTRE femur {r['femur']['mmTRE_mm']:.2f} "
                           f"tibia {r['tibia']['mmTRE_mm']:.2f} mm; depth bias femur {r['femur']['depth_bias_mm']:+.2f} "
                           f"tibia {r['tibia']['depth_bias_mm']:+.2f} mm", flush=True)
-                text, agg = real_table(results, f"\n== {v}, {motion}, realism {level:g}: {a.frames} frames at "
+                text, agg = real_table(results, f"\n== {v}, {motion}, {lab}: {a.frames} frames at "
                                                 f"{a.size}^2, {len(knees)} knee(s)")
                 print(text)
                 print(target_line(v, agg), flush=True)
-                summary[(v, motion, level)] = agg
+                summary[(v, motion, lab)] = agg
     if len(summary) > 1:
         rows = [["views", "motion", "realism", "bone", *COLUMNS, "per_instant_s"]]
-        for (v, motion, level), agg in summary.items():
+        for (v, motion, lab), agg in summary.items():
             for b in BONES:
                 m = agg[("mean", b)]
-                rows.append([v, motion, f"{level:g}", b, *[rk.fmt_num(m[c], 1 if c == "success_%" else 2)
+                rows.append([v, motion, lab.replace("realism ", ""), b, *[rk.fmt_num(m[c], 1 if c == "success_%" else 2)
                                                           for c in COLUMNS], rk.fmt_num(m["per_instant_s"], 3)])
         print()
         print(rk.text_table(rows, "sweep summary: mean over knees"))
@@ -235,7 +235,7 @@ def main(argv=None) -> int:
     rk.add_real_knee_options(ap)
     a = ap.parse_args(argv)
     cfg = load_run_config(a.config, preset=a.preset, optimizer=a.optimizer)
-    rk.refuse_real_only(a, ("motions", "realism"))
+    rk.refuse_real_only(a, ("motions", "realism", "ct"))
     if a.knees:
         return real_main(a, cfg)
     root = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="kt_bench_"))

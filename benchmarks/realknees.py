@@ -93,6 +93,15 @@ def add_real_knee_options(ap) -> None:
     g.add_argument("--realism", default=None,
                    help="image-formation realism levels 0..3, a sweep (e.g. 0,1,2; default 1)")
     g.add_argument("--data", default=str(STAPLE_DIR), help="the staple_knees folder (default %(default)s)")
+    g.add_argument("--ct", default=None,
+                   help="CT of the DRR vs the radiographs' anatomy, a sweep of " + ", ".join(CT_MODES)
+                        + " (default same: radiographs rendered from the CT itself)")
+
+
+def realism_ct_cases(levels: list[float], ct_spec: str | None) -> list[tuple[float, str, str]]:
+    """``(realism, ct, label)`` for every realism level x ``--ct`` mode (default 'same')."""
+    cts = parse_list(ct_spec or "same", "ct", tuple(CT_MODES))
+    return [(lv, ct, f"realism {lv:g}" + ("" if ct == "same" else f", CT {ct}")) for lv in levels for ct in cts]
 
 
 def refuse_real_only(a, names: tuple) -> None:
@@ -138,10 +147,23 @@ class PhantomSpec:
     voxel_size_mm: float = 0.8
     init_offset_mm: float = 3.0
     init_offset_deg: float = 3.0
+    ct: str = "same"
 
     def label(self) -> str:
         return (f"{self.knee}_{self.views}_{self.motion}_r{self.realism:g}_f{self.n_frames}_"
-                f"{self.image_size_px}px_s{self.seed}")
+                f"{self.image_size_px}px_s{self.seed}" + ("" if self.ct == "same" else f"_ct-{self.ct}"))
+
+
+#: ``--ct``: how the DRR's CT relates to the anatomy the radiographs are rendered from.
+#: 'same': the radiographs are rendered from the CT volumes themselves (an "inverse crime");
+#: 'air' / 'soft': from a 0.4 mm anatomy while the CT is 0.8 mm with partial volume and a
+#: 0.6-voxel Gaussian PSF, its background air (segmented / masked CT) or 40 HU soft tissue
+#: (an unmasked CT crop). (core.phantom.mesh_knee.make_mesh_knee options.)
+CT_MODES = {
+    "same": None,
+    "air": dict(anatomy_voxel_mm=0.4, ct_blur_sigma_vox=0.6),
+    "soft": dict(anatomy_voxel_mm=0.4, ct_blur_sigma_vox=0.6, ct_background_hu=40.0),
+}
 
 
 def _generator_digest() -> str:
@@ -178,7 +200,7 @@ def ensure_phantom(root: Path, spec: PhantomSpec, data_dir: Path) -> tuple[Path,
     write_phantom(d, bones_dir=data_dir / prefix, side=side, views=spec.views, motion=spec.motion,
                   realism=spec.realism, n_frames=spec.n_frames, image_size_px=spec.image_size_px,
                   seed=spec.seed, voxel_size_mm=spec.voxel_size_mm, init_offset_mm=spec.init_offset_mm,
-                  init_offset_deg=spec.init_offset_deg, overwrite=True)
+                  init_offset_deg=spec.init_offset_deg, overwrite=True, ct_options=CT_MODES[spec.ct])
     dt = time.perf_counter() - t0
     marker.write_text(json.dumps(key, indent=2, sort_keys=True) + "\n")
     return d, dt

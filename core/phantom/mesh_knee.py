@@ -305,7 +305,7 @@ def ct_volume_from_mesh(parts: list, voxel_size_mm: float, rng: np.random.Genera
                         T_mesh_from_acs=None, bone: str = "femur", supersample: int = 2,
                         cortical_thickness_mm: float = 1.5, cortical_hu: float = 1500.0,
                         cancellous_hu: float = 300.0, marrow_hu: float = 40.0, bounds_mm=None,
-                        texture=None, return_texture: bool = False):
+                        texture=None, return_texture: bool = False, background_hu: float = AIR_HU):
     """CT sub-volume (HU) of one bone from its surface components (module docstring).
 
     Parameters
@@ -324,6 +324,8 @@ def ct_volume_from_mesh(parts: list, voxel_size_mm: float, rng: np.random.Genera
         sampled (trilinear) here instead of drawing new ones from ``rng``, so a
         finer "anatomy" volume carries the same trabecular pattern as the CT.
     return_texture : also return that ``(tex, tex2, T_mesh_from_voxel)``.
+    background_hu : what surrounds the bone (partial volume mixes the surface voxels with
+        it): air (default, a segmented / masked CT) or soft tissue (e.g. 40, an unmasked CT crop).
 
     Returns
     -------
@@ -362,7 +364,8 @@ def ct_volume_from_mesh(parts: list, voxel_size_mm: float, rng: np.random.Genera
     cort = cortical_hu + 40.0 * tex2
     cfrac = np.clip((depth - t) / np.float32(0.5 * v) + 0.5, 0.0, 1.0)
     tissue = cort + (interior - cort) * cfrac
-    hu = (AIR_HU + occ * (tissue - AIR_HU)).astype(np.float32)
+    bg = np.float32(background_hu)
+    hu = (bg + occ * (tissue - bg)).astype(np.float32)
     if return_texture:
         return hu, A, sdf, occ, (tex, tex2, A)
     return hu, A, sdf, occ
@@ -478,7 +481,7 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
                    cortical_thickness_mm: float = 1.5, cortical_hu: float = 1500.0,
                    min_component_area_frac: float = 0.02, anatomy_voxel_mm: float | None = None,
                    anatomy_crop_mm: float = 130.0, anatomy_supersample: int = 1,
-                   ct_blur_sigma_vox: float = 0.0,
+                   ct_blur_sigma_vox: float = 0.0, ct_background_hu: float = AIR_HU,
                    progress=None) -> MeshKnee:
     """Build a :class:`MeshKnee` from meshes in one frame (module docstring).
 
@@ -504,6 +507,9 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
         surface is resolved to its voxel, trilinear between voxels; 2 costs 8x the time).
     ct_blur_sigma_vox : Gaussian point-spread blur (sigma, CT voxels) of the CT volumes
         (0 = none; e.g. 0.6 for a clinical CT's resolution); the CT mask grows with it.
+    ct_background_hu : HU around the bone in the CT volumes (default air: segmented; e.g. 40:
+        an unmasked CT crop in soft tissue, which then has no mask). The radiographs' anatomy
+        keeps air around the bone (their soft tissue is the simulator's envelope).
     progress : optional callable(str).
 
     Returns
@@ -566,7 +572,12 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
         hu, A, sdf, occ, tex = ct_volume_from_mesh(parts[b], voxel_size_mm, rng, T_mesh_from_acs=T_acs[b],
                                                    bone=b, supersample=supersample,
                                                    cortical_thickness_mm=cortical_thickness_mm,
-                                                   cortical_hu=cortical_hu, return_texture=True)
+                                                   cortical_hu=cortical_hu, return_texture=True,
+                                                   background_hu=ct_background_hu)
+        soft_bg = ct_background_hu > AIR_HU + 1.0
+        if soft_bg and anatomy_voxel_mm is None and ct_blur_sigma_vox <= 0:
+            raise InputError("ct_background_hu above air needs anatomy_voxel_mm or ct_blur_sigma_vox "
+                             "(the radiographs are rendered from a bone-only anatomy)")
         T_acs_from_mesh = np.linalg.inv(T_acs[b])
         if anatomy_voxel_mm is not None:
             say(f"{b} anatomy volume ({float(anatomy_voxel_mm):g} mm)")
@@ -577,13 +588,21 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
                                                    cortical_hu=cortical_hu, bounds_mm=box, texture=tex)
             anat[b] = Volume(ahu, T_acs_from_mesh @ aA, source=f"mesh phantom {b} anatomy")
             anat_grids[b] = asdf
-        mask = occ > 0.0
+        mask = None if soft_bg else occ > 0.0
         if ct_blur_sigma_vox > 0:
             if b not in anat:          # the radiographs keep the sharp tissue model
-                anat[b] = Volume(hu, T_acs_from_mesh @ A, source=f"mesh phantom {b} anatomy")
+                if soft_bg:
+                    hu_air, *_ = ct_volume_from_mesh(parts[b], voxel_size_mm, rng, T_mesh_from_acs=T_acs[b],
+                                                     bone=b, supersample=supersample,
+                                                     cortical_thickness_mm=cortical_thickness_mm,
+                                                     cortical_hu=cortical_hu, texture=tex)
+                    anat[b] = Volume(hu_air, T_acs_from_mesh @ A, source=f"mesh phantom {b} anatomy")
+                else:
+                    anat[b] = Volume(hu, T_acs_from_mesh @ A, source=f"mesh phantom {b} anatomy")
                 anat_grids[b] = sdf
             hu = ct_blur(hu, ct_blur_sigma_vox)
-            mask = hu > np.float32(AIR_HU + 1.0)
+            if not soft_bg:
+                mask = hu > np.float32(AIR_HU + 1.0)
         volumes[b] = Volume(hu, T_acs_from_mesh @ A, mask=mask, source=f"mesh phantom {b}")
         grids[b] = sdf
         occs[b] = occ
@@ -596,6 +615,8 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
                   cortical_thickness_mm=float(cortical_thickness_mm), cortical_hu=float(cortical_hu),
                   cancellous_hu=300.0, marrow_hu=40.0, air_hu=float(AIR_HU),
                   min_component_area_frac=float(min_component_area_frac), soft_tissue_scale=scale)
+    if ct_background_hu != AIR_HU:
+        params.update(ct_background_hu=float(ct_background_hu))
     if anatomy_voxel_mm is not None or ct_blur_sigma_vox > 0:
         params.update(anatomy_voxel_mm=float(anatomy_voxel_mm) if anatomy_voxel_mm is not None else 0.0,
                       anatomy_crop_mm=float(anatomy_crop_mm), anatomy_supersample=int(anatomy_supersample),

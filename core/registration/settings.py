@@ -118,6 +118,11 @@ class TrackingConfig:
     seed : random seed of the stochastic optimisers.
     processes : 2 (default): :func:`track_bones` (the CLI's ``track``) tracks
         half of the bones in a helper process; 1: all in this process.
+    drr_bone_model : 'auto' (default): the DRR renders each voxel's excess attenuation over
+        the volume's background (estimated from its faces: air for a segmented or masked
+        volume, soft tissue for an unmasked CT crop), so the bone's partial-volume surface
+        counts with its bone fraction (:func:`core.render.drr.auto_bone_model`);
+        ``drr_threshold_hu`` and ``drr_subtract_hu`` are then not used. 'threshold': those two.
     drr_threshold_hu : the DRR's bone model: CT voxels below this HU contribute
         nothing (:func:`core.render.drr.DrrBone.from_volume` ``threshold_hu``).
         A high threshold cuts the partial-volume rim of a real CT's bone surface,
@@ -158,11 +163,14 @@ class TrackingConfig:
     roi_margin_px: int = _f(12, min=0)
     seed: int = _f(0, min=0)
     processes: int = _f(2, min=1, max=2)
+    drr_bone_model: str = _f("auto", choices=("auto", "threshold"))
     drr_threshold_hu: float = _f(150.0, min=-1000.0, max=3000.0)
     drr_subtract_hu: float = _f(-1000.0, min=-1000.0, max=1000.0)
 
     def drr_bone_options(self) -> dict:
         """Keyword arguments of :meth:`core.render.drr.DrrBone.from_volume` for this bone model."""
+        if self.drr_bone_model == "auto":
+            return dict(threshold_hu="auto")
         return dict(threshold_hu=float(self.drr_threshold_hu),
                     subtract_hu=None if self.drr_subtract_hu <= -1000.0 else float(self.drr_subtract_hu))
 

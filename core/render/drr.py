@@ -45,11 +45,46 @@ from core.geometry.volume import MU_WATER_PER_MM, Volume, hu_to_mu_per_mm
 
 __all__ = [
     "DrrBone", "projected_bbox", "combined_bbox", "render_drr",
-    "DEFAULT_THRESHOLD_HU", "DRR_METHODS",
+    "DEFAULT_THRESHOLD_HU", "DRR_METHODS", "estimate_background_hu", "auto_bone_model",
 ]
 
 #: Voxels below this HU (soft tissue, fat, air) contribute 0 to a bone DRR.
 DEFAULT_THRESHOLD_HU = 150.0
+#: ``threshold_hu="auto"``: voxels more than this above the volume's background contribute.
+AUTO_MARGIN_HU = 50.0
+#: A background at or below this HU is air (a segmented or masked volume): mu itself is rendered.
+AIR_BACKGROUND_HU = -900.0
+
+
+def estimate_background_hu(vol: Volume) -> float:
+    """The HU of what surrounds the bone in its sub-volume: the median of the volume's six faces.
+
+    About -1000 for a segmented or masked volume (air), 0-60 HU for an unmasked CT crop
+    (soft tissue). Voxels outside the volume's ``mask`` are not counted (they are air to the DRR).
+    """
+    v = np.asarray(vol.voxels_hu)
+    m = None if vol.mask is None else np.asarray(vol.mask, bool)
+    vals = []
+    for ax in range(3):
+        for idx in (0, -1):
+            f = np.take(v, idx, axis=ax).ravel()
+            if m is not None:
+                f = np.where(np.take(m, idx, axis=ax).ravel(), f, -1000.0)
+            vals.append(f)
+    return float(np.median(np.concatenate(vals)))
+
+
+def auto_bone_model(vol: Volume) -> tuple[float, float | None]:
+    """``(threshold_hu, subtract_hu)`` of the partial-volume bone model for this volume.
+
+    The DRR renders each voxel's excess attenuation over the background ``b``
+    (:func:`estimate_background_hu`), so a voxel of the bone's surface counts with its bone
+    fraction instead of all or nothing: ``threshold = b + AUTO_MARGIN_HU``, ``subtract = b``
+    (None, i.e. mu itself, for an air background).
+    """
+    b = estimate_background_hu(vol)
+    return b + AUTO_MARGIN_HU, (None if b <= AIR_BACKGROUND_HU else b)
+
 DRR_METHODS = ("raymarch", "splat")
 #: Fixed number of voxel chunks (per-chunk image buffers) used by splatting.
 _N_SPLAT_CHUNKS = 4
@@ -132,7 +167,7 @@ class DrrBone:
     name: str = ""
 
     @classmethod
-    def from_volume(cls, vol: Volume, *, threshold_hu: float | None = None,
+    def from_volume(cls, vol: Volume, *, threshold_hu: float | str | None = None,
                     mu_water_per_mm: float = MU_WATER_PER_MM, subtract_hu: float | None = None,
                     n_splat_levels: int = 3, name: str = "") -> "DrrBone":
         """Prepare a bone from its CT sub-volume.
@@ -141,7 +176,9 @@ class DrrBone:
         ----------
         vol : the bone's volume in HU (its ``mask``, if any, is applied).
         threshold_hu : voxels below it contribute 0 (default
-            :data:`DEFAULT_THRESHOLD_HU`; pass e.g. -1000 to keep everything).
+            :data:`DEFAULT_THRESHOLD_HU`; pass e.g. -1000 to keep everything), or
+            ``"auto"``: the partial-volume model of :func:`auto_bone_model` (threshold and
+            ``subtract_hu`` from the volume's background; ``subtract_hu`` is then ignored).
         mu_water_per_mm : attenuation of water (1/mm) for the HU -> mu conversion.
         subtract_hu : optional: render ``max(mu - mu(subtract_hu), 0)``, the bone's
             contrast against the soft tissue it displaces (e.g. 40 HU); default
@@ -149,6 +186,10 @@ class DrrBone:
         n_splat_levels : number of splat point lists (full, 2x, 4x, ... blocks).
         name : label (e.g. 'femur').
         """
+        if isinstance(threshold_hu, str):
+            if threshold_hu != "auto":
+                raise ValueError(f"threshold_hu must be a number or 'auto', got {threshold_hu!r}")
+            threshold_hu, subtract_hu = auto_bone_model(vol)
         thr = DEFAULT_THRESHOLD_HU if threshold_hu is None else float(threshold_hu)
         mu = vol.mu_per_mm(mu_water_per_mm)
         if subtract_hu is not None:

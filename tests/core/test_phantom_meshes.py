@@ -285,3 +285,22 @@ def test_fibula_joins_the_tibia_and_patella_is_rendered(tmp_path):
     a = cv2.imread(str(tmp_path / "a" / "trial" / "radiographs" / "cam1" / "frame_0000.png"), 0).astype(int)
     b = cv2.imread(str(tmp_path / "b" / "trial" / "radiographs" / "cam1" / "frame_0000.png"), 0).astype(int)
     assert np.abs(a - b).max() > 15 and (np.abs(a - b) > 5).sum() > 10
+
+
+def test_ct_background_soft_tissue_keeps_the_partial_volume_model():
+    """ct_volume_from_mesh with a 40 HU background: each voxel mixes the same tissue with 40 HU
+    instead of air by the same occupancy (hu = bg + occ (tissue - bg)), faces read 40 HU."""
+    from core.geometry.volume import Volume
+    from core.phantom.mesh_knee import ct_volume_from_mesh
+    from core.render.drr import estimate_background_hu
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=8.0)
+    air, A, _, occ = ct_volume_from_mesh([ball], 1.0, np.random.default_rng(1), bone="patella")
+    soft, A2, _, occ2 = ct_volume_from_mesh([ball], 1.0, np.random.default_rng(1), bone="patella",
+                                            background_hu=40.0)
+    np.testing.assert_array_equal(A, A2)
+    np.testing.assert_array_equal(occ, occ2)
+    m = occ > 0.05
+    tissue = -1000.0 + (air[m] + 1000.0) / occ[m]
+    np.testing.assert_allclose(soft[m], 40.0 + occ[m] * (tissue - 40.0), atol=0.05)
+    assert np.all(soft[occ == 0] == 40.0) and np.all(air[occ == 0] == -1000.0)
+    assert estimate_background_hu(Volume(soft, A)) == 40.0
