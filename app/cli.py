@@ -3,7 +3,8 @@
 Each subcommand lives in ``app/commands/<name>.py`` and provides
 ``add_parser(subparsers)`` (registering itself with ``set_defaults(func=run)``)
 and ``run(args) -> int``. Bad input (``core.errors.InputError``) prints one
-line on stderr and exits 2; ``--debug`` shows the traceback.
+line on stderr and exits 2; ``--debug`` shows the traceback. Warnings (e.g. an
+Autoscoper cfg's assumed frame rate) print as one line on stderr each.
 """
 from __future__ import annotations
 
@@ -11,12 +12,13 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
 from core.errors import InputError
 from core.threads import limit_blas_threads
 
 #: Subcommands in the order ``--help`` lists them.
-COMMANDS = ["demo", "phantom", "info", "track", "evaluate", "kinematics", "gui"]
+COMMANDS = ["demo", "phantom", "info", "track", "evaluate", "kinematics", "autoscoper", "gui"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,8 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    def one_line_warning(message, category, filename, lineno, file=None, line=None):
+        text = str(message).strip().splitlines()
+        print(f"kneetrack {args.command}: warning: {text[0] if text else category.__name__}", file=sys.stderr)
+
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = one_line_warning
+            return int(args.func(args) or 0)
     except InputError as exc:
         if args.debug:
             raise

@@ -28,14 +28,18 @@ def _check(out_dir: Path, names, force: bool) -> None:
 
 
 def export_tra(state, resources, out_dir, *, force: bool = False) -> list[Path]:
-    """``<bone>.tra`` for every bone (NaN lines where an instant has no pose)."""
+    """``<bone>.tra`` for every bone (NaN lines where an instant has no pose), in each bone's
+    pose-file frame (Autoscoper's volume frame for the TIFF bones of an Autoscoper cfg)."""
     out = Path(out_dir)
     names = [f"{b}.tra" for b in state.bone_names]
     _check(out, names, force)
     files = []
     for b in state.bone_names:
         p = out / f"{b}.tra"
-        write_tra(p, state.poses_array(b), overwrite=force)
+        P = state.poses_array(b)
+        if state.trial is not None:
+            P = state.trial.poses_to_tra(b, P)
+        write_tra(p, P, overwrite=force)
         files.append(p)
     return files
 

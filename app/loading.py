@@ -103,9 +103,13 @@ _RES_CACHE: dict = {}
 
 
 def _resource_key(trial) -> tuple:
-    """Trial file + every bone file with its modification time and size."""
+    """Trial file + every bone file with its modification time and size, and how it is read
+    (rescale, offset, flip, surface threshold: a sidecar or trial.toml may change them)."""
     parts = [str(Path(trial.path).resolve())]
     for b in trial.bones:
+        parts.append((b.name, getattr(b, "rescale_slope", 1.0), getattr(b, "rescale_intercept", 0.0),
+                      tuple(getattr(b, "offset_mm", ())), tuple(getattr(b, "flip", ())),
+                      getattr(b, "mesh_threshold_hu", None), getattr(b, "autoscoper_frame", False)))
         for f in (b.volume_path, b.mesh_path, b.mask_path):
             if f is not None and Path(f).exists():
                 st = Path(f).stat()
@@ -192,12 +196,16 @@ def knee_model_job(trial, res: Resources, poses: dict | None = None):
 
 
 def load_init_dir(state: SessionState, init_dir) -> list[str]:
-    """Load ``<bone>.tra`` initial guesses from a folder; returns the bones loaded."""
+    """Load ``<bone>.tra`` initial guesses from a folder (each in its bone's pose-file frame,
+    :func:`core.io.trial.read_trial_tra`); returns the bones loaded."""
     d = Path(init_dir)
     loaded = []
     for b in state.bone_names:
         f = d / f"{b}.tra"
         if f.is_file():
-            state.set_initial_poses(b, read_tra(f, n_instants=state.n_instants))
+            P = read_tra(f, n_instants=state.n_instants)
+            if state.trial is not None:
+                P = state.trial.poses_from_tra(b, P)
+            state.set_initial_poses(b, P)
             loaded.append(b)
     return loaded

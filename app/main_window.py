@@ -182,7 +182,7 @@ class MainWindow(QMainWindow):
         return (QFileDialog.getSaveFileName if save else QFileDialog.getOpenFileName)(self, title, start, filt)[0]
 
     def _open_trial_dialog(self):
-        p = self._pick("Open trial or session", "Trial or session (trial.toml *.toml *.json);;All files (*)")
+        p = self._pick("Open trial or session", "Trial, Autoscoper cfg or session (trial.toml *.toml *.cfg *.json);;All files (*)")
         if p:
             self.open_path(p)
 

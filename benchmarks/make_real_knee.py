@@ -26,8 +26,10 @@ What this script does (printing every number it decides on):
 4. decimates each bone (vtkQuadricDecimation) to a size fit to ship and measures the
    symmetric surface error (RMS / max over area-uniform samples);
 5. writes ``resources/real_knee/{femur,tibia,patella}.stl`` (binary STL, mm, knee frame;
-   the tibia includes the fibula as a second component), ``ligament_endpoints.csv`` (ACL,
-   PCL, MCL transferred from the knee template with :func:`core.knee.model.build_knee_model`),
+   the tibia includes the fibula as a second component), ``LICENSE``, ``README.md``; the
+   ``ligament_endpoints.csv`` beside them is written by ``benchmarks/make_knee_template.py``
+   (this knee is the packaged knee template: PCL and deep MCL from the DM OpenSim model, ACL by
+   the Staubli rule),
    ``LICENSE`` (the sources' Apache-2.0 text), ``README.md`` (attribution and the numbers).
 
 Run: ``python benchmarks/make_real_knee.py [--shared ../shared/data] [--out resources/real_knee]``.
@@ -375,12 +377,7 @@ def main(argv=None) -> int:
     for b, m in shipped.items():
         m.export(str(out / f"{b}.stl"), file_type="stl")
         say(f"wrote {b}.stl ({(out / (b + '.stl')).stat().st_size / 1e6:.2f} MB)")
-    from core.knee.ligaments import save_ligament_endpoints
-    from core.knee.model import build_knee_model
-    model = build_knee_model(shipped["femur"], shipped["tibia"], SIDE, np.eye(4))
-    save_ligament_endpoints(out / "ligament_endpoints.csv", model.ligaments, overwrite=True)
-    say("ligament endpoints (template transfer) at the shipped pose: " + ", ".join(
-        f"{n} {L:.1f} mm" for n, L in model.ref_lengths_mm.items()))
+    say("ligament endpoints: run benchmarks/make_knee_template.py next (it writes ligament_endpoints.csv)")
     shutil.copyfile(src / "lenhart_knee" / "LICENSE", out / "LICENSE")
     (out / "README.md").write_text(_readme(report, scale), encoding="utf-8")
     print(f"done in {time.perf_counter() - t0:.1f} s")
@@ -409,7 +406,11 @@ X anterior, Y superior, Z lateral (right knee). The bones are at a natural exten
 (automatic anatomical frames aligned, cartilage gap {GAP_MM:g} mm per compartment). `tibia.stl`
 holds the tibia and the fibula (two closed components).
 `ligament_endpoints.csv`: ACL, PCL, deep MCL attachments (ligament,bone,x_mm,y_mm,z_mm, knee
-frame) transferred from kneetrack's knee template.
+frame), written by `benchmarks/make_knee_template.py` (this knee is kneetrack's knee template): PCL
+and deep MCL at the centroids of the fibre attachments of subject DM's OpenSim JAM model
+(jam-resources, Apache-2.0; the tibial ones mapped through the knee frame and snapped onto this
+tibia), the ACL's tibial footprint by the Staubli & Rauschning (1994) rule, its femoral footprint
+on the lateral notch wall.
 
 ## Build log
 

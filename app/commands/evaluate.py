@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 
+from app.commands.trial_arg import add_cfg_options, load_trial_arg
 from core.analysis.evaluation import dumps_json, evaluate_output, format_evaluation
 from core.io.atomic import atomic_write_text
 
@@ -20,18 +21,21 @@ def add_parser(subparsers) -> None:
                     "using the trial's bone meshes for mTRE and its first camera's axes for per-DOF errors.")
     p.add_argument("out_dir", metavar="OUT_DIR", help="tracking output folder")
     p.add_argument("--truth", required=True, metavar="TRUTH_DIR", help="folder with the true <bone>.tra files")
-    p.add_argument("--trial", required=True, metavar="TRIAL", help="trial.toml or the folder holding it")
+    p.add_argument("--trial", required=True, metavar="TRIAL", help="trial.toml or the folder holding it, or an "
+                                                                   "Autoscoper .cfg")
     p.add_argument("--json", metavar="FILE", help="also write the full result as JSON")
     p.add_argument("--force", action="store_true", help="replace an existing --json file")
     p.add_argument("--camera", metavar="NAME", help="camera whose axes express per-DOF errors (default: the first)")
     p.add_argument("--points", type=int, default=2000, metavar="N", help="surface points for mTRE (default 2000)")
     p.add_argument("--success-mm", type=float, default=1.5, metavar="MM",
                    help="mTRE below which an instant counts as a success (default 1.5)")
+    add_cfg_options(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    result = evaluate_output(args.out_dir, args.truth, args.trial, n_points=args.points,
+    trial = load_trial_arg(args.trial, args)
+    result = evaluate_output(args.out_dir, args.truth, trial, n_points=args.points,
                              success_mm=args.success_mm, camera=args.camera)
     print(format_evaluation(result))
     if args.json:

@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+from app.commands.trial_arg import add_cfg_options, load_trial_arg
 from core.errors import InputError
 from core.runs.config import PRESETS
 from core.runs.pipeline import METHODS
@@ -16,7 +17,8 @@ def add_parser(sub) -> None:
                        description="Track the bones of a trial by 2D/3D registration and write "
                                    "<bone>.tra, timeline.csv (and kinematics.csv / ligaments.csv when "
                                    "femur and tibia are both tracked) into OUT_DIR.")
-    p.add_argument("trial", help="trial.toml (or its folder)")
+    p.add_argument("trial", help="trial.toml (or its folder), or an Autoscoper .cfg (its .tra files then in "
+                                 "Autoscoper's volume frame, initial guesses too)")
     p.add_argument("--method", default="single", choices=list(METHODS),
                    help="single: each bone on its own (single plane, or summed over synchronous views); "
                         "mbmbt: multibody with the knee model (single plane)")
@@ -31,6 +33,7 @@ def add_parser(sub) -> None:
                                                   "(see resources/kneetrack.toml; unknown keys are an error)")
     p.add_argument("--force", action="store_true", help="replace existing outputs in OUT_DIR")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    add_cfg_options(p)
     p.set_defaults(func=run)
 
 
@@ -81,14 +84,15 @@ class Progress:
 
 
 def run(args: argparse.Namespace) -> int:
-    from core.io.trial import load_trial
     from core.runs.config import load_run_config
     from core.runs.pipeline import track_trial
 
     config = load_run_config(args.config, preset=args.preset, optimizer=args.optimizer)   # errors before any work
-    trial = load_trial(args.trial)
-    bones = [b.strip() for b in args.bones.split(",")] if args.bones else None
     out_dir = Path(args.out)
+    # cfg options from the command line: written into OUT_DIR as NAME.kneetrack.toml, which the
+    # helper process reloads (and which records how the cfg was read)
+    trial = load_trial_arg(args.trial, args, persist_dir=out_dir, force=args.force)
+    bones = [b.strip() for b in args.bones.split(",")] if args.bones else None
     instants = parse_instants(args.instants, trial.timeline().n_instants)
     summary = track_trial(trial, Path(args.init), out_dir, config, method=args.method, bones=bones,
                           instants=instants, force=args.force, progress=None if args.quiet else Progress)

@@ -30,7 +30,7 @@ from app.session import (
 )
 from app.state import RunStatus, SessionState, Signal
 from core.errors import InputError, OutputExistsError
-from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg
+from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg, read_cfg_options, sidecar_path_for
 from core.io.trial import write_trial_toml
 from core.knee.kinematics import (
     JointCoordinates,
@@ -177,7 +177,10 @@ class Workspace:
         """Autoscoper .cfg -> trial.toml (atomic, no silent overwrite) -> open it."""
         with warnings.catch_warnings(record=True) as warned:
             warnings.simplefilter("always")
-            d = cfg_to_trial_dict(read_autoscoper_cfg(cfg_path), Path(out_toml).parent)
+            side = sidecar_path_for(cfg_path)  # NAME.kneetrack.toml beside the cfg: side, frame rate, roles
+            opts = read_cfg_options(side) if side.is_file() else {}
+            d = cfg_to_trial_dict(read_autoscoper_cfg(cfg_path, check_files=True), Path(out_toml).parent,
+                                  options=opts)
         try:
             p = write_trial_toml(out_toml, d["name"], d["side"], d["cameras"], d["bones"], overwrite=overwrite)
         except InputError:

@@ -559,6 +559,8 @@ def evaluate_output(out_dir, truth_dir, trial, *, n_points: int = 2000, success_
             skipped[name] = f"no {pe}"
             continue
         A, B = read_tra(pe), read_tra(pt)
+        if hasattr(trial, "poses_from_tra"):  # pose files in the bone's pose-file frame (Autoscoper's for a cfg)
+            A, B = trial.poses_from_tra(name, A), trial.poses_from_tra(name, B)
         if len(A) != len(B):
             raise InputError(f"{pe}: {len(A)} lines but {pt} has {len(B)}")
         if n_timeline is not None and len(B) != n_timeline:

@@ -4,9 +4,17 @@ Frames are read lazily (a small LRU cache holds the last few), so a long trial
 never sits in memory whole. Every frame comes back as an (H, W) float32 image
 in [0, 1] (8-bit / 255, 16-bit / 65535), row 0 = top row of the file,
 grayscale (colour frames are converted with the usual luma weights).
+
+Frame numbers: :func:`frame_number_from_name` reads the number Autoscoper /
+XMALab style file names carry (``NAME.0138.tif``, ``NAME_0138.tif``,
+``NAME0138.tif``: the digits that end the name before its extension);
+:attr:`FrameSequence.frame_numbers` gives them for a folder whose every frame
+has one, strictly increasing in name order (else None), so a trial can put
+each frame at its own time (``core.io.timeline``).
 """
 from __future__ import annotations
 
+import re
 import struct
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
@@ -19,11 +27,27 @@ import tifffile
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_write_bytes
 
-__all__ = ["FrameSequence", "open_frames", "write_frames_png", "IMAGE_SUFFIXES", "VIDEO_SUFFIXES"]
+__all__ = ["FrameSequence", "open_frames", "write_frames_png", "frame_number_from_name", "IMAGE_SUFFIXES",
+           "VIDEO_SUFFIXES"]
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png")
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".cine", ".mpg", ".mpeg", ".wmv", ".m4v")
 _CACHE_FRAMES = 4
+_TRAILING_DIGITS = re.compile(r"(\d+)$")
+
+
+def frame_number_from_name(name: str) -> int | None:
+    """Frame number of a file name: the digits ending its stem, e.g. ``cam1.0138.tif``,
+    ``cam1_0138.tif``, ``cam10138.tif`` -> 138 (the whole digit run: ``cam10138`` is 10138
+    only if nothing else separates them, so prefer a separator); None without digits."""
+    stem = name
+    low = name.lower()
+    for suf in IMAGE_SUFFIXES:
+        if low.endswith(suf):
+            stem = name[: -len(suf)]
+            break
+    m = _TRAILING_DIGITS.search(stem)
+    return int(m.group(1)) if m else None
 
 
 def _to_unit_gray(img: np.ndarray, path) -> np.ndarray:
@@ -165,6 +189,34 @@ class FrameSequence(Sequence):
     def shape_hw(self) -> tuple[int, int]:
         """(H, W) of every frame, px."""
         return self._shape_hw
+
+    @property
+    def frame_numbers(self) -> np.ndarray | None:
+        """(N,) int64 frame numbers from the file names (:func:`frame_number_from_name`), or
+        None: a video, a frame without a number, or numbers not strictly increasing in
+        name order (then the file order is all there is)."""
+        if self.files is None:
+            return None
+        nums = [frame_number_from_name(p.name) for p in self.files]
+        if any(n is None for n in nums):
+            return None
+        a = np.asarray(nums, dtype=np.int64)
+        if len(a) > 1 and not np.all(np.diff(a) > 0):
+            return None
+        return a
+
+    @property
+    def frame_numbers_problem(self) -> str | None:
+        """Why :attr:`frame_numbers` is None although some file names carry numbers (else None)."""
+        if self.files is None:
+            return None
+        nums = [frame_number_from_name(p.name) for p in self.files]
+        have = [n for n in nums if n is not None]
+        if not have or self.frame_numbers is not None:
+            return None
+        if len(have) < len(nums):
+            return f"{len(nums) - len(have)} of {len(nums)} frame file names carry no frame number"
+        return "frame numbers in the file names do not increase in name order (pad them with zeros)"
 
     def __repr__(self) -> str:
         return f"FrameSequence({str(self.source)!r}, n={self._n}, shape_hw={self._shape_hw})"

@@ -1,14 +1,16 @@
 """Trial timeline: the tracked instants of a multi-camera trial.
 
 Per the trial format: the instants are the sorted union of all cameras' frame
-times ``first_frame_time_s + n / frame_rate_hz`` on the trial's common clock,
+times ``first_frame_time_s + n / frame_rate_hz`` on the trial's common clock
+(n = the frame's index in the sequence, or, where a camera gives them, its frame
+number: the number its file name carries, so missing frames keep their times),
 times closer than ``merge_tol_s`` (1e-6 s) merged into one instant. A
 synchronous biplane trial has one instant per frame; an interleaved one has
 two instants per frame period, each imaged by one camera only.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,13 +24,17 @@ class Timeline:
     Attributes
     ----------
     times_s : (N,) float64, instant times on the common clock, s, increasing.
-    camera_frames : camera name -> (N,) int64, frame index of that camera
-        imaged at each instant, -1 where that camera did not image it.
-        Dict order is the cameras' order in the trial.
+    camera_frames : camera name -> (N,) int64, frame index (position in the
+        camera's sequence) imaged at each instant, -1 where that camera did not
+        image it. Dict order is the cameras' order in the trial.
+    camera_frame_numbers : camera name -> (N,) int64, the frame *number* of that
+        frame (from its file name where the camera uses them, else = the index),
+        -1 where not imaged. Default: equal to ``camera_frames``.
     """
 
     times_s: np.ndarray
     camera_frames: dict[str, np.ndarray]
+    camera_frame_numbers: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
         self.times_s = np.asarray(self.times_s, dtype=np.float64).reshape(-1)
@@ -37,6 +43,13 @@ class Timeline:
         for k, v in self.camera_frames.items():
             if len(v) != len(self.times_s):
                 raise ValueError(f"timeline: camera {k!r} has {len(v)} entries, expected {len(self.times_s)}")
+        nums = {str(k): np.asarray(v, dtype=np.int64).reshape(-1) for k, v in self.camera_frame_numbers.items()}
+        for k, v in self.camera_frames.items():
+            if k not in nums:
+                nums[k] = v.copy()
+            elif len(nums[k]) != len(v) or np.any((nums[k] < 0) != (v < 0)):
+                raise ValueError(f"timeline: camera {k!r}: frame numbers do not match its frames")
+        self.camera_frame_numbers = {k: nums[k] for k in self.camera_frames}
 
     @property
     def n_instants(self) -> int:
@@ -101,7 +114,10 @@ def build_timeline(cameras, merge_tol_s: float = 1e-6) -> Timeline:
 
     Parameters
     ----------
-    cameras : list of (name, n_frames, frame_rate_hz, first_frame_time_s).
+    cameras : list of (name, n_frames, frame_rate_hz, first_frame_time_s[, frame_numbers]);
+        ``frame_numbers`` (n_frames,) strictly increasing ints (or None): frame i is
+        at ``first_frame_time_s + frame_numbers[i] / frame_rate_hz`` instead of
+        ``... + i / frame_rate_hz``.
     merge_tol_s : frame times closer than this (s) are one instant.
 
     Returns
@@ -113,10 +129,13 @@ def build_timeline(cameras, merge_tol_s: float = 1e-6) -> Timeline:
     ------
     ValueError
         Duplicate names, negative frame count, frame rate <= 0 or non-finite,
+        frame numbers of the wrong length or not increasing,
         or two frames of one camera merged into one instant.
     """
-    names, times, owners, frames = [], [], [], []
-    for c, (name, n_frames, rate_hz, t0_s) in enumerate(cameras):
+    names, times, owners, frames, numbers = [], [], [], [], []
+    for c, cam in enumerate(cameras):
+        name, n_frames, rate_hz, t0_s = cam[:4]
+        nums = cam[4] if len(cam) > 4 else None
         name = str(name)
         if name in names:
             raise ValueError(f"timeline: duplicate camera name {name!r}")
@@ -129,16 +148,26 @@ def build_timeline(cameras, merge_tol_s: float = 1e-6) -> Timeline:
             raise ValueError(f"timeline: camera {name!r}: negative frame count {n_frames}")
         names.append(name)
         n = np.arange(n_frames)
-        times.append(t0_s + n / rate_hz)
+        if nums is None:
+            num = n
+        else:
+            num = np.asarray(nums, dtype=np.int64).reshape(-1)
+            if len(num) != n_frames:
+                raise ValueError(f"timeline: camera {name!r}: {len(num)} frame numbers for {n_frames} frames")
+            if len(num) > 1 and not np.all(np.diff(num) > 0):
+                raise ValueError(f"timeline: camera {name!r}: frame numbers must increase")
+        times.append(t0_s + num / rate_hz)
         owners.append(np.full(n_frames, c))
         frames.append(n)
+        numbers.append(num)
     if not names:
         return Timeline(np.zeros(0), {})
     t = np.concatenate(times)
     own = np.concatenate(owners)
     fr = np.concatenate(frames)
+    num = np.concatenate(numbers)
     order = np.lexsort((own, t))
-    t, own, fr = t[order], own[order], fr[order]
+    t, own, fr, num = t[order], own[order], fr[order], num[order]
     # Cluster: a new instant starts where a time is > tol after the cluster's first time.
     inst = np.empty(len(t), dtype=np.int64)
     start_times = []
@@ -150,10 +179,12 @@ def build_timeline(cameras, merge_tol_s: float = 1e-6) -> Timeline:
         inst[m] = k
     N = k + 1
     cam_frames = {nm: np.full(N, -1, dtype=np.int64) for nm in names}
+    cam_numbers = {nm: np.full(N, -1, dtype=np.int64) for nm in names}
     for c, nm in enumerate(names):
         sel = own == c
         idx = inst[sel]
         if len(np.unique(idx)) != len(idx):
             raise ValueError(f"timeline: camera {nm!r}: two frames closer than {merge_tol_s} s")
         cam_frames[nm][idx] = fr[sel]
-    return Timeline(np.array(start_times, dtype=np.float64), cam_frames)
+        cam_numbers[nm][idx] = num[sel]
+    return Timeline(np.array(start_times, dtype=np.float64), cam_frames, cam_numbers)

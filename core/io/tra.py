@@ -3,6 +3,29 @@
 Row-major (default) line: ``r11,r12,r13,tx,r21,...,0,0,0,1`` of
 ``T_world_from_model``; a line of 16 NaN = no pose. Column-major files (as some
 Autoscoper versions save) are readable with ``column_major=True``.
+
+**Autoscoper's volume frame.** Autoscoper poses a TIFF volume in its own frame,
+not in kneetrack's (``core.io.volumes``: ``x = sx i, y = sy j, z = sz k`` for
+column i, row j, page k). Read from Autoscoper's source
+(``libautoscoper/src/gpu/VolumeDescription.cpp``: ``invScale``/``invTrans``;
+``gpu/opencl/RayCaster.cpp`` ``setInvModelView`` and
+``gpu/opencl/kernel/RayCaster.cl`` / ``gpu/cuda/RayCaster_kernels.cu``: the
+sample at normalised texture coordinate ``(p.x, 1 - p.y, -p.z)`` of the box
+``[0,1] x [0,1] x [-1,0]``, texel centres at ``(n + 1/2) / dim``), a voxel's
+centre is at
+
+    x = sx (i + 1/2),  y = sy (H - 1/2 - j),  z = -sz (k + 1/2)
+
+in mm, where (i, j, k) index the array *after* ``VolumeFlip``
+(``VolumeDescription.cpp`` ``flipVolume``: a flipped axis reads
+``i -> W - 1 - i``). The crop to the non-zero bounding box Autoscoper makes
+cancels out of this, and the pivot (``transCenter``) only moves the
+manipulator; the pose curves it saves are ``T_world_from_volume`` in that frame
+(``Tracker.cpp`` ``trackFrame``: modelview = camera⁻¹ · pose), written
+row-major by ``AutoscoperMainWindow::save_tracking_results``. kneetrack reads a
+flipped TIFF mirrored the same way, so between the two frames lies the proper
+rigid transform ``diag(1, -1, -1)`` plus a translation
+(:func:`T_model_from_autoscoper`), whatever the flips.
 """
 from __future__ import annotations
 
@@ -12,8 +35,10 @@ import numpy as np
 
 from core.errors import InputError
 from core.io.atomic import atomic_write_text
+from core.io.volumes import tiff_T_model_from_voxel
 
-__all__ = ["read_tra", "write_tra", "keyframe_indices"]
+__all__ = ["read_tra", "write_tra", "keyframe_indices", "autoscoper_T_volume_from_voxel",
+           "T_model_from_autoscoper", "autoscoper_from_kneetrack", "kneetrack_from_autoscoper", "apply_frame"]
 
 
 def read_tra(path, *, column_major: bool = False, n_instants: int | None = None) -> np.ndarray:
@@ -78,3 +103,73 @@ def keyframe_indices(poses: np.ndarray) -> np.ndarray:
     """Indices of instants that carry a pose."""
     P = np.asarray(poses).reshape(-1, 16)
     return np.flatnonzero(np.all(np.isfinite(P), axis=1))
+
+
+# --- Autoscoper's volume frame (module docstring) ----------------------------------
+
+def autoscoper_T_volume_from_voxel(shape_ijk, voxel_size_mm, flip=(0, 0, 0)) -> np.ndarray:
+    """Autoscoper's volume frame of a TIFF stack, in the *stored* voxel indices.
+
+    Parameters
+    ----------
+    shape_ijk : (W, H, D): columns, rows, pages as stored.
+    voxel_size_mm : (sx, sy, sz), Autoscoper's ``VoxelSize``.
+    flip : (fx, fy, fz) 0/1, Autoscoper's ``VolumeFlip``.
+
+    Returns
+    -------
+    (4, 4) affine, stored (col i, row j, page k) -> Autoscoper volume mm:
+    ``(sx (i' + 1/2), sy (H - 1/2 - j'), -sz (k' + 1/2))`` with ``i' = W - 1 - i``
+    when x is flipped (else ``i' = i``), likewise j', k'. Its determinant is
+    negative for an odd number of flips (the mirror Autoscoper applies).
+    """
+    W, H, D = (float(x) for x in np.asarray(shape_ijk).reshape(3))
+    sx, sy, sz = (float(x) for x in np.asarray(voxel_size_mm, dtype=float).reshape(3))
+    fx, fy, fz = (int(x) for x in np.asarray(flip).reshape(3))
+    T = np.eye(4)
+    # x = sx (i' + 1/2), i' = i or W - 1 - i
+    T[0, 0], T[0, 3] = (-sx, sx * (W - 0.5)) if fx else (sx, 0.5 * sx)
+    # y = sy (H - 1/2 - j'), j' = j or H - 1 - j
+    T[1, 1], T[1, 3] = (sy, 0.5 * sy) if fy else (-sy, sy * (H - 0.5))
+    # z = -sz (k' + 1/2), k' = k or D - 1 - k
+    T[2, 2], T[2, 3] = (sz, -sz * (D - 0.5)) if fz else (-sz, -0.5 * sz)
+    return T
+
+
+def T_model_from_autoscoper(shape_ijk, voxel_size_mm, flip=(0, 0, 0), offset_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Rigid ``T_model_from_volume``: Autoscoper's volume frame -> kneetrack's model frame.
+
+    For a TIFF stack read by kneetrack with the same ``flip`` (and ``offset_mm``)
+    as Autoscoper's ``VolumeFlip``: ``tiff_T_model_from_voxel @ inv(autoscoper_T_volume_from_voxel)``,
+    which is ``diag(1, -1, -1)`` with translation ``(-sx/2, sy (H - 1/2), -sz/2) + offset``
+    for every flip (the flips cancel). Shape (W, H, D) as stored.
+    """
+    A = tiff_T_model_from_voxel(shape_ijk, voxel_size_mm, flip, offset_mm)
+    B = autoscoper_T_volume_from_voxel(shape_ijk, voxel_size_mm, flip)
+    return A @ np.linalg.inv(B)
+
+
+def apply_frame(poses: np.ndarray, T_from_to: np.ndarray) -> np.ndarray:
+    """``poses @ T_from_to`` for (4, 4) or (N, 4, 4) poses, NaN poses kept NaN."""
+    P = np.asarray(poses, dtype=float)
+    out = P @ np.asarray(T_from_to, dtype=float)
+    return out
+
+
+def autoscoper_from_kneetrack(T_world_from_model, shape_ijk, voxel_size_mm, *, flip=(0, 0, 0),
+                              offset_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """kneetrack pose(s) -> Autoscoper's: ``T_world_from_volume = T_world_from_model @ T_model_from_volume``.
+
+    ``T_world_from_model`` (4, 4) or (N, 4, 4) (NaN = no pose) of a TIFF volume
+    of stored shape (W, H, D), ``voxel_size_mm``, ``flip`` and ``offset_mm`` as
+    kneetrack reads it; returns the same shape, the poses Autoscoper's ``.tra`` holds.
+    """
+    return apply_frame(T_world_from_model, T_model_from_autoscoper(shape_ijk, voxel_size_mm, flip, offset_mm))
+
+
+def kneetrack_from_autoscoper(T_world_from_volume, shape_ijk, voxel_size_mm, *, flip=(0, 0, 0),
+                              offset_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Autoscoper pose(s) (its ``.tra``) -> kneetrack's ``T_world_from_model``; inverse of
+    :func:`autoscoper_from_kneetrack`."""
+    T = T_model_from_autoscoper(shape_ijk, voxel_size_mm, flip, offset_mm)
+    return apply_frame(T_world_from_volume, np.linalg.inv(T))

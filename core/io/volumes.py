@@ -10,10 +10,19 @@ All readers return :class:`core.geometry.volume.Volume` with ``voxels_hu[i, j, k
   SimpleITK physical coordinates as SimpleITK reports them (LPS for DICOM),
   ``T = [D @ diag(spacing) | origin]``; i, j, k = SimpleITK's x, y, z index
   (the ``GetArrayFromImage`` z, y, x array transposed).
-- Multi-page TIFF (.tif, .tiff): pages are k, image columns i, rows j;
-  ``T = diag(voxel_size_mm)``, origin at voxel (0, 0, 0). TIFF has no spacing
-  of its own, so ``voxel_size_mm`` is required. Values are kept as stored
-  (an 8/16-bit TIFF is usually not HU).
+- Multi-page TIFF (.tif, .tiff): pages are k, image columns i, rows j (row 0 =
+  the first row stored, the top of each page); ``T = diag(voxel_size_mm)``
+  with the origin at voxel (0, 0, 0) plus an optional ``offset_mm`` (so crops of
+  one CT keep their relative pose). TIFF has no spacing of its own, so
+  ``voxel_size_mm`` is required. ``flip`` (per axis i, j, k, 0/1) mirrors the
+  voxel array on load, as Autoscoper's ``VolumeFlip`` does, before the frame is
+  applied (:func:`tiff_T_model_from_voxel` gives the frame in the stored
+  indices, flips included).
+
+Values: as the file gives them (NIfTI and DICOM after their own rescale), then
+``rescale_slope * value + rescale_intercept`` (default 1, 0): an 8/12/16-bit
+TIFF stack is usually not HU (a 12-bit CT stored unsigned is typically
+``value - 1024``).
 """
 from __future__ import annotations
 
@@ -27,7 +36,8 @@ from core.errors import InputError
 from core.io.atomic import atomic_path
 from core.geometry.volume import Volume
 
-__all__ = ["read_volume", "write_volume_nifti", "volume_kind", "VOLUME_SUFFIXES"]
+__all__ = ["read_volume", "write_volume_nifti", "volume_kind", "VOLUME_SUFFIXES", "tiff_shape",
+           "tiff_T_model_from_voxel"]
 
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".tif", ".tiff")
 
@@ -58,6 +68,60 @@ def _check_voxel_size(voxel_size_mm, path) -> np.ndarray:
     if not np.all(np.isfinite(v)) or np.any(v <= 0):
         raise InputError(f"{path}: voxel_size_mm must be 3 positive numbers, got {list(v)}")
     return v
+
+
+def _check_flip(flip, path) -> tuple[int, int, int]:
+    try:
+        f = tuple(int(x) for x in flip)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: flip must be 3 values 0 or 1, got {flip!r}") from None
+    if len(f) != 3 or any(x not in (0, 1) for x in f):
+        raise InputError(f"{path}: flip must be 3 values 0 or 1, got {flip!r}")
+    return f
+
+
+def tiff_shape(path) -> tuple[int, int, int]:
+    """(I, J, K) = (columns W, rows H, pages D) of a TIFF stack, from its headers only."""
+    import tifffile
+    p = Path(path)
+    try:
+        with tifffile.TiffFile(str(p)) as tf:
+            page = tf.pages[0]
+            return int(page.imagewidth), int(page.imagelength), int(len(tf.pages))
+    except Exception as exc:
+        raise InputError(f"{p}: unreadable TIFF ({_one_line(exc)})") from None
+
+
+def tiff_T_model_from_voxel(shape_ijk, voxel_size_mm, flip=(0, 0, 0), offset_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """kneetrack's model frame of a TIFF stack, in the *stored* voxel indices.
+
+    Parameters
+    ----------
+    shape_ijk : (W, H, D): columns, rows, pages as stored.
+    voxel_size_mm : (sx, sy, sz) mm.
+    flip : (fx, fy, fz) 0/1, mirroring on load (Autoscoper's ``VolumeFlip``).
+    offset_mm : (3,) mm added to every model coordinate.
+
+    Returns
+    -------
+    (4, 4) ``T_model_from_voxel`` mapping stored (col i, row j, page k) to
+    model mm: ``x = sx * i`` (``sx * (W - 1 - i)`` when flipped), likewise
+    ``y`` with ``j``/H and ``z`` with ``k``/D, plus ``offset_mm``.
+    :func:`read_volume` returns the array already mirrored, with
+    ``diag(voxel_size_mm)`` + offset on the mirrored indices: the same frame.
+    """
+    n = np.asarray(shape_ijk, dtype=float).reshape(3)
+    s = np.asarray(voxel_size_mm, dtype=float).reshape(3)
+    f = np.asarray(flip, dtype=int).reshape(3)
+    T = np.eye(4)
+    for a in range(3):
+        if f[a]:
+            T[a, a] = -s[a]
+            T[a, 3] = s[a] * (n[a] - 1.0)
+        else:
+            T[a, a] = s[a]
+    T[:3, 3] += np.asarray(offset_mm, dtype=float).reshape(3)
+    return T
 
 
 @contextlib.contextmanager
@@ -180,7 +244,8 @@ def _read_any(p: Path, voxel_size_mm):
     return _read_tiff(p, voxel_size_mm)
 
 
-def read_volume(path, *, voxel_size_mm=None, mask_path=None) -> Volume:
+def read_volume(path, *, voxel_size_mm=None, mask_path=None, rescale_slope: float = 1.0,
+                rescale_intercept: float = 0.0, offset_mm=None, flip=None) -> Volume:
     """Read a CT volume (format from the name; a folder is a DICOM series).
 
     Parameters
@@ -188,7 +253,14 @@ def read_volume(path, *, voxel_size_mm=None, mask_path=None) -> Volume:
     path : volume file or DICOM folder.
     voxel_size_mm : (3,) mm, required for TIFF; for other formats it must agree
         with the file's spacing (within 1e-3 mm) if given.
-    mask_path : optional label volume on the same grid; non-zero = inside the bone.
+    mask_path : optional label volume on the same grid; non-zero = inside the bone
+        (a TIFF mask gets the same ``flip``; it is never rescaled).
+    rescale_slope, rescale_intercept : values become ``slope * value + intercept``
+        (HU), after any scaling the file states itself.
+    offset_mm : (3,) mm added to the model frame (TIFF only: other formats carry
+        their own origin).
+    flip : (3,) 0/1 per axis i, j, k: mirror the voxel array on load (TIFF only;
+        Autoscoper's ``VolumeFlip``).
 
     Returns
     -------
@@ -199,12 +271,38 @@ def read_volume(path, *, voxel_size_mm=None, mask_path=None) -> Volume:
     ------
     InputError
         Missing or unreadable file, not 3-D, TIFF without voxel size,
-        mask on a different grid.
+        mask on a different grid, offset or flip for a non-TIFF volume,
+        non-finite or zero rescale slope.
     """
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: volume file not found")
+    kind = volume_kind(p)
+    f = _check_flip(flip, p) if flip is not None else (0, 0, 0)
+    if kind != "tiff" and any(f):
+        raise InputError(f"{p}: flip is for TIFF volumes only (other formats carry their own orientation)")
+    off = None
+    if offset_mm is not None:
+        try:
+            off = np.asarray(offset_mm, dtype=float).reshape(3)
+        except (TypeError, ValueError):
+            raise InputError(f"{p}: offset_mm must be 3 numbers, got {offset_mm!r}") from None
+        if not np.all(np.isfinite(off)):
+            raise InputError(f"{p}: offset_mm must be 3 finite numbers, got {list(off)}")
+        if kind != "tiff" and np.any(off != 0):
+            raise InputError(f"{p}: offset_mm is for TIFF volumes only (other formats carry their own origin)")
+    slope, intercept = float(rescale_slope), float(rescale_intercept)
+    if not (np.isfinite(slope) and np.isfinite(intercept)) or slope == 0:
+        raise InputError(f"{p}: rescale_slope must be finite and non-zero and rescale_intercept finite, "
+                         f"got {rescale_slope!r}, {rescale_intercept!r}")
     data, A = _read_any(p, voxel_size_mm)
+    if any(f):
+        data = np.ascontiguousarray(np.flip(data, axis=tuple(a for a in range(3) if f[a])))
+    if off is not None:
+        A = A.copy()
+        A[:3, 3] += off
+    if slope != 1.0 or intercept != 0.0:
+        data = (data * np.float32(slope) + np.float32(intercept)).astype(np.float32)
     if not np.all(np.isfinite(A)) or abs(np.linalg.det(A[:3, :3])) < 1e-12:
         raise InputError(f"{p}: degenerate voxel-to-model affine")
     if voxel_size_mm is not None and volume_kind(p) != "tiff":
@@ -221,6 +319,11 @@ def read_volume(path, *, voxel_size_mm=None, mask_path=None) -> Volume:
         if not mp.exists():
             raise InputError(f"{mp}: mask file not found")
         mdata, mA = _read_any(mp, voxel_size_mm)
+        if any(f) and volume_kind(mp) == "tiff":
+            mdata = np.flip(mdata, axis=tuple(a for a in range(3) if f[a]))
+        if off is not None and volume_kind(mp) == "tiff":
+            mA = mA.copy()
+            mA[:3, 3] += off
         if mdata.shape != data.shape:
             raise InputError(f"{mp}: mask shape {mdata.shape} differs from volume {p.name} shape {data.shape}")
         if not np.allclose(mA, A, atol=1e-4):

@@ -431,6 +431,7 @@ class MeshKnee:
         (a finer "anatomy" than the CT, :func:`make_mesh_knee` ``anatomy_voxel_mm``); empty: the
         radiographs come from ``volumes`` themselves (an "inverse crime" for a DRR of ``volumes``).
     anatomy_sdf_grids : bone -> signed distance grids (mm) of ``anatomy_volumes``.
+    anatomy_occupancy : bone -> bone fraction of each voxel of ``anatomy_volumes``.
     """
 
     side: str
@@ -448,6 +449,7 @@ class MeshKnee:
     occupancy: dict = field(default_factory=dict, repr=False)
     anatomy_volumes: dict = field(default_factory=dict, repr=False)
     anatomy_sdf_grids: dict = field(default_factory=dict, repr=False)
+    anatomy_occupancy: dict = field(default_factory=dict, repr=False)
     shape = None
 
     def anatomical_frames(self) -> dict:
@@ -564,7 +566,7 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
     J0 = joint_from_relative_pose(np.linalg.inv(T_acs["femur"]) @ T_acs["tibia"], side).as_array()
     J0 = np.asarray(J0, float).reshape(-1)
     rng = np.random.default_rng(seed)
-    volumes, out_meshes, grids, occs, anat, anat_grids = {}, {}, {}, {}, {}, {}
+    volumes, out_meshes, grids, occs, anat, anat_grids, anat_occ = {}, {}, {}, {}, {}, {}, {}
     for b in ("femur", "tibia", "patella"):
         if b not in parts:
             continue
@@ -582,12 +584,13 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
         if anatomy_voxel_mm is not None:
             say(f"{b} anatomy volume ({float(anatomy_voxel_mm):g} mm)")
             box = _visible_box(parts[b], T_acs[b] if b != "patella" else None, anatomy_crop_mm)
-            ahu, aA, asdf, _ = ct_volume_from_mesh(parts[b], float(anatomy_voxel_mm), rng, T_mesh_from_acs=T_acs[b],
+            ahu, aA, asdf, aocc = ct_volume_from_mesh(parts[b], float(anatomy_voxel_mm), rng, T_mesh_from_acs=T_acs[b],
                                                    bone=b, supersample=anatomy_supersample,
                                                    cortical_thickness_mm=cortical_thickness_mm,
                                                    cortical_hu=cortical_hu, bounds_mm=box, texture=tex)
             anat[b] = Volume(ahu, T_acs_from_mesh @ aA, source=f"mesh phantom {b} anatomy")
             anat_grids[b] = asdf
+            anat_occ[b] = aocc
         mask = None if soft_bg else occ > 0.0
         if ct_blur_sigma_vox > 0:
             if b not in anat:          # the radiographs keep the sharp tissue model
@@ -600,6 +603,7 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
                 else:
                     anat[b] = Volume(hu, T_acs_from_mesh @ A, source=f"mesh phantom {b} anatomy")
                 anat_grids[b] = sdf
+                anat_occ[b] = occ
             hu = ct_blur(hu, ct_blur_sigma_vox)
             if not soft_bg:
                 mask = hu > np.float32(AIR_HU + 1.0)
@@ -624,4 +628,4 @@ def make_mesh_knee(bones: dict, voxel_size_mm: float = 0.8, *, side: str | None 
         notes.append("radiographs rendered from a finer anatomy volume than the CT" if anatomy_voxel_mm is not None
                      else "radiographs rendered from the (unblurred) CT tissue model")
     return MeshKnee(side, volumes, out_meshes, T_acs, J0, sources, notes, params, {}, {}, grids, scale, occs,
-                    anat, anat_grids)
+                    anat, anat_grids, anat_occ)

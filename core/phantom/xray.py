@@ -283,6 +283,28 @@ def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia, size: float = 1
     return thigh, shank, c_w, r_thigh
 
 
+def _bone_excess_mu(knee, bone: str, vol, from_anatomy: bool) -> np.ndarray:
+    """(I, J, K) float32 attenuation (1/mm) the bone adds to the soft tissue it displaces.
+
+    The phantom's volumes hold bone in air with partial volume at the surface
+    (``hu = -1000 + occ (tissue + 1000)``, ``mu = occ mu_tissue``). In the body, each voxel is
+    ``occ`` bone and ``1 - occ`` soft tissue, so the bone adds ``occ (mu_tissue - mu_soft)
+    = mu - occ mu_soft``: the bone fraction ``occ`` comes from the knee's occupancy grids
+    (mesh knees) or from its signed-distance grids (procedural knees, ``occ = clip(0.5 - sdf /
+    voxel, 0, 1)``, exactly how their HU were made). Without either, ``max(mu - mu_soft, 0)``.
+    """
+    mu = hu_to_mu_per_mm(vol.voxels_hu)
+    occ = (getattr(knee, "anatomy_occupancy", None) or {}).get(bone) if from_anatomy else \
+        (getattr(knee, "occupancy", None) or {}).get(bone)
+    if occ is None and not from_anatomy:
+        f = (getattr(knee, "sdf_grids", None) or {}).get(bone)
+        if f is not None and f.shape == mu.shape and not hasattr(knee, "occupancy"):
+            occ = np.clip(0.5 - f / np.float32(np.max(vol.spacing_mm)), 0.0, 1.0)
+    if occ is None or np.shape(occ) != mu.shape:
+        return np.maximum(mu - np.float32(MU_SOFT_PER_MM), 0.0).astype(np.float32)
+    return np.maximum(mu - np.float32(MU_SOFT_PER_MM) * np.asarray(occ, np.float32), 0.0).astype(np.float32)
+
+
 def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, *,
                    supersample: int = 2, step_mm: float = 0.4, soft_tissue: bool = True,
                    soft_tissue_density: float = 1.0, soft_tissue_scale: float = 1.0) -> np.ndarray:
@@ -307,8 +329,7 @@ def line_integrals(knee, poses: dict, camera: Camera, rng: np.random.Generator, 
     for bone, T in poses.items():
         # a mesh knee's finer "anatomy" when it has one (the CT volumes are then only the DRR's input)
         vol = anatomy.get(bone, knee.volumes[bone])
-        mu = hu_to_mu_per_mm(vol.voxels_hu) - np.float32(MU_SOFT_PER_MM)
-        np.maximum(mu, 0.0, out=mu)
+        mu = _bone_excess_mu(knee, bone, vol, bone in anatomy)
         Tvw = vol.T_voxel_from_model @ _inv(T)
         grids = (getattr(knee, "anatomy_sdf_grids", None) or {}) if bone in anatomy else \
             (getattr(knee, "sdf_grids", None) or {})

@@ -54,6 +54,8 @@ DEFAULT_THRESHOLD_HU = 150.0
 AUTO_MARGIN_HU = 50.0
 #: A background at or below this HU is air (a segmented or masked volume): mu itself is rendered.
 AIR_BACKGROUND_HU = -900.0
+#: ``threshold_hu="auto"``: unsharp-mask gain (sigma one voxel) applied first (``sharpen``).
+AUTO_SHARPEN = 1.0
 
 
 def estimate_background_hu(vol: Volume) -> float:
@@ -75,7 +77,8 @@ def estimate_background_hu(vol: Volume) -> float:
 
 
 def auto_bone_model(vol: Volume) -> tuple[float, float | None]:
-    """``(threshold_hu, subtract_hu)`` of the partial-volume bone model for this volume.
+    """``(threshold_hu, subtract_hu)`` of the partial-volume bone model for this volume
+    (:meth:`DrrBone.from_volume` ``threshold_hu="auto"``, which also sharpens by :data:`AUTO_SHARPEN`).
 
     The DRR renders each voxel's excess attenuation over the background ``b``
     (:func:`estimate_background_hu`), so a voxel of the bone's surface counts with its bone
@@ -169,7 +172,7 @@ class DrrBone:
     @classmethod
     def from_volume(cls, vol: Volume, *, threshold_hu: float | str | None = None,
                     mu_water_per_mm: float = MU_WATER_PER_MM, subtract_hu: float | None = None,
-                    n_splat_levels: int = 3, name: str = "") -> "DrrBone":
+                    n_splat_levels: int = 3, name: str = "", sharpen: float | None = None) -> "DrrBone":
         """Prepare a bone from its CT sub-volume.
 
         Parameters
@@ -185,7 +188,20 @@ class DrrBone:
             None renders mu itself.
         n_splat_levels : number of splat point lists (full, 2x, 4x, ... blocks).
         name : label (e.g. 'femur').
+        sharpen : unsharp-mask gain ``k`` applied to the volume first: ``hu + k (hu - G hu)``
+            with ``G`` a Gaussian of sigma one voxel (0 = off; default :data:`AUTO_SHARPEN` with
+            ``threshold_hu="auto"``, else 0). To first order it undoes a Gaussian blur of
+            sigma ``sqrt(k)`` voxels: the CT's own point spread and partial volume, which make
+            the DRR's edges wider than the radiograph's and bias single-plane depth
+            (``benchmarks/bench_depth_bias.py``).
         """
+        if sharpen is None:
+            sharpen = AUTO_SHARPEN if isinstance(threshold_hu, str) else 0.0
+        if sharpen:
+            from scipy.ndimage import gaussian_filter
+            h = np.asarray(vol.voxels_hu, np.float32)
+            vol = Volume(h + np.float32(sharpen) * (h - gaussian_filter(h, 1.0, mode="nearest")),
+                         vol.T_model_from_voxel, mask=vol.mask, source=vol.source)
         if isinstance(threshold_hu, str):
             if threshold_hu != "auto":
                 raise ValueError(f"threshold_hu must be a number or 'auto', got {threshold_hu!r}")

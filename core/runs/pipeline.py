@@ -7,7 +7,10 @@ yields progress and ends with one :class:`RunResult`; a
 :class:`core.cancel.CancelToken` stops it between instants (single-body) or
 between finished pieces (MbMBT), and the result then holds what was finished.
 
-Output folder (spec ``kneetrack-trial/1``): ``<bone>.tra`` per tracked bone,
+Output folder (spec ``kneetrack-trial/1``): ``<bone>.tra`` per tracked bone
+(in the bone's pose-file frame: Autoscoper's volume frame for the TIFF bones of
+an Autoscoper cfg, so Autoscoper opens them as they are; initial guesses are
+read in the same frame: :func:`core.io.trial.read_trial_tra`),
 ``timeline.csv`` (index, time_s, score_<bone>, seconds_<bone>) and, when femur
 and tibia are both tracked, ``kinematics.csv`` and ``ligaments.csv``; MbMBT
 adds ``step1/`` and ``step2/`` poses. Every file is written atomically;
@@ -25,7 +28,8 @@ import numpy as np
 
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_write_text
-from core.io.tra import read_tra, write_tra
+from core.io.tra import read_tra
+from core.io.trial import read_trial_tra, write_trial_tra
 from core.knee.export import export_kinematics_for_trial
 from core.registration.mbmbt import MbmbtProgress, MbmbtResult, run_mbmbt
 from core.registration.tracking import InstantResult, Tracker, track_bones
@@ -108,8 +112,11 @@ class TrackerCache:
         return self._items[key]
 
 
-def read_init_poses(init_dir: Path, bones: Sequence[str], n_instants: int) -> dict[str, np.ndarray]:
-    """Read ``INIT_DIR/<bone>.tra`` for each bone -> (N, 4, 4) with NaN lines."""
+def read_init_poses(init_dir: Path, bones: Sequence[str], n_instants: int, *, trial=None) -> dict[str, np.ndarray]:
+    """Read ``INIT_DIR/<bone>.tra`` for each bone -> (N, 4, 4) ``T_world_from_model`` with NaN lines.
+
+    With ``trial``, each file is in its bone's pose-file frame (:func:`core.io.trial.read_trial_tra`).
+    """
     init_dir = Path(init_dir)
     if not init_dir.is_dir():
         raise InputError(f"{init_dir}: initial-guess folder not found")
@@ -118,7 +125,8 @@ def read_init_poses(init_dir: Path, bones: Sequence[str], n_instants: int) -> di
         p = init_dir / f"{b}.tra"
         if not p.is_file():
             raise InputError(f"{p}: no initial guess for bone {b}")
-        P = read_tra(p, n_instants=n_instants)
+        P = read_tra(p, n_instants=n_instants) if trial is None else read_trial_tra(trial, b, p,
+                                                                                      n_instants=n_instants)
         if not np.any(np.all(np.isfinite(P.reshape(len(P), 16)), axis=1)):
             raise InputError(f"{p}: no keyframe (every line is NaN)")
         out[b] = P
@@ -246,11 +254,11 @@ def write_run_outputs(trial, result: RunResult, out_dir: Path, *, force: bool = 
     for step, step_poses in result.steps.items():
         for b in result.bones:
             p = out_dir / step / f"{b}.tra"
-            write_tra(p, step_poses[b], overwrite=force)
+            write_trial_tra(trial, b, p, step_poses[b], overwrite=force)
             files.append(p)
     for b in result.bones:
         p = out_dir / f"{b}.tra"
-        write_tra(p, result.poses[b], overwrite=force)
+        write_trial_tra(trial, b, p, result.poses[b], overwrite=force)
         files.append(p)
     write_timeline_csv(out_dir / "timeline.csv", trial.timeline().times_s, result.scores, result.seconds,
                        overwrite=force)
@@ -279,7 +287,7 @@ def track_trial(trial, init_dir: Path, out_dir: Path, config: RunConfig, *, meth
         clash = [o for o in output_files(trial, method, bones) if (out_dir / o).exists()]
         if clash:
             raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
-    init = read_init_poses(init_dir, bones, trial.timeline().n_instants)
+    init = read_init_poses(init_dir, bones, trial.timeline().n_instants, trial=trial)
     total = len(instants) * (4 if method == "mbmbt" else 1)
     bar = progress(total, method) if progress else None
     result = None

@@ -338,7 +338,7 @@ def test_auto_bone_model_counts_the_surface_by_its_bone_fraction(background_hu):
     thr, sub = auto_bone_model(vol)
     assert thr == pytest.approx(background_hu + 50.0)
     assert (sub is None) == (background_hu < -900)
-    auto = DrrBone.from_volume(vol, threshold_hu="auto")
+    auto = DrrBone.from_volume(vol, threshold_hu="auto", sharpen=0.0)
     cam = _camera()
     T = tf.make_pose(np.eye(3), [0.0, 0.0, 400.0])
     img = render_drr([auto], [T], cam, method="raymarch")
@@ -349,5 +349,13 @@ def test_auto_bone_model_counts_the_surface_by_its_bone_fraction(background_hu):
     np.testing.assert_allclose(got, chord, rtol=0.02)
     total = float(auto.mu_per_mm.sum() * sp ** 3)
     assert total == pytest.approx(contrast * 4 / 3 * np.pi * r_mm ** 3, rel=0.01)
+    # the default auto model sharpens first (AUTO_SHARPEN); the mask's undershoot just outside the
+    # surface falls below the threshold, so the integral grows by a few % (measured 3.6-3.8 %)
+    from core.render.drr import AUTO_SHARPEN
+    sharp = DrrBone.from_volume(vol, threshold_hu="auto")
+    np.testing.assert_array_equal(sharp.mu_per_mm,
+                                  DrrBone.from_volume(vol, threshold_hu="auto", sharpen=AUTO_SHARPEN).mu_per_mm)
+    assert 1.0 < float(sharp.mu_per_mm.sum() * sp ** 3) / total < 1.06
+    assert sharp.mu_per_mm.max() > auto.mu_per_mm.max()
     with pytest.raises(ValueError, match="auto"):
         DrrBone.from_volume(vol, threshold_hu="fancy")

@@ -128,3 +128,26 @@ def test_real_autoscoper_radiographs():
     assert img.dtype == np.float32 and 0.0 <= img.min() and img.max() <= 1.0
     # Black circle outside the image intensifier: corners dark, centre brighter.
     assert img[:40, :40].mean() < 0.1 and img[700:1060, 700:1060].mean() > img[:40, :40].mean() + 0.1
+
+
+@pytest.mark.parametrize("name, n", [("xr_rad_uln_cam01_UND.0138.tif", 138), ("cam1_0138.tif", 138),
+                                     ("cam0138.TIFF", 138), ("frame_000000.png", 0), ("noframe.tif", None),
+                                     ("trial3.0002.png", 2)])
+def test_frame_number_from_name(name, n):
+    from core.io.radiographs import frame_number_from_name
+    assert frame_number_from_name(name) == n
+
+
+def test_frame_numbers_of_a_folder(tmp_path):
+    d = tmp_path / "cam"
+    d.mkdir()
+    for n in (2, 99, 158):
+        tifffile.imwrite(str(d / f"x_UND.{n:04d}.tif"), np.zeros((4, 5), np.uint16))
+    seq = open_frames(d)
+    np.testing.assert_array_equal(seq.frame_numbers, [2, 99, 158]) and seq.frame_numbers_problem is None
+    for n in (5, 10):   # not zero-padded: name order 10, 158?, ... is not number order
+        tifffile.imwrite(str(d / f"y{n}.tif"), np.zeros((4, 5), np.uint16))
+    seq = open_frames(d)
+    assert seq.frame_numbers is None and "do not increase" in seq.frame_numbers_problem
+    tifffile.imwrite(str(d / "z.tif"), np.zeros((4, 5), np.uint16))
+    assert "carry no frame number" in open_frames(d).frame_numbers_problem

@@ -80,3 +80,26 @@ def test_empty_and_zero_frames():
 def test_timeline_validates_lengths():
     with pytest.raises(ValueError, match="entries"):
         Timeline(np.zeros(3), {"a": np.zeros(2, int)})
+
+
+def test_frame_numbers_give_the_times_and_keep_gaps():
+    tl = build_timeline([("cam1", 3, 250.0, 0.0, [2, 99, 158]), ("cam2", 3, 250.0, 0.0, [2, 99, 158])])
+    np.testing.assert_allclose(tl.times_s, [2 / 250, 99 / 250, 158 / 250])
+    assert tl.is_synchronous
+    np.testing.assert_array_equal(tl.camera_frames["cam1"], [0, 1, 2])           # positions in the sequence
+    np.testing.assert_array_equal(tl.camera_frame_numbers["cam2"], [2, 99, 158])
+    # a camera missing a frame: its other frames keep their times, the instant stays
+    tl = build_timeline([("cam1", 3, 100.0, 0.0, [1, 2, 3]), ("cam2", 2, 100.0, 0.0, [1, 3])])
+    np.testing.assert_allclose(tl.times_s, [0.01, 0.02, 0.03])
+    np.testing.assert_array_equal(tl.camera_frames["cam2"], [0, -1, 1])
+    np.testing.assert_array_equal(tl.camera_frame_numbers["cam2"], [1, -1, 3])
+    assert tl.kind == "mixed"
+    # without numbers: as before, numbers = indices
+    tl = build_timeline([("cam1", 3, 10.0, 0.5)])
+    np.testing.assert_array_equal(tl.camera_frame_numbers["cam1"], [0, 1, 2])
+
+
+@pytest.mark.parametrize("nums, words", [([1, 2], "2 frame numbers for 3 frames"), ([3, 2, 5], "must increase")])
+def test_bad_frame_numbers(nums, words):
+    with pytest.raises(ValueError, match=words):
+        build_timeline([("cam1", 3, 10.0, 0.0, nums)])

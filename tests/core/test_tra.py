@@ -1,4 +1,5 @@
-""".tra pose files: round trip, NaN lines, column-major option, malformed input."""
+""".tra pose files: round trip, NaN lines, column-major option, malformed input; Autoscoper's volume
+frame (hand-computed voxel positions, and its ray caster's texture addressing re-expressed)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +7,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from core.errors import InputError, OutputExistsError
-from core.io.tra import keyframe_indices, read_tra, write_tra
+from core.io.tra import (
+    T_model_from_autoscoper, autoscoper_from_kneetrack, autoscoper_T_volume_from_voxel, keyframe_indices,
+    kneetrack_from_autoscoper, read_tra, write_tra)
+from core.io.volumes import tiff_T_model_from_voxel
 
 
 def _poses(n=7, seed=0) -> np.ndarray:
@@ -81,3 +85,75 @@ def test_missing_file_and_no_silent_overwrite(tmp_path):
         write_tra(tmp_path / "a.tra", _poses(1, seed=5))
     write_tra(tmp_path / "a.tra", _poses(1, seed=5), overwrite=True)
     np.testing.assert_array_equal(read_tra(tmp_path / "a.tra"), _poses(1, seed=5))
+
+
+# --- Autoscoper's volume frame --------------------------------------------------------
+
+SHAPE = (4, 3, 2)            # W columns, H rows, D pages
+VS = (0.5, 0.6, 0.7)         # mm
+CORNERS = np.array([[0, 0, 0, 1], [3, 2, 1, 1]], float)   # voxels (0,0,0) and (W-1, H-1, D-1)
+
+
+@pytest.mark.parametrize("flip, auto_mm, model_mm", [
+    # Autoscoper: (sx (i + 1/2), sy (H - 1/2 - j), -sz (k + 1/2)) on the flipped indices; kneetrack (sx i, sy j, sz k)
+    ((0, 0, 0), [[0.25, 1.5, -0.35], [1.75, 0.3, -1.05]], [[0.0, 0.0, 0.0], [1.5, 1.2, 0.7]]),
+    ((1, 0, 1), [[1.75, 1.5, -1.05], [0.25, 0.3, -0.35]], [[1.5, 0.0, 0.7], [0.0, 1.2, 0.0]]),
+    ((0, 1, 0), [[0.25, 0.3, -0.35], [1.75, 1.5, -1.05]], [[0.0, 1.2, 0.0], [1.5, 0.0, 0.7]]),
+])
+def test_frames_at_corner_voxels_by_hand(flip, auto_mm, model_mm):
+    A = autoscoper_T_volume_from_voxel(SHAPE, VS, flip)
+    K = tiff_T_model_from_voxel(SHAPE, VS, flip)
+    np.testing.assert_allclose((CORNERS @ A.T)[:, :3], auto_mm, atol=1e-12)
+    np.testing.assert_allclose((CORNERS @ K.T)[:, :3], model_mm, atol=1e-12)
+    T = T_model_from_autoscoper(SHAPE, VS, flip)
+    np.testing.assert_allclose(T[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-12)   # rigid, whatever the flips
+    np.testing.assert_allclose(T[:3, 3], [-0.25, 0.6 * 2.5, -0.35], atol=1e-12)
+
+
+def test_pose_round_trip_puts_voxels_in_the_same_place():
+    """A pose written by either tool puts the corner voxels at the same world points."""
+    flip, off = (1, 1, 0), (10.0, -4.0, 2.5)
+    P = _poses(5, seed=3)
+    P[2] = np.nan
+    P_auto = autoscoper_from_kneetrack(P, SHAPE, VS, flip=flip, offset_mm=off)
+    assert np.all(np.isnan(P_auto[2]))
+    A = autoscoper_T_volume_from_voxel(SHAPE, VS, flip)
+    K = tiff_T_model_from_voxel(SHAPE, VS, flip, off)
+    for i in (0, 1, 3, 4):
+        np.testing.assert_allclose(CORNERS @ (P_auto[i] @ A).T, CORNERS @ (P[i] @ K).T, atol=1e-9)
+        R = P_auto[i, :3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) > 0
+    back = kneetrack_from_autoscoper(P_auto, SHAPE, VS, flip=flip, offset_mm=off)
+    np.testing.assert_allclose(back[[0, 1, 3, 4]], P[[0, 1, 3, 4]], atol=1e-9)
+
+
+def _autoscoper_sampled_voxel(p_vol_mm, shape, vs, flip, crop_lo, crop_hi):
+    """Which stored voxel Autoscoper's ray caster samples at volume point ``p_vol_mm``, re-expressed
+    from its formulas: VolumeDescription (crop to [crop_lo, crop_hi] of the flipped array,
+    invScale = 1 / (s dim), invTrans = (-lo0 / dim0, -(H - hi1 - 1) / dim1, lo2 / dim2)),
+    RayCaster::setInvModelView (box = invScale * p + invTrans) and the kernel's normalised
+    texture coordinate (box.x, 1 - box.y, -box.z), texel centres at (n + 1/2) / dim."""
+    W, H, D = shape
+    lo, hi = np.asarray(crop_lo), np.asarray(crop_hi)
+    dim = hi - lo + 1
+    inv_scale = 1.0 / (np.asarray(vs) * dim)
+    inv_trans = np.array([-lo[0] / dim[0], -(H - hi[1] - 1) / dim[1], lo[2] / dim[2]])
+    box = inv_scale * np.asarray(p_vol_mm) + inv_trans
+    tex = np.array([box[0], 1.0 - box[1], -box[2]])
+    flipped = tex * dim - 0.5 + lo
+    stored = [(n - 1 - f) if fl else f for f, n, fl in zip(flipped, shape, flip)]
+    return np.asarray(stored)
+
+
+@pytest.mark.parametrize("flip", [(0, 0, 0), (1, 0, 0), (0, 1, 1), (1, 1, 1)])
+def test_frame_agrees_with_autoscopers_ray_caster_addressing(flip):
+    shape, vs = (9, 7, 5), (0.4, 0.45, 0.6)
+    A = autoscoper_T_volume_from_voxel(shape, vs, flip)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        lo = rng.integers(0, 3, size=3)
+        hi = np.array(shape) - 1 - rng.integers(0, 3, size=3)
+        ijk = rng.integers(0, shape)
+        p = (A @ np.append(ijk, 1.0))[:3]
+        np.testing.assert_allclose(_autoscoper_sampled_voxel(p, shape, vs, flip, lo, hi), ijk, atol=1e-9)

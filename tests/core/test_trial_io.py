@@ -1,4 +1,4 @@
-"""trial.toml read/validate/write, Autoscoper .cfg import, and ``kneetrack info``."""
+"""trial.toml read/validate/write (with the format extensions) and ``kneetrack info``."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,8 +12,7 @@ from scipy.spatial.transform import Rotation
 from app.cli import main
 from core.geometry.camera import Camera
 from core.errors import InputError, OutputExistsError
-from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg
-from core.io.calibration import write_mayacam1, write_mayacam2
+from core.io.calibration import write_mayacam2
 from core.io.meshes import write_mesh
 from core.io.radiographs import write_frames_png
 from core.io.trial import load_trial, problems, write_trial_toml
@@ -128,6 +127,91 @@ def test_optional_bone_keys_round_trip(tmp_path):
     assert t.cameras[1].first_frame_time_s == t0.cameras[1].first_frame_time_s
 
 
+# --- format extensions (README: trial format extensions) ----------------------------
+
+def test_extension_keys_round_trip_and_mesh_made_from_volume(tmp_path, capsys):
+    root = tmp_path / "t"
+    toml = _build_trial(root)
+    raw = np.zeros((6, 5, 4), np.uint16)
+    raw[1:5, 1:4, 1:3] = 2400                  # stored values; HU = value - 1024
+    tifffile.imwrite(str(root / "volumes" / "tibia.tif"), np.transpose(raw, (2, 1, 0)), photometric="minisblack")
+    t0 = load_trial(toml)
+    cams = [dict(name=c.name, calibration=c.calibration_path, frames=c.frames_path, frame_rate_hz=c.frame_rate_hz,
+                 first_frame_time_s=c.first_frame_time_s, frame_numbers="names") for c in t0.cameras]
+    bones = [dict(name="femur", volume="volumes/femur.nii.gz", mesh="models/femur.stl"),
+             dict(name="tibia", volume="volumes/tibia.tif", voxel_size_mm=(0.5, 0.5, 1), rescale_slope=1.0,
+                  rescale_intercept=-1024.0, offset_mm=[1.0, 2.0, 3.0], flip=[0, 1, 0], autoscoper_frame=True,
+                  mesh_threshold_hu=200.0)]
+    write_trial_toml(toml, "tiny_03", "left", cams, bones, overwrite=True)
+    text = toml.read_text()
+    assert 'frame_numbers = "names"' in text and "flip = [0, 1, 0]" in text and "autoscoper_frame = true" in text
+    t = load_trial(toml)
+    b = t.bone("tibia")
+    assert b.mesh_path is None and b.flip == (0, 1, 0) and b.offset_mm == (1.0, 2.0, 3.0)
+    v = t.load_volume("tibia")
+    assert float(v.voxels_hu.max()) == 2400 - 1024 and float(v.voxels_hu.min()) == -1024.0
+    np.testing.assert_allclose(v.T_model_from_voxel[:3, 3], [1.0, 2.0, 3.0])
+    mesh = t.load_mesh("tibia")            # no mesh key: made from the volume at 200 HU, in the model frame
+    assert mesh.is_watertight
+    ijk = np.argwhere(v.voxels_hu > 200)
+    lo, hi = v.voxel_to_model(ijk).min(axis=0), v.voxel_to_model(ijk).max(axis=0)
+    assert np.all(mesh.bounds[0] < lo) and np.all(mesh.bounds[1] > hi)
+    assert np.all(mesh.bounds[0] > lo - np.array([0.5, 0.5, 1.0])) and np.all(mesh.bounds[1] < hi + [0.5, 0.5, 1])
+    # frame_numbers = "names": frame_000000.png, ... are numbered from 0, the same times as before
+    np.testing.assert_allclose(t.timeline().times_s, t0.timeline().times_s)
+    assert main(["info", str(toml)]) == 0
+    out = capsys.readouterr().out
+    assert "mesh" in out and "made from the volume at 200" in out and "values -1024 .. 1376" in out
+    assert "offset 1 2 3 mm" in out and "flip 0 1 0" in out
+
+
+def test_frame_numbers_from_names_keep_missing_frames(tmp_path):
+    root = tmp_path / "t"
+    toml = _build_trial(root)
+    d = root / "radiographs" / "cam1"
+    for i, n in enumerate((0, 1, 2, 3)):   # frame_000000.png ... -> XMALab-style names with a gap
+        (d / f"frame_{i:06d}.png").rename(d / f"cam1.{(0, 2, 3, 7)[i]:04d}.png")
+    t = load_trial(toml)
+    np.testing.assert_allclose(t.timeline().times_s[::2], np.arange(4) / 30)   # default "order": as the spec says
+    text = toml.read_text().replace('frames = "radiographs/cam1"\n',
+                                    'frames = "radiographs/cam1"\nframe_numbers = "names"\n')
+    toml.write_text(text)
+    t = load_trial(toml)
+    tl = t.timeline()
+    cam1_times = tl.times_s[tl.camera_frames["cam1"] >= 0]
+    np.testing.assert_allclose(cam1_times, np.array([0, 2, 3, 7]) / 30)
+    np.testing.assert_array_equal(tl.camera_frame_numbers["cam1"][tl.camera_frames["cam1"] >= 0], [0, 2, 3, 7])
+    (d / "cam1.0007.png").rename(d / "last.png")        # a frame without a number: the order, and a problem
+    t = load_trial(toml)
+    assert t.frame_numbers("cam1") is None
+    assert any("carry no frame number" in f for f in problems(t))
+
+
+@pytest.mark.parametrize("line, words", [
+    ("flip = [1, 0, 0]", "flip is for TIFF volumes only"),
+    ("offset_mm = [1.0, 0.0]", "offset_mm must be 3 finite numbers"),
+    ("rescale_slope = 0", "rescale_slope must be a finite number other than 0"),
+    ("autoscoper_frame = 1", "autoscoper_frame must be true or false"),
+])
+def test_bad_extension_keys(trial_toml, line, words):
+    _edit(trial_toml, 'mesh = "models/femur.stl"', f'mesh = "models/femur.stl"\n{line}')
+    with pytest.raises(InputError) as ei:
+        load_trial(trial_toml)
+    assert str(trial_toml.resolve()) in str(ei.value) and words in str(ei.value)
+
+
+def test_volume_values_not_hu_reported(tmp_path):
+    root = tmp_path / "t"
+    toml = _build_trial(root)
+    raw = np.zeros((6, 5, 4), np.uint16)
+    raw[1:5, 1:4, 1:3] = 4095
+    tifffile.imwrite(str(root / "volumes" / "tibia.tif"), np.transpose(raw, (2, 1, 0)), photometric="minisblack")
+    toml.write_text(toml.read_text() + '\n[[bones]]\nname = "tibia"\nvolume = "volumes/tibia.tif"\n'
+                                       'voxel_size_mm = [0.5, 0.5, 1.0]\n')
+    found = problems(load_trial(toml))
+    assert any("tibia" in f and "values 0..4095 do not look like HU" in f for f in found), found
+
+
 # --- validation: each bad input names the file and the problem -----------------
 
 def _edit(toml: Path, old: str, new: str) -> None:
@@ -233,135 +317,7 @@ def test_problems_no_bone_hu_and_mixed_timeline(trial_toml):
     assert any("neither synchronous nor interleaved" in f for f in found), found
 
 
-# --- Autoscoper .cfg ----------------------------------------------------------
-
-def _autoscoper_folder(root: Path) -> None:
-    """Calibrations (one MayaCam 1.0, one 2.0), radiographs, a TIFF volume and a mesh."""
-    write_mayacam1(root / "Calibration" / "hop-cam01.csv", _camera("x", 1400.0))
-    write_mayacam2(root / "Calibration" / "hop-cam02.txt", _camera("y", 1450.0))
-    for c in ("cam01", "cam02"):
-        write_frames_png(root / "RadiographImages" / f"hop-{c}", [np.zeros((H, W), np.uint8)] * 3)
-    hu = np.full((12, 10, 8), 100, np.uint16)
-    hu[4:8, 3:7, 2:6] = 1500
-    (root / "Volumes").mkdir()
-    tifffile.imwrite(str(root / "Volumes" / "femur.tif"), np.transpose(hu, (2, 1, 0)), photometric="minisblack")
-    write_mesh(root / "Models" / "femur.stl", trimesh.creation.box(extents=(1.0, 1.0, 1.0)).apply_translation(
-        [2.0, 2.0, 1.5]))
-
-
-CFG_12 = """# This is a comment
-Version 1.2
-
-mayaCam_csv Calibration/hop-cam01.csv
-mayaCam_csv Calibration\\hop-cam02.txt
-
-CameraRootDir RadiographImages/hop-cam01/
-CameraRootDir ./RadiographImages/hop-cam02/
-
-VolumeFile Volumes/femur.tif
-VolumeFlip 0 0 0
-VoxelSize 0.5 0.5 0.75
-MeshFile Models/femur.stl
-
-RenderResolution 256 256
-RenderResolution 800 600
-
-OptimizationOffsets 0.1 0.2 0.3 0.4 0.5 0.6
-"""
-
-
-def test_read_cfg_v12_relative_to_cfg_folder(tmp_path, monkeypatch):
-    root = tmp_path / "study"
-    _autoscoper_folder(root)
-    (root / "hop.cfg").write_text(CFG_12.replace("\n", "\r\n"))  # Windows line endings too
-    monkeypatch.chdir(tmp_path)  # must not matter from 1.1 on
-    cfg = read_autoscoper_cfg(root / "hop.cfg")
-    assert cfg.version == (1, 2)
-    assert cfg.cameras[0].calibration_path == root / "Calibration" / "hop-cam01.csv"
-    assert cfg.cameras[1].calibration_path == root / "Calibration" / "hop-cam02.txt"  # backslash
-    assert cfg.cameras[1].frames_path == root / "RadiographImages" / "hop-cam02"
-    v = cfg.volumes[0]
-    assert v.path == root / "Volumes" / "femur.tif" and v.flip == (0, 0, 0) and v.voxel_size_mm == (0.5, 0.5, 0.75)
-    assert cfg.mesh_files == [root / "Models" / "femur.stl"]
-    assert cfg.render_resolution == (800, 600)  # the last one counts, as in Autoscoper
-    assert cfg.optimization_offsets == (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-
-
-def test_cfg_v10_paths_relative_to_cwd_and_defaults(tmp_path, monkeypatch):
-    (tmp_path / "cfgs").mkdir()
-    p = tmp_path / "cfgs" / "old.cfg"
-    p.write_text("mayaCam_csv cal/c1.csv\nCameraRootDir img/c1\nVolumeFile /abs/vol.tif\nVoxelSize 1 1 2\n"
-                 "SomethingNew 3\n")
-    monkeypatch.chdir(tmp_path)
-    with pytest.warns(UserWarning, match="SomethingNew"):
-        cfg = read_autoscoper_cfg(p)
-    assert cfg.version == (1, 0)
-    assert cfg.cameras[0].calibration_path == tmp_path / "cal" / "c1.csv"
-    assert cfg.volumes[0].path == Path("/abs/vol.tif") and cfg.volumes[0].flip == (0, 0, 0)
-    assert cfg.render_resolution == (512, 512) and cfg.optimization_offsets == (0.1,) * 6
-    assert cfg.mesh_files == [] and cfg.unknown_keys == ["SomethingNew"]
-    p.write_text("Version 1.1\n" + p.read_text())
-    with pytest.warns(UserWarning):
-        cfg = read_autoscoper_cfg(p)
-    assert cfg.cameras[0].calibration_path == tmp_path / "cfgs" / "cal" / "c1.csv"
-
-
-@pytest.mark.parametrize("text, words", [
-    ("VolumeFile v.tif\nVoxelSize 1 1 1\n", "no camera"),
-    ("mayaCam_csv a.csv\nmayaCam_csv b.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 1 1\n", "must match"),
-    ("mayaCam_csv a.csv\nCameraRootDir x\n", "no VolumeFile"),
-    ("mayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\n", "VoxelSize"),
-    ("mayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 one 1\n", "not a number"),
-    ("mayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 1\n", "expected 3 numbers"),
-    ("mayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 -1 1\n", "positive"),
-    ("mayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 1 1\nVolumeFlip 0 2 0\n", "0 or 1"),
-    ("Version 2.0\nmayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 1 1\n", "version 2.0"),
-    ("Version 1.2\nmayaCam_csv a.csv\nCameraRootDir x\nVolumeFile v.tif\nVoxelSize 1 1 1\n"
-     "MeshFile a.stl\nMeshFile b.stl\n", "MeshFile"),
-])
-def test_bad_cfg_names_file(tmp_path, text, words):
-    p = tmp_path / "bad.cfg"
-    p.write_text(text)
-    with pytest.raises(InputError) as ei:
-        read_autoscoper_cfg(p)
-    assert str(p) in str(ei.value) and words in str(ei.value)
-
-
-def test_cfg_to_trial_loads(tmp_path):
-    root = tmp_path / "study"
-    _autoscoper_folder(root)
-    (root / "hop.cfg").write_text(CFG_12)
-    cfg = read_autoscoper_cfg(root / "hop.cfg")
-    tdir = tmp_path / "kt"
-    tdir.mkdir()
-    d = cfg_to_trial_dict(cfg, tdir, side="left", frame_rate_hz=125.0, first_frame_times_s=[0.0, 0.004])
-    assert d["name"] == "hop" and [b["name"] for b in d["bones"]] == ["femur"]
-    assert d["bones"][0]["voxel_size_mm"] == [0.5, 0.5, 0.75]
-    assert d["cameras"][0]["calibration"] == "../study/Calibration/hop-cam01.csv"
-    toml = write_trial_toml(tdir, **d)
-    t = load_trial(toml)
-    assert t.camera_names == ["cam1", "cam2"] and t.side == "left"
-    pts = np.random.default_rng(3).uniform(-20, 20, (10, 3))
-    np.testing.assert_allclose(t.camera("cam1").project(pts), _camera("x", 1400.0).project(pts), atol=1e-6)
-    assert t.timeline().n_instants == 6 and t.timeline().is_interleaved
-    np.testing.assert_allclose(t.load_volume("femur").spacing_mm, [0.5, 0.5, 0.75])
-    assert problems(t) == []
-    # A flipped volume cannot be expressed in kneetrack-trial/1.
-    (root / "flip.cfg").write_text(CFG_12.replace("VolumeFlip 0 0 0", "VolumeFlip 1 0 0"))
-    with pytest.raises(InputError, match="VolumeFlip"):
-        cfg_to_trial_dict(read_autoscoper_cfg(root / "flip.cfg"), tdir, frame_rate_hz=125.0)
-
-
-def test_cfg_without_mesh_needs_mesh_paths(tmp_path):
-    root = tmp_path / "study"
-    _autoscoper_folder(root)
-    (root / "v11.cfg").write_text(CFG_12.replace("Version 1.2", "Version 1.1").replace(
-        "MeshFile Models/femur.stl\n", ""))
-    cfg = read_autoscoper_cfg(root / "v11.cfg")
-    with pytest.raises(InputError, match="no MeshFile"):
-        cfg_to_trial_dict(cfg, root, frame_rate_hz=100.0)
-    d = cfg_to_trial_dict(cfg, root, frame_rate_hz=100.0, mesh_paths=[root / "Models" / "femur.stl"])
-    assert d["bones"][0]["mesh"] == "Models/femur.stl"
+# Autoscoper .cfg import: tests/core/test_autoscoper_cfg.py
 
 
 # --- kneetrack info ------------------------------------------------------------
@@ -416,16 +372,3 @@ def test_real_autoscoper_sample_as_camera_only_trial(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "cam01: 1760x1760 px, 3 frames at 250 Hz" in out and "source 1376.0 mm" in out
     assert "source 1482.0 mm" in out and "bones: 0" in out and "problems: none" in out
-
-
-def test_cfg_to_trial_defaults_absolute_paths_written_relative(tmp_path):
-    root = tmp_path / "study"
-    _autoscoper_folder(root)
-    (root / "hop.cfg").write_text(CFG_12)
-    with pytest.warns(UserWarning, match="30.0 Hz"):
-        d = cfg_to_trial_dict(read_autoscoper_cfg(root / "hop.cfg"))  # as the GUI's import calls it
-    assert Path(d["cameras"][0]["calibration"]).is_absolute()
-    toml = write_trial_toml(tmp_path / "elsewhere" / "trial.toml", d["name"], d["side"], d["cameras"], d["bones"])
-    assert 'calibration = "../study/Calibration/hop-cam01.csv"' in toml.read_text()
-    t = load_trial(toml)
-    assert t.cameras[0].frame_rate_hz == 30.0 and t.timeline().is_synchronous

@@ -186,3 +186,54 @@ def test_mesh_errors(tmp_path):
     (tmp_path / "m.vtk").write_text("x")
     with pytest.raises(InputError, match="unsupported"):
         read_mesh(tmp_path / "m.vtk")
+
+
+# --- rescale, offset and flip (TIFF stacks of a CT) ---------------------------------------
+
+def _tiff(path, data_ijk: np.ndarray) -> None:
+    tifffile.imwrite(str(path), np.transpose(data_ijk, (2, 1, 0)), photometric="minisblack")
+
+
+def test_tiff_rescale_offset_flip(tmp_path):
+    raw = np.zeros((5, 4, 3), np.uint16)
+    raw[4, 1, 0] = 3000                      # stored column 4, row 1, page 0
+    _tiff(tmp_path / "v.tif", raw)
+    v = read_volume(tmp_path / "v.tif", voxel_size_mm=(0.5, 0.6, 0.7), rescale_slope=1.0, rescale_intercept=-1024.0)
+    assert float(v.voxels_hu.min()) == -1024.0 and float(v.voxels_hu[4, 1, 0]) == 3000 - 1024
+    v = read_volume(tmp_path / "v.tif", voxel_size_mm=(0.5, 0.6, 0.7), rescale_slope=2.0, rescale_intercept=-10.0,
+                    offset_mm=(100.0, -50.0, 7.0), flip=(1, 0, 1))
+    ijk = np.argwhere(v.voxels_hu == 5990)
+    np.testing.assert_array_equal(ijk, [[0, 1, 2]])           # mirrored along x and z
+    np.testing.assert_allclose(v.voxel_to_model(ijk)[0], [100.0, -50.0 + 0.6, 7.0 + 1.4])
+    # the same point as the stored-index frame says (flips in the affine)
+    from core.io.volumes import tiff_T_model_from_voxel
+    T = tiff_T_model_from_voxel((5, 4, 3), (0.5, 0.6, 0.7), (1, 0, 1), (100.0, -50.0, 7.0))
+    np.testing.assert_allclose((T @ [4, 1, 0, 1])[:3], v.voxel_to_model(ijk)[0])
+
+
+def test_rescale_offset_flip_errors(tmp_path):
+    write_volume_nifti(tmp_path / "v.nii", Volume(_voxels(), _affine(shear=False)))
+    v = read_volume(tmp_path / "v.nii", rescale_slope=0.5, rescale_intercept=10.0)  # any format may be rescaled
+    np.testing.assert_allclose(v.voxels_hu, _voxels() * 0.5 + 10.0, atol=1e-3)
+    with pytest.raises(InputError, match="flip is for TIFF volumes only"):
+        read_volume(tmp_path / "v.nii", flip=(1, 0, 0))
+    with pytest.raises(InputError, match="offset_mm is for TIFF volumes only"):
+        read_volume(tmp_path / "v.nii", offset_mm=(1.0, 0.0, 0.0))
+    with pytest.raises(InputError, match="rescale_slope"):
+        read_volume(tmp_path / "v.nii", rescale_slope=0.0)
+    _tiff(tmp_path / "t.tif", np.zeros((3, 3, 3), np.uint16))
+    with pytest.raises(InputError, match="flip must be"):
+        read_volume(tmp_path / "t.tif", voxel_size_mm=(1, 1, 1), flip=(2, 0, 0))
+
+
+def test_mesh_from_volume_is_closed_at_the_threshold():
+    from core.io.meshes import mesh_from_volume
+    hu = np.full((12, 10, 8), -1000.0, np.float32)
+    hu[2:12, 3:7, 2:6] = 150.0                  # exactly at the threshold, touching the x edge of the crop
+    A = np.diag([-0.5, 0.5, 0.75, 1.0])         # a mirrored affine
+    m = mesh_from_volume(Volume(hu, A), 150.0)
+    assert m.is_watertight and m.volume > 0
+    # values exactly at the iso-value: the surface runs through the outer voxel centres (x = -0.5 i, i = 11 .. 2)
+    np.testing.assert_allclose(m.bounds[:, 0], [-0.5 * 11, -0.5 * 2], atol=0.01)
+    with pytest.raises(InputError, match="no voxel reaches"):
+        mesh_from_volume(Volume(hu, A), 500.0)
