@@ -286,20 +286,16 @@ def _soft_geometry(knee, T_world_from_femur, T_world_from_tibia, size: float = 1
 def _bone_excess_mu(knee, bone: str, vol, from_anatomy: bool) -> np.ndarray:
     """(I, J, K) float32 attenuation (1/mm) the bone adds to the soft tissue it displaces.
 
-    The phantom's volumes hold bone in air with partial volume at the surface
-    (``hu = -1000 + occ (tissue + 1000)``, ``mu = occ mu_tissue``). In the body, each voxel is
+    A mesh knee's volumes hold bone in air with partial volume at the surface
+    (``hu = -1000 + occ (tissue + 1000)``, ``mu = occ mu_tissue``). In the body each voxel is
     ``occ`` bone and ``1 - occ`` soft tissue, so the bone adds ``occ (mu_tissue - mu_soft)
-    = mu - occ mu_soft``: the bone fraction ``occ`` comes from the knee's occupancy grids
-    (mesh knees) or from its signed-distance grids (procedural knees, ``occ = clip(0.5 - sdf /
-    voxel, 0, 1)``, exactly how their HU were made). Without either, ``max(mu - mu_soft, 0)``.
+    = mu - occ mu_soft``, with ``occ`` from the knee's occupancy grids. The procedural knees
+    (no occupancy grids; the tests' analytic phantoms) keep ``max(mu - mu_soft, 0)``, which
+    drops the surface voxels whose bone fraction is below ~mu_soft / mu_tissue.
     """
     mu = hu_to_mu_per_mm(vol.voxels_hu)
-    occ = (getattr(knee, "anatomy_occupancy", None) or {}).get(bone) if from_anatomy else \
-        (getattr(knee, "occupancy", None) or {}).get(bone)
-    if occ is None and not from_anatomy:
-        f = (getattr(knee, "sdf_grids", None) or {}).get(bone)
-        if f is not None and f.shape == mu.shape and not hasattr(knee, "occupancy"):
-            occ = np.clip(0.5 - f / np.float32(np.max(vol.spacing_mm)), 0.0, 1.0)
+    grids = getattr(knee, "anatomy_occupancy" if from_anatomy else "occupancy", None) or {}
+    occ = grids.get(bone)
     if occ is None or np.shape(occ) != mu.shape:
         return np.maximum(mu - np.float32(MU_SOFT_PER_MM), 0.0).astype(np.float32)
     return np.maximum(mu - np.float32(MU_SOFT_PER_MM) * np.asarray(occ, np.float32), 0.0).astype(np.float32)

@@ -76,17 +76,24 @@ def estimate_background_hu(vol: Volume) -> float:
     return float(np.median(np.concatenate(vals)))
 
 
-def auto_bone_model(vol: Volume) -> tuple[float, float | None]:
-    """``(threshold_hu, subtract_hu)`` of the partial-volume bone model for this volume
-    (:meth:`DrrBone.from_volume` ``threshold_hu="auto"``, which also sharpens by :data:`AUTO_SHARPEN`).
+def auto_bone_model(vol: Volume) -> tuple[float, float | None, float]:
+    """``(threshold_hu, subtract_hu, sharpen)`` of the bone model for this volume
+    (:meth:`DrrBone.from_volume` ``threshold_hu="auto"``), from its background ``b``
+    (:func:`estimate_background_hu`):
 
-    The DRR renders each voxel's excess attenuation over the background ``b``
-    (:func:`estimate_background_hu`), so a voxel of the bone's surface counts with its bone
-    fraction instead of all or nothing: ``threshold = b + AUTO_MARGIN_HU``, ``subtract = b``
-    (None, i.e. mu itself, for an air background).
+    * soft tissue (an unmasked CT crop, ``b`` > :data:`AIR_BACKGROUND_HU`): each voxel's excess
+      attenuation over ``b`` (``threshold = b + AUTO_MARGIN_HU``, ``subtract = b``), so a surface
+      voxel counts with its bone fraction, after an unsharp mask of gain :data:`AUTO_SHARPEN`;
+    * air (a segmented or masked volume): the threshold model, ``DEFAULT_THRESHOLD_HU``, mu
+      itself, no sharpening. (Rendering mu itself down to -950 HU halves the depth bias on
+      realistic masked volumes, benchmarks/bench_depth_bias.py, but loses instants on the
+      procedural test phantoms; it is ``drr_bone_model = "threshold"``, ``drr_threshold_hu = -950``.)
     """
     b = estimate_background_hu(vol)
-    return b + AUTO_MARGIN_HU, (None if b <= AIR_BACKGROUND_HU else b)
+    if b <= AIR_BACKGROUND_HU:
+        return DEFAULT_THRESHOLD_HU, None, 0.0
+    return b + AUTO_MARGIN_HU, b, AUTO_SHARPEN
+
 
 DRR_METHODS = ("raymarch", "splat")
 #: Fixed number of voxel chunks (per-chunk image buffers) used by splatting.
@@ -180,8 +187,8 @@ class DrrBone:
         vol : the bone's volume in HU (its ``mask``, if any, is applied).
         threshold_hu : voxels below it contribute 0 (default
             :data:`DEFAULT_THRESHOLD_HU`; pass e.g. -1000 to keep everything), or
-            ``"auto"``: the partial-volume model of :func:`auto_bone_model` (threshold and
-            ``subtract_hu`` from the volume's background; ``subtract_hu`` is then ignored).
+            ``"auto"``: :func:`auto_bone_model` (threshold, ``subtract_hu`` and ``sharpen`` from
+            the volume's background; the given ``subtract_hu`` is then ignored).
         mu_water_per_mm : attenuation of water (1/mm) for the HU -> mu conversion.
         subtract_hu : optional: render ``max(mu - mu(subtract_hu), 0)``, the bone's
             contrast against the soft tissue it displaces (e.g. 40 HU); default
@@ -189,23 +196,22 @@ class DrrBone:
         n_splat_levels : number of splat point lists (full, 2x, 4x, ... blocks).
         name : label (e.g. 'femur').
         sharpen : unsharp-mask gain ``k`` applied to the volume first: ``hu + k (hu - G hu)``
-            with ``G`` a Gaussian of sigma one voxel (0 = off; default :data:`AUTO_SHARPEN` with
-            ``threshold_hu="auto"``, else 0). To first order it undoes a Gaussian blur of
+            with ``G`` a Gaussian of sigma one voxel (0 = off; default: :func:`auto_bone_model`'s
+            with ``threshold_hu="auto"``, else 0). To first order it undoes a Gaussian blur of
             sigma ``sqrt(k)`` voxels: the CT's own point spread and partial volume, which make
             the DRR's edges wider than the radiograph's and bias single-plane depth
             (``benchmarks/bench_depth_bias.py``).
         """
-        if sharpen is None:
-            sharpen = AUTO_SHARPEN if isinstance(threshold_hu, str) else 0.0
+        if isinstance(threshold_hu, str):
+            if threshold_hu != "auto":
+                raise ValueError(f"threshold_hu must be a number or 'auto', got {threshold_hu!r}")
+            threshold_hu, subtract_hu, auto_sharpen = auto_bone_model(vol)
+            sharpen = auto_sharpen if sharpen is None else sharpen
         if sharpen:
             from scipy.ndimage import gaussian_filter
             h = np.asarray(vol.voxels_hu, np.float32)
             vol = Volume(h + np.float32(sharpen) * (h - gaussian_filter(h, 1.0, mode="nearest")),
                          vol.T_model_from_voxel, mask=vol.mask, source=vol.source)
-        if isinstance(threshold_hu, str):
-            if threshold_hu != "auto":
-                raise ValueError(f"threshold_hu must be a number or 'auto', got {threshold_hu!r}")
-            threshold_hu, subtract_hu = auto_bone_model(vol)
         thr = DEFAULT_THRESHOLD_HU if threshold_hu is None else float(threshold_hu)
         mu = vol.mu_per_mm(mu_water_per_mm)
         if subtract_hu is not None:

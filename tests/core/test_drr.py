@@ -325,19 +325,22 @@ def test_runs_along_the_rays_keep_the_image(bone, W, f_px, monkeypatch):
 
 @pytest.mark.parametrize("background_hu", [-1000.0, 40.0])
 def test_auto_bone_model_counts_the_surface_by_its_bone_fraction(background_hu):
-    """A partial-volume ball (r 10 mm, 0.5 mm voxels) in air or in 40 HU soft tissue:
-    'auto' finds the background and renders the excess attenuation, so the DRR's chords match
-    the analytic ball (bone contrast mu(1000 HU) - mu(background)) within 2 %, and the
-    total attenuation (volume integral) within 1 %."""
-    from core.render.drr import auto_bone_model, estimate_background_hu
+    """A partial-volume ball (r 10 mm, 0.5 mm voxels) in 40 HU soft tissue: 'auto' finds the
+    background and renders the excess attenuation (sharpen 0), so the DRR's chords match the
+    analytic ball (contrast mu(1000 HU) - mu(40 HU)) within 2 % and its integral within 1 %.
+    In air (a masked volume) 'auto' is the threshold model (150 HU, mu itself, unsharpened)."""
+    from core.render.drr import AUTO_SHARPEN, DEFAULT_THRESHOLD_HU, auto_bone_model, estimate_background_hu
     r_mm, sp, n = 10.0, 0.5, 44
     frac = _partial_volume(lambda X, Y, Z: X ** 2 + Y ** 2 + Z ** 2 <= r_mm ** 2, n, sp)
     hu = (background_hu + (1000.0 - background_hu) * frac).astype(np.float32)
     vol = Volume.from_spacing(hu, [sp] * 3, origin_mm=[-(n - 1) / 2 * sp] * 3)
     assert estimate_background_hu(vol) == pytest.approx(background_hu, abs=1e-3)
-    thr, sub = auto_bone_model(vol)
-    assert thr == pytest.approx(background_hu + 50.0)
-    assert (sub is None) == (background_hu < -900)
+    if background_hu < -900:
+        assert auto_bone_model(vol) == (DEFAULT_THRESHOLD_HU, None, 0.0)
+        np.testing.assert_array_equal(DrrBone.from_volume(vol, threshold_hu="auto").mu_per_mm,
+                                      DrrBone.from_volume(vol, threshold_hu=DEFAULT_THRESHOLD_HU).mu_per_mm)
+        return
+    assert auto_bone_model(vol) == (pytest.approx(background_hu + 50.0), pytest.approx(background_hu), AUTO_SHARPEN)
     auto = DrrBone.from_volume(vol, threshold_hu="auto", sharpen=0.0)
     cam = _camera()
     T = tf.make_pose(np.eye(3), [0.0, 0.0, 400.0])
@@ -345,13 +348,11 @@ def test_auto_bone_model_counts_the_surface_by_its_bone_fraction(background_hu):
     contrast = MU_WATER_PER_MM * (1000.0 - background_hu) / 1000.0
     uv = np.array([[64, 64], [84, 64], [64, 30], [50, 80]])
     chord = _chord_ball(cam, uv, [0, 0, 400.0], r_mm) * contrast
-    got = img[uv[:, 1], uv[:, 0]]
-    np.testing.assert_allclose(got, chord, rtol=0.02)
+    np.testing.assert_allclose(img[uv[:, 1], uv[:, 0]], chord, rtol=0.02)
     total = float(auto.mu_per_mm.sum() * sp ** 3)
     assert total == pytest.approx(contrast * 4 / 3 * np.pi * r_mm ** 3, rel=0.01)
-    # the default auto model sharpens first (AUTO_SHARPEN); the mask's undershoot just outside the
-    # surface falls below the threshold, so the integral grows by a few % (measured 3.6-3.8 %)
-    from core.render.drr import AUTO_SHARPEN
+    # the default sharpens first; the mask's undershoot just outside the surface falls below the
+    # threshold, so the integral grows by a few % (measured 3.8 %)
     sharp = DrrBone.from_volume(vol, threshold_hu="auto")
     np.testing.assert_array_equal(sharp.mu_per_mm,
                                   DrrBone.from_volume(vol, threshold_hu="auto", sharpen=AUTO_SHARPEN).mu_per_mm)
