@@ -118,11 +118,12 @@ class TrackingConfig:
     seed : random seed of the stochastic optimisers.
     processes : 2 (default): :func:`track_bones` (the CLI's ``track``) tracks
         half of the bones in a helper process; 1: all in this process.
-    drr_bone_model : 'auto' (default): the DRR renders each voxel's excess attenuation over
-        the volume's background (estimated from its faces: air for a segmented or masked
-        volume, soft tissue for an unmasked CT crop), so the bone's partial-volume surface
-        counts with its bone fraction (:func:`core.render.drr.auto_bone_model`);
-        ``drr_threshold_hu`` and ``drr_subtract_hu`` are then not used. 'threshold': those two.
+    drr_bone_model : 'auto' (default; :func:`core.render.drr.auto_bone_model`): from the
+        volume's background (the median of its faces). Soft tissue (an unmasked CT crop): each
+        voxel's excess attenuation over it, so the bone's partial-volume surface counts with its
+        bone fraction, after a one-voxel unsharp mask; air (a segmented or masked volume): the
+        threshold model at 150 HU. ``drr_threshold_hu`` and ``drr_subtract_hu`` are then not
+        used. 'threshold': those two.
     drr_threshold_hu : the DRR's bone model: CT voxels below this HU contribute
         nothing (:func:`core.render.drr.DrrBone.from_volume` ``threshold_hu``).
         A high threshold cuts the partial-volume rim of a real CT's bone surface,
