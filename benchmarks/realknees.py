@@ -27,6 +27,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from core.phantom.mesh_knee import CT_MODES  # noqa: E402  (--ct: the CT realism modes)
 #: Default location of the real knees (CI has ../shared/data beside the clone).
 STAPLE_DIR = REPO.parent / "shared" / "data" / "staple_knees"
 #: knee -> (file-name prefix, side).
@@ -152,18 +156,6 @@ class PhantomSpec:
     def label(self) -> str:
         return (f"{self.knee}_{self.views}_{self.motion}_r{self.realism:g}_f{self.n_frames}_"
                 f"{self.image_size_px}px_s{self.seed}" + ("" if self.ct == "same" else f"_ct-{self.ct}"))
-
-
-#: ``--ct``: how the DRR's CT relates to the anatomy the radiographs are rendered from.
-#: 'same': the radiographs are rendered from the CT volumes themselves (an "inverse crime");
-#: 'air' / 'soft': from a 0.4 mm anatomy while the CT is 0.8 mm with partial volume and a
-#: 0.6-voxel Gaussian PSF, its background air (segmented / masked CT) or 40 HU soft tissue
-#: (an unmasked CT crop). (core.phantom.mesh_knee.make_mesh_knee options.)
-CT_MODES = {
-    "same": None,
-    "air": dict(anatomy_voxel_mm=0.4, ct_blur_sigma_vox=0.6),
-    "soft": dict(anatomy_voxel_mm=0.4, ct_blur_sigma_vox=0.6, ct_background_hu=40.0),
-}
 
 
 def _generator_digest() -> str:

@@ -7,6 +7,7 @@ import sys
 
 from core.errors import InputError
 from core.phantom import MOTIONS, VIEWS, write_phantom
+from core.phantom.mesh_knee import CT_MODES
 
 #: ``--bones builtin``: the shipped real knee (resources/real_knee).
 BUILTIN = "builtin"
@@ -47,6 +48,11 @@ def add_parser(subparsers) -> None:
                    help="mesh units (default auto: metres when the femur is < 3 units long, reported)")
     g.add_argument("--cortex", type=float, default=1.5, metavar="MM",
                    help="cortical shell thickness at the joint, mm (3x in the diaphysis; default 1.5)")
+    g.add_argument("--ct", choices=tuple(CT_MODES), default="same",
+                   help="the CT the DRR uses vs the anatomy the radiographs are rendered from: 'same' (default: "
+                        "the CT itself, an inverse crime), 'air' (radiographs from a 0.4 mm anatomy, the CT "
+                        "0.8 mm with a 0.6-voxel blur, air around the bone: a masked CT), 'soft' (the same with "
+                        "40 HU soft tissue around the bone: an unmasked CT crop); --bones only")
     x = p.add_argument_group(
         "image formation", "--realism L sets all knobs (0 = bones only, sharp, noise-free; 1 = the default; "
                            "2-3 = more blur, scatter, noise, soft tissue and a smaller field); the single "
@@ -122,7 +128,9 @@ def run(args: argparse.Namespace) -> int:
         bones_dir = resource_path("real_knee")
     if bones_dir or files:
         mesh_kw = dict(bones_dir=bones_dir, bones=files or None, bones_units=args.bones_units,
-                       ct_options={"cortical_thickness_mm": args.cortex})
+                       ct_options={"cortical_thickness_mm": args.cortex, **CT_MODES[args.ct]})
+    elif args.ct != "same":
+        raise InputError("--ct air|soft needs mesh bones (--bones DIR|builtin)")
     res = write_phantom(args.out_dir, views=args.views, n_frames=args.frames, seed=args.seed,
                         image_size_px=args.size, motion=args.motion, contact=args.contact, side=args.side,
                         voxel_size_mm=args.voxel, overwrite=args.force, progress=prog,

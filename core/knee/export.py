@@ -13,7 +13,7 @@ import numpy as np
 
 from core.errors import InputError, OutputExistsError
 from core.io.kinematics_csv import write_kinematics_csv, write_ligaments_csv
-from core.io.tra import read_tra
+from core.io.trial import read_trial_tra
 from core.knee.anatomy import trial_acs
 from core.knee.kinematics import _inv_stack, grood_suntay
 from core.knee.model import knee_model_for_trial, ligament_lengths_mm
@@ -62,7 +62,8 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     ----------
     trial : core.io.trial.Trial (side, timeline, meshes).
     poses : ``{'femur': (N, 4, 4), 'tibia': (N, 4, 4)}`` ``T_world_from_model`` (NaN =
-        no pose), or a folder holding ``femur.tra`` and ``tibia.tra``.
+        no pose), or a folder holding ``femur.tra`` and ``tibia.tra`` (each in its bone's
+        pose-file frame: :func:`core.io.trial.read_trial_tra`).
     out_dir : output folder.
     force : replace existing files.
     ligaments : also build the knee model and write ligament lengths/strains.
@@ -78,7 +79,7 @@ def export_kinematics_for_trial(trial, poses, out_dir, *, force: bool = False, l
     n = trial.timeline().n_instants
     if not isinstance(poses, dict):
         d = Path(poses)
-        poses = {b: read_tra(d / f"{b}.tra", n_instants=n) for b in ("femur", "tibia")}
+        poses = {b: read_trial_tra(trial, b, d / f"{b}.tra", n_instants=n) for b in ("femur", "tibia")}
     T_world_from_femur = np.asarray(poses["femur"], float).reshape(-1, 4, 4)
     T_world_from_tibia = np.asarray(poses["tibia"], float).reshape(-1, 4, 4)
     if len(T_world_from_femur) != n or len(T_world_from_tibia) != n:

@@ -63,6 +63,17 @@ _SIDE_TOKENS = {"r": "right", "right": "right", "l": "left", "left": "left"}
 
 # ----------------------------------------------------------------------------- files
 
+#: CT realism modes (``kneetrack phantom --ct``, the benchmarks' ``--ct``): :func:`make_mesh_knee`
+#: options. 'same': the radiographs are rendered from the CT volumes themselves (an "inverse
+#: crime"); 'air' / 'soft': from a 0.4 mm anatomy while the CT is 0.8 mm with partial volume and a
+#: 0.6-voxel Gaussian PSF, its background air (a segmented / masked CT) or 40 HU (an unmasked crop).
+CT_MODES = {
+    "same": {},
+    "air": dict(anatomy_voxel_mm=0.4, ct_blur_sigma_vox=0.6),
+    "soft": dict(anatomy_voxel_mm=0.4, ct_blur_sigma_vox=0.6, ct_background_hu=40.0),
+}
+
+
 def _tokens(stem: str) -> list[str]:
     return [t for t in re.split(r"[_\-.\s]+", stem.lower()) if t]
 

@@ -304,3 +304,23 @@ def test_ct_background_soft_tissue_keeps_the_partial_volume_model():
     np.testing.assert_allclose(soft[m], 40.0 + occ[m] * (tissue - 40.0), atol=0.05)
     assert np.all(soft[occ == 0] == 40.0) and np.all(air[occ == 0] == -1000.0)
     assert estimate_background_hu(Volume(soft, A)) == 40.0
+
+
+@pytest.mark.slow
+def test_phantom_cli_ct_soft_writes_an_unmasked_ct_crop(tmp_path, capsys):
+    """`kneetrack phantom --bones builtin --ct soft`: the CT volumes have 40 HU around the bone
+    (what the DRR's auto model reads as soft tissue) and shape.toml records it; `--ct soft`
+    without mesh bones is a one-line error, exit 2."""
+    from app.cli import main
+    from core.io.trial import load_trial
+    from core.render.drr import auto_bone_model
+    out = tmp_path / "ph"
+    assert main(["phantom", str(out), "--bones", "builtin", "--ct", "soft", "--frames", "2", "--size", "96",
+                 "--quiet"]) == 0
+    trial = load_trial(out / "trial")
+    thr, sub, sharpen = auto_bone_model(trial.load_volume("femur"))
+    assert sub == pytest.approx(40.0, abs=1.0) and thr == pytest.approx(90.0, abs=1.0) and sharpen > 0
+    shape = tomllib.loads((out / "truth" / "shape.toml").read_text())
+    assert shape["ct"]["ct_background_hu"] == 40.0 and shape["ct"]["anatomy_voxel_mm"] == 0.4
+    assert main(["phantom", str(tmp_path / "p2"), "--ct", "soft", "--frames", "2", "--size", "96"]) == 2
+    assert "--ct" in capsys.readouterr().err
