@@ -153,7 +153,9 @@ TRACKING_VARIANTS = {
     "roi_margin_px": ({}, {"roi_margin_px": 40}),
     "seed": ({}, {"seed": 5}),
     "processes": None,   # same poses by design: tested by test_processes_starts_a_helper
-    "drr_bone_model": ({}, {"drr_bone_model": "threshold"}),
+    # on the probe's masked (air-background) volumes 'auto' is the 150 HU threshold model
+    "drr_bone_model": ({"drr_bone_model": "threshold", "drr_threshold_hu": -400.0},
+                       {"drr_bone_model": "auto", "drr_threshold_hu": -400.0}),
     "drr_threshold_hu": ({"drr_bone_model": "threshold"}, {"drr_bone_model": "threshold", "drr_threshold_hu": -400.0}),
     "drr_subtract_hu": ({"drr_bone_model": "threshold"}, {"drr_bone_model": "threshold", "drr_subtract_hu": 50.0}),
 }
