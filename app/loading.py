@@ -14,6 +14,7 @@ import core.knee.model as km
 from app.state import SessionState
 from core.errors import InputError
 from core.geometry.transforms import invert
+from core.io.timeline import read_timeline_csv
 from core.io.tra import read_tra
 from core.io.trial import load_trial
 from core.knee.export import reference_pose_for
@@ -197,7 +198,8 @@ def knee_model_job(trial, res: Resources, poses: dict | None = None):
 
 def load_init_dir(state: SessionState, init_dir) -> list[str]:
     """Load ``<bone>.tra`` initial guesses from a folder (each in its bone's pose-file frame,
-    :func:`core.io.trial.read_trial_tra`); returns the bones loaded."""
+    :func:`core.io.trial.read_trial_tra`); returns the bones loaded. A tracking output folder's
+    ``timeline.csv`` confidence figures come with them (the timeline shows them)."""
     d = Path(init_dir)
     loaded = []
     for b in state.bone_names:
@@ -208,4 +210,10 @@ def load_init_dir(state: SessionState, init_dir) -> list[str]:
                 P = state.trial.poses_from_tra(b, P)
             state.set_initial_poses(b, P)
             loaded.append(b)
+    tl = d / "timeline.csv"            # a tracking output folder: its confidence figures, if any
+    if loaded and tl.is_file():
+        try:
+            state.load_confidence_columns(read_timeline_csv(tl)[1])
+        except InputError:
+            pass                       # not a kneetrack timeline.csv: the poses alone
     return loaded

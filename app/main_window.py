@@ -221,6 +221,7 @@ class MainWindow(QMainWindow):
         self._suspect_timer = QTimer(self, singleShot=True, interval=300)
         self._suspect_timer.timeout.connect(lambda: self._guard(self.logic.update_suspects))
         st.poses_changed.connect(lambda *a: self._suspect_timer.start())
+        st.confidence_changed.connect(lambda *a: self._suspect_timer.start())
         self._update_enabled()
         self.recent.add(st.trial_path)
         self.setWindowTitle(self.logic.window_title() + "[*]")

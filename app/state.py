@@ -20,7 +20,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.analysis.review import suspect_instants
+from core.analysis.confidence import COLUMNS as CONFIDENCE_COLUMNS
+from core.analysis.review import ReviewConfig, suspect_instants
 from core.errors import InputError
 from core.geometry.transforms import invert, perturb_about
 
@@ -159,6 +160,9 @@ class SessionState:
         self.dirty_changed = Signal()        # (bool)
         self.suspects_changed = Signal()     # ()
         self.suspects: list = []             # core.analysis.review.Suspect, sorted by instant
+        self.confidence_changed = Signal()   # (index)
+        # bone -> core.analysis.confidence.COLUMNS name -> (N,) float (NaN = not computed); filled by runs
+        self.confidence: dict[str, dict[str, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ basics
     @property
@@ -285,6 +289,9 @@ class SessionState:
 
     def _write(self, bone: str, i: int, value) -> None:
         T, st, sc = value
+        if bone in self.confidence:            # the pose changed: its confidence figures no longer hold
+            for col in self.confidence[bone].values():
+                col[i] = np.nan
         self.poses[bone][i] = np.nan if T is None else T
         self.status[bone][i] = st
         self.scores[bone][i] = sc
@@ -361,10 +368,74 @@ class SessionState:
             tot = np.where(ok, S, 0.0).sum(axis=0)
             return np.where(n > 0, tot / np.maximum(n, 1), np.nan)
 
+    # ------------------------------------------------------------------ confidence
+    def set_confidence(self, i: int, by_bone: dict, config=None) -> None:
+        """Store instant ``i``'s confidence figures: bone -> :class:`core.analysis.confidence.InstantConfidence`.
+
+        ``flagged`` is set where :class:`core.analysis.review.ReviewConfig` (``config``) finds a reason.
+        """
+        rc = config or ReviewConfig()
+        i = int(i)
+        for b, conf in by_bone.items():
+            if b not in self.poses:
+                continue
+            cols = self.confidence.setdefault(b, {c: np.full(self.n_instants, np.nan) for c in CONFIDENCE_COLUMNS})
+            for c, v in conf.values(flagged=bool(rc.confidence_reasons(conf))).items():
+                cols[c][i] = v
+        self.confidence_changed.emit(i)
+
+    def load_confidence_columns(self, columns: dict, config=None) -> list[str]:
+        """Take the confidence figures of a ``timeline.csv`` (column name -> (N,)); returns the bones found.
+
+        Columns ``<figure>_<bone>`` (:data:`core.analysis.confidence.COLUMNS`) of this state's bones;
+        ``flagged`` is decided again with ``config`` (:class:`core.analysis.review.ReviewConfig`), as
+        :meth:`set_confidence` does.
+        """
+        rc = config or ReviewConfig()
+        found = []
+        for b in self.bone_names:
+            if f"sigma_ray_mm_{b}" not in columns:
+                continue
+            cols = {c: np.full(self.n_instants, np.nan) for c in CONFIDENCE_COLUMNS}
+            for c in CONFIDENCE_COLUMNS:
+                v = np.asarray(columns.get(f"{c}_{b}", np.full(self.n_instants, np.nan)), float)
+                n = min(len(v), self.n_instants)
+                cols[c][:n] = v[:n]
+            for i in np.flatnonzero(np.isfinite(cols["sigma_ray_mm"])):
+                cols["flagged"][i] = float(bool(rc.confidence_reasons({c: cols[c][i] for c in cols})))
+            self.confidence[b] = cols
+            found.append(b)
+        if found:
+            self.confidence_changed.emit(self.current_index)
+        return found
+
+    def confidence_flags(self) -> np.ndarray:
+        """(N,) bool: instants where the confidence figures of some bone flag them."""
+        out = np.zeros(self.n_instants, dtype=bool)
+        for cols in self.confidence.values():
+            out |= cols["flagged"] == 1.0
+        return out
+
+    def confidence_text(self, i: int | None = None) -> str:
+        """One line per bone of instant ``i``'s confidence figures ('' when none were computed)."""
+        i = self.current_index if i is None else int(i)
+        lines = []
+        for b, cols in self.confidence.items():
+            if np.isnan(cols["sigma_ray_mm"][i]):
+                continue
+            rot = max(cols[k][i] for k in ("sigma_rx_deg", "sigma_ry_deg", "sigma_rz_deg", "sigma_long_deg"))
+            amb = (f", ambiguous: another pose {cols['alt_offset_mm'][i]:.0f} mm away scores within "
+                   f"{max(cols['alt_gap'][i], 0.0):.3f}" if cols["ambiguous"][i] == 1.0 else "")
+            lines.append(f"{b}: +/-{cols['sigma_ray_mm'][i]:.1f} mm along the ray, +/-{rot:.1f} deg{amb}"
+                         + (" (flagged)" if cols["flagged"][i] == 1.0 else ""))
+        return "\n".join(lines)
+
     # ------------------------------------------------------------------ suspects
     def update_suspects(self, config=None) -> list:
-        """Recompute :attr:`suspects` (:func:`core.analysis.review.suspect_instants`) from the stored poses and scores."""
-        self.suspects = suspect_instants(self.scores, self.poses, self.centres_model_mm, config)
+        """Recompute :attr:`suspects` (:func:`core.analysis.review.suspect_instants`) from the stored poses,
+        scores and confidence figures."""
+        self.suspects = suspect_instants(self.scores, self.poses, self.centres_model_mm, config,
+                                         confidence=self.confidence)
         self.suspects_changed.emit()
         return self.suspects
 

@@ -30,7 +30,7 @@ from core.io.trial import load_trial
 from core.registration.mbmbt import MbmbtProgress
 from core.registration.tracking import InstantResult
 from core.runs.config import RunConfig, load_run_config
-from core.runs.pipeline import RunResult, TrackerCache, run_trial
+from core.runs.pipeline import ConfidenceProgress, RunResult, TrackerCache, run_trial
 
 __all__ = ["GeneratorWorker", "RegistrationRunner"]
 
@@ -269,6 +269,9 @@ class RegistrationRunner(QObject):
                                ", ".join(f"{b} {s:.3f}" for b, s in item.scores.items()))
         elif isinstance(item, MbmbtProgress):
             self.progress.emit(item.done, item.total, f"{item.step}, instant {item.index}")
+        elif isinstance(item, ConfidenceProgress):
+            st.set_confidence(item.index, item.confidence)
+            self.progress.emit(item.done, item.total, f"confidence, instant {item.index}")
         elif isinstance(item, RunResult):
             if item.method == "mbmbt":
                 st.begin_group("registration (MbMBT)")

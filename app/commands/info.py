@@ -7,6 +7,7 @@ import numpy as np
 
 from app.commands.trial_arg import add_cfg_options, load_trial_arg
 from core.io.trial import problems
+from core.registration.similarity import decide_sequence_polarity
 
 #: At most this many instants are listed one by one (then the first and last few).
 _MAX_LISTED = 12
@@ -17,7 +18,8 @@ def add_parser(subparsers) -> None:
         "info", help="describe a trial (cameras, frames, timeline, bones) and list problems",
         description="Read TRIAL (trial.toml or its folder, or an Autoscoper .cfg), validate it and print its "
                     "cameras (image size, frames and their numbers, frame rate, source distance), timeline "
-                    "(each instant's time and frames), bones (volume shape, spacing and value range, mesh "
+                    "(each instant's time and frames; each camera's radiograph polarity as tracking decides it with "
+                    "polarity = auto), bones (volume shape, spacing and value range, mesh "
                     "triangles) and any problems found.")
     p.add_argument("trial", metavar="TRIAL", help="trial.toml or the folder holding it, or an Autoscoper .cfg")
     p.add_argument("--strict", action="store_true", help="exit 1 if any problem is found")
@@ -61,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {c.name}: {cam.width_px}x{cam.height_px} px, {n} {kind}{numbered} at {_fmt_s(c.frame_rate_hz)} Hz, "
               f"first frame at {_fmt_s(c.first_frame_time_s)} s, source {dist_mm:.1f} mm from origin "
               f"(calibration {c.calibration_path.name})")
+        if n:
+            print(f"    radiograph polarity (tracking.polarity = \"auto\"): {decide_sequence_polarity(seq).text()}")
     if tl.n_instants:
         span = f"{_fmt_s(tl.times_s[0])} .. {_fmt_s(tl.times_s[-1])} s"
     else:

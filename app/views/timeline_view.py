@@ -2,21 +2,27 @@
 
 Status colours: untracked = grey, automatic = green, edited by hand = blue,
 flagged as suspect = red. Keyframes are marked by a yellow triangle, automatic
-suspects (:mod:`core.analysis.review`: score drops, pose jumps) by an orange bar above
-the strip; the score
+suspects (:mod:`core.analysis.review`: score drops, pose jumps, low confidence) by an
+orange bar above the strip, instants whose confidence figures flag them
+(:mod:`core.analysis.confidence`: an ambiguous optimum, or an uncertainty above the
+review thresholds) by a violet bar across the bottom of their cell; the score
 (mean over bones, 0..1) is drawn as a white line above the status strip.
-Click or drag to scrub.
+Click or drag to scrub. The info label's tooltip gives the current instant's
+confidence figures and each camera's radiograph polarity as tracking decides it.
 """
 from __future__ import annotations
 
 import numpy as np
-from qtpy.QtCore import QPointF, QRectF, Qt, QTimer
+from qtpy.QtCore import QEvent, QPointF, QRectF, Qt, QTimer
 from qtpy.QtGui import QColor, QPainter, QPen, QPolygonF
 from qtpy.QtWidgets import QHBoxLayout, QLabel, QPushButton, QSizePolicy, QSpinBox, QWidget
 
 from app.state import InstantStatus, SessionState
 
-__all__ = ["TimelineBar", "TimelineWidget", "STATUS_COLOURS"]
+__all__ = ["TimelineBar", "TimelineWidget", "STATUS_COLOURS", "LOW_CONFIDENCE_COLOUR"]
+
+#: Colour of the bar marking instants whose confidence figures flag them.
+LOW_CONFIDENCE_COLOUR = QColor(170, 90, 255)
 
 STATUS_COLOURS = {
     InstantStatus.UNTRACKED: QColor(90, 90, 90),
@@ -35,15 +41,19 @@ class TimelineBar(QWidget):
         self.setMinimumHeight(46)
         self.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Fixed)
         self.setToolTip("Timeline: grey untracked, green automatic, blue edited by hand, red flagged; "
-                        "yellow = keyframe; orange = automatic suspect (N / Shift+N jump to it); white line = score. "
+                        "yellow = keyframe; orange = automatic suspect (N / Shift+N jump to it); violet = low "
+                        "confidence (ambiguous optimum or large uncertainty); white line = score. "
                         "Click or drag to scrub.")
-        for sig in (state.current_changed, state.status_changed, state.keyframes_changed, state.poses_changed,
-                    state.suspects_changed):
+        for sig in self._signals():
             sig.connect(self._changed)
 
+    def _signals(self):
+        st = self.state
+        return (st.current_changed, st.status_changed, st.keyframes_changed, st.poses_changed,
+                st.suspects_changed, st.confidence_changed)
+
     def detach(self):
-        for sig in (self.state.current_changed, self.state.status_changed, self.state.keyframes_changed,
-                    self.state.poses_changed, self.state.suspects_changed):
+        for sig in self._signals():
             sig.disconnect(self._changed)
 
     def _changed(self, *a):
@@ -87,6 +97,10 @@ class TimelineBar(QWidget):
                 prev = pt
             else:
                 prev = None
+        # low confidence: violet bars across the bottom of the status cells
+        p.setPen(Qt.NoPen)
+        for k in np.flatnonzero(st.confidence_flags()):
+            p.fillRect(QRectF(4 + k * cw, y0 + hs - 4, max(cw - (1 if cw > 4 else 0), 2), 4), LOW_CONFIDENCE_COLOUR)
         # automatic suspects: orange bars just above the status strip
         p.setPen(Qt.NoPen)
         for k in st.suspect_indices():
@@ -142,6 +156,9 @@ class TimelineWidget(QWidget):
         self.timer.timeout.connect(self._tick)
         state.current_changed.connect(self._sync)
         state.status_changed.connect(self._sync)
+        state.confidence_changed.connect(self._sync)
+        self._polarity_text: str | None = None
+        self.info.installEventFilter(self)
         self._sync()
 
     def detach(self):
@@ -149,6 +166,23 @@ class TimelineWidget(QWidget):
         self.bar.detach()
         self.state.current_changed.disconnect(self._sync)
         self.state.status_changed.disconnect(self._sync)
+        self.state.confidence_changed.disconnect(self._sync)
+
+    def polarity_text(self) -> str:
+        """Each camera's radiograph polarity as tracking decides it with ``polarity = "auto"`` (computed once)."""
+        if self._polarity_text is None:
+            trial = self.state.trial
+            lines = []
+            if trial is not None and hasattr(trial, "frames"):
+                from core.registration.similarity import decide_sequence_polarity
+                for cam in self.state.camera_names:
+                    try:
+                        lines.append(f"{cam}: {decide_sequence_polarity(trial.frames(cam)).text()}")
+                    except Exception as exc:  # noqa: BLE001 - a tooltip never stops the GUI
+                        lines.append(f"{cam}: polarity not decided ({str(exc).splitlines()[0]})")
+            head = "radiograph polarity (tracking.polarity = auto):\n"
+            self._polarity_text = (head + "\n".join(lines)) if lines else ""
+        return self._polarity_text
 
     def _sync(self, *a):
         st = self.state
@@ -160,8 +194,26 @@ class TimelineWidget(QWidget):
         sc = st.instant_scores()[i] if st.n_instants else np.nan
         status = InstantStatus(st.instant_status(i)).name.lower() if st.n_instants else "-"
         key = "  keyframe" if i in st.keyframes else ""
+        low = "  low confidence" if st.n_instants and st.confidence_flags()[i] else ""
         self.info.setText(f"{i + 1}/{st.n_instants}  t={st.times_s[i]:.3f} s  {status}"
-                          f"  score {'-' if not np.isfinite(sc) else f'{sc:.3f}'}{key}")
+                          f"  score {'-' if not np.isfinite(sc) else f'{sc:.3f}'}{key}{low}")
+        self.info.setToolTip(self.info_tooltip(with_polarity=self._polarity_text is not None))
+
+    def info_tooltip(self, *, with_polarity: bool = True) -> str:
+        """The info label's tooltip: the current instant's confidence figures and the cameras' polarity."""
+        st = self.state
+        i = st.current_index
+        conf = st.confidence_text(i) if st.n_instants else ""
+        tip = [f"confidence of instant {i}:\n{conf}" if conf else f"instant {i}: no confidence figures (track it)"]
+        pol = self.polarity_text() if with_polarity else ""
+        if pol:
+            tip.append(pol)
+        return "\n\n".join(tip)
+
+    def eventFilter(self, obj, ev):
+        if obj is self.info and ev.type() == QEvent.ToolTip:     # the polarity is read on first hover only
+            self.info.setToolTip(self.info_tooltip())
+        return super().eventFilter(obj, ev)
 
     def toggle_play(self):
         self.play_button.toggle()

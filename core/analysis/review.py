@@ -14,6 +14,11 @@ registration most likely slipped into a wrong optimum. Both tests are robust
   and not below the neighbours' own distances (one wrong instant also bends
   the path at its neighbours, by half as much). Instants whose neighbours are
   missing are not tested.
+* **low confidence** (when the run's confidence figures are given,
+  :mod:`core.analysis.confidence`): an ambiguous optimum (another pose along a
+  viewing ray scores within the margin), or an uncertainty along a ray above
+  ``max_sigma_ray_mm`` (several views; ``max_sigma_depth_single_mm`` where one
+  view sees the bone) or about a rotation axis above ``max_sigma_rot_deg``.
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation
 
+from core.analysis.confidence import flag_reasons
 from core.geometry import transforms as tf
 
 __all__ = ["ReviewConfig", "Suspect", "suspect_instants"]
@@ -36,6 +42,14 @@ class ReviewConfig:
     k : robust z threshold (multiples of 1.4826 * MAD) for both tests.
     min_score_drop : smallest score drop reported (score units, GC 0..1).
     min_jump_mm, min_jump_deg : smallest pose jump reported.
+    max_sigma_ray_mm, max_sigma_rot_deg : confidence test: the largest acceptable
+        uncertainty along a viewing ray where several views see the bone (mm) / about a
+        rotation axis (deg) (:func:`core.analysis.confidence.flag_reasons`).
+    max_sigma_depth_single_mm : the same along the ray of an instant one view sees.
+        Chosen on the 10-frame phantoms (benchmarks/bench_wrist.py --phantom --phantom-frames 10:
+        biplane: 6 of 6 bone-instants with mTRE > 1.5 mm flagged, 0 of 34 others; single plane:
+        19 of 23, 2 of 17; rotation 2.0 deg flagged 6 of 34 good biplane ones) and checked on the
+        30-frame ones (the closing note of issue 15 gives the figures).
     """
 
     window: int = 7
@@ -43,6 +57,14 @@ class ReviewConfig:
     min_score_drop: float = 0.03
     min_jump_mm: float = 1.0
     min_jump_deg: float = 1.5
+    max_sigma_ray_mm: float = 2.0
+    max_sigma_rot_deg: float = 3.0
+    max_sigma_depth_single_mm: float = 6.0
+
+    def confidence_reasons(self, values) -> list[str]:
+        """:func:`core.analysis.confidence.flag_reasons` with these thresholds."""
+        return flag_reasons(values, max_sigma_ray_mm=self.max_sigma_ray_mm, max_sigma_rot_deg=self.max_sigma_rot_deg,
+                            max_sigma_depth_single_mm=self.max_sigma_depth_single_mm)
 
 
 @dataclass(frozen=True)
@@ -102,7 +124,7 @@ def _local_max(x: np.ndarray, i: int) -> bool:
 
 
 def suspect_instants(scores: dict, poses: dict, centres_model_mm: dict | None = None,
-                     config: ReviewConfig | None = None) -> list[Suspect]:
+                     config: ReviewConfig | None = None, confidence: dict | None = None) -> list[Suspect]:
     """Instants to review, sorted by index.
 
     Parameters
@@ -112,6 +134,9 @@ def suspect_instants(scores: dict, poses: dict, centres_model_mm: dict | None = 
     centres_model_mm : bone -> (3,) point whose motion is tested (default:
         the model origin).
     config : thresholds (:class:`ReviewConfig`).
+    confidence : optional bone -> column name -> (N,) confidence figures
+        (:func:`core.analysis.confidence.confidence_arrays`, or the ``timeline.csv``
+        columns; NaN = not computed).
 
     Returns
     -------
@@ -119,8 +144,15 @@ def suspect_instants(scores: dict, poses: dict, centres_model_mm: dict | None = 
     """
     cfg = config or ReviewConfig()
     out: list[Suspect] = []
-    for bone in sorted(set(scores) | set(poses)):
+    confidence = confidence or {}
+    for bone in sorted(set(scores) | set(poses) | set(confidence)):
         reasons: dict[int, list[str]] = {}
+        cols = confidence.get(bone)
+        if cols:
+            n = len(next(iter(cols.values())))
+            for i in range(n):
+                for r in cfg.confidence_reasons({c: cols[c][i] for c in cols}):
+                    reasons.setdefault(i, []).append(r)
         if bone in scores:
             drop = _score_drops(scores[bone], cfg)
             thr = _robust_threshold(drop, cfg.k, cfg.min_score_drop)

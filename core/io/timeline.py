@@ -7,14 +7,24 @@ number: the number its file name carries, so missing frames keep their times),
 times closer than ``merge_tol_s`` (1e-6 s) merged into one instant. A
 synchronous biplane trial has one instant per frame; an interleaved one has
 two instants per frame period, each imaged by one camera only.
+
+A tracking run's ``timeline.csv`` (spec: ``index,time_s`` plus any columns the
+application adds) is written by :func:`format_timeline_csv` and read back by
+:func:`read_timeline_csv`: kneetrack's columns are ``score_<bone>``,
+``seconds_<bone>``, then the confidence figures ``<figure>_<bone>``
+(:data:`core.analysis.confidence.COLUMNS`, when the run computed them).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Timeline", "build_timeline"]
+from core.errors import InputError
+
+__all__ = ["Timeline", "build_timeline", "format_timeline_csv", "read_timeline_csv"]
 
 
 @dataclass
@@ -188,3 +198,62 @@ def build_timeline(cameras, merge_tol_s: float = 1e-6) -> Timeline:
         cam_frames[nm][idx] = fr[sel]
         cam_numbers[nm][idx] = num[sel]
     return Timeline(np.array(start_times, dtype=np.float64), cam_frames, cam_numbers)
+
+
+def _cell(v: float, digits: int) -> str:
+    v = float(v)
+    if math.isnan(v):
+        return "NaN"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return f"{v:.{digits}f}"
+
+
+def format_timeline_csv(times_s: np.ndarray, columns: dict[str, np.ndarray], *,
+                        digits: dict[str, int] | None = None) -> str:
+    """The text of a ``timeline.csv``: ``index,time_s`` then ``columns`` in their order.
+
+    Parameters
+    ----------
+    times_s : (N,) instant times, s.
+    columns : column name -> (N,) float values (NaN -> ``NaN``, inf -> ``inf``).
+    digits : column name -> decimals (default 6; names ending in ``seconds`` 4).
+    """
+    times_s = np.asarray(times_s, float).reshape(-1)
+    names = list(columns)
+    for k in names:
+        if len(columns[k]) != len(times_s):
+            raise ValueError(f"timeline.csv: column {k!r} has {len(columns[k])} values for {len(times_s)} instants")
+    dig = {k: (digits or {}).get(k, 4 if k.startswith("seconds") else 6) for k in names}
+    lines = [",".join(["index", "time_s"] + names)]
+    for i, t in enumerate(times_s):
+        lines.append(",".join([str(i), f"{t:.6f}"] + [_cell(columns[k][i], dig[k]) for k in names]))
+    return "\n".join(lines) + "\n"
+
+
+def read_timeline_csv(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(times_s (N,), column name -> (N,) float)`` of a ``timeline.csv`` (``index,time_s`` first).
+
+    Raises InputError naming the file when the header lacks ``index,time_s`` or a row is malformed.
+    """
+    p = Path(path)
+    try:
+        rows = [ln for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    except FileNotFoundError:
+        raise InputError(f"{p}: timeline.csv not found") from None
+    if not rows:
+        raise InputError(f"{p}: empty timeline.csv")
+    head = [h.strip() for h in rows[0].split(",")]
+    if head[:2] != ["index", "time_s"]:
+        raise InputError(f"{p}: timeline.csv must start with the columns index,time_s (got {','.join(head[:2])})")
+    data = []
+    for n, ln in enumerate(rows[1:], start=2):
+        cells = ln.split(",")
+        if len(cells) != len(head):
+            raise InputError(f"{p}: line {n}: {len(cells)} values for {len(head)} columns")
+        try:
+            data.append([float(c) for c in cells])
+        except ValueError:
+            raise InputError(f"{p}: line {n}: not a number in {ln.strip()!r}") from None
+    a = np.array(data, float).reshape(-1, len(head))
+    return a[:, 1].copy(), {h: a[:, j].copy() for j, h in enumerate(head) if j >= 2}

@@ -23,7 +23,7 @@ __all__ = ["REFERENCE_SIZE_PX", "LEVEL_OPTIMIZERS", "LevelConfig", "TrackingConf
 REFERENCE_SIZE_PX = 512
 
 #: Optimisers a stage can run (registry: :data:`core.registration.stages.STAGES`).
-LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt")
+LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt", "roll")
 
 
 def _f(default, **meta):
@@ -43,7 +43,7 @@ class LevelConfig:
         Gauss-Newton on the gradient-correlation residual, forward-difference
         Jacobian with steps of about half a pixel of this level: few
         evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``) |
-        'tilt' (see ``scan_deg``).
+        'tilt' (see ``scan_deg``) | 'roll' (see ``scan_deg``).
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
@@ -62,6 +62,11 @@ class LevelConfig:
         out-of-plane rotations, which one view fixes poorly and a local search
         leaves 2-3 deg off where the similarity has a clear peak); the bone
         turns to the vertex of a parabola through the best samples, per axis.
+        Optimizer 'roll': rotations every ``scan_step_deg`` within +/-
+        ``scan_deg`` about the bone's long axis (first principal axis of its
+        attenuation) through its centre; the best peak and the next-best one
+        are each refined by 'lm' (``max_evals``), the best refinement wins
+        (:func:`core.registration.stages.roll_stage`).
     max_pixel_mm : optimizer 'ray' only: the stage is skipped when a pixel of
         its level spans more than this at the bone's depth (coarse images: the
         profile is too flat to place the depth, and it wanders); when every
@@ -95,6 +100,15 @@ class TrackingConfig:
         ``search_translation_mm`` (out-of-plane is poorly determined).
     keyframe_levels : global stages run first when the initial guess is a
         keyframe or the user's pose (wider search), before the instant's stages.
+    keyframe_final_levels : stages run last at such instants when several views
+        see them (single-view instants keep the depth their 'ray' stages set),
+        after the instant's stages. Default: a 'roll' profile (+/- 8 deg, 1 deg steps,
+        full resolution) about the bone's long axis with 'lm' refinements of its
+        two best peaks, then CMA-ES at full resolution (300 evaluations,
+        +/- 0.9 mm / 0.9 deg) and a ray-marched 'lm': the coarse levels are flat about a
+        long bone's own axis and the instant's stages may move only +/- 1.5, 0.6,
+        0.18 deg there (the wrist sample's radius spread 3.4 deg RMS about it from
+        10 starts within 3 mm / 3 deg; benchmarks/bench_wrist.py).
     levels : coarse-to-fine stages (see :class:`LevelConfig`): CMA-ES (or the
         papers' GA) at 1/4 and 1/2 resolution, Powell at full resolution; run
         where ``multi_view_levels`` / ``single_view_levels`` are empty, at
@@ -131,6 +145,21 @@ class TrackingConfig:
     drr_subtract_hu : the DRR renders ``max(mu - mu(drr_subtract_hu), 0)``: the
         bone's contrast against the tissue it displaces (e.g. 40 HU for soft
         tissue); -1000 (default) renders mu itself.
+    reacquire_drop : capture range between keyframes: when an instant's final
+        similarity falls more than this fraction below the bone's previous
+        instant's (0.25: below 75 % of it), the bone is searched again from the
+        prediction and from the previous pose with the ``keyframe_levels`` in a
+        box ``reacquire_box_factor`` times as wide; the best-scoring result is
+        kept (:meth:`core.registration.tracking.Tracker.track`). 0 = off.
+    reacquire_box_factor : width of that search box relative to the configured one.
+    confidence : after tracking, compute each instant's confidence figures
+        (:mod:`core.analysis.confidence`: uncertainty along the rays and about
+        the rotation axes, ambiguous optima; ``timeline.csv`` columns, suspects).
+    confidence_margin : score drop (GC) defining the uncertainty half-widths and
+        an ambiguous optimum (an alternative pose within this of the score).
+    confidence_scan_mm : half-range of the ambiguity scan along each view's ray (0 = no scan).
+    confidence_restarts : registrations from perturbed starts (+/- 2 mm, 2 deg)
+        whose spread is reported (0 = off: each is a full per-instant registration).
     """
 
 
@@ -139,6 +168,11 @@ class TrackingConfig:
     search_rotation_deg: float = _f(6.0, gt=0.0)
     out_of_plane_factor: float = _f(2.0, gt=0.0)
     keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
+    keyframe_final_levels: tuple[LevelConfig, ...] = (
+        LevelConfig(1.0, "roll", 22, 0.1, "splat", scan_deg=8.0, scan_step_deg=1.0),
+        LevelConfig(1.0, "cmaes", 300, 0.15, "splat"),
+        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
+    )
     levels: tuple[LevelConfig, ...] = (
         LevelConfig(0.25, "cmaes", 150, 0.6, "splat"),
         LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
@@ -167,6 +201,12 @@ class TrackingConfig:
     drr_bone_model: str = _f("auto", choices=("auto", "threshold"))
     drr_threshold_hu: float = _f(150.0, min=-1000.0, max=3000.0)
     drr_subtract_hu: float = _f(-1000.0, min=-1000.0, max=1000.0)
+    reacquire_drop: float = _f(0.25, min=0.0, max=1.0)
+    reacquire_box_factor: float = _f(3.0, min=1.0)
+    confidence: bool = _f(True)
+    confidence_margin: float = _f(0.005, gt=0.0)
+    confidence_scan_mm: float = _f(20.0, min=0.0)
+    confidence_restarts: int = _f(0, min=0)
 
     def drr_bone_options(self) -> dict:
         """Keyword arguments of :meth:`core.render.drr.DrrBone.from_volume` for this bone model."""
@@ -177,13 +217,14 @@ class TrackingConfig:
 
     def all_levels(self) -> tuple[LevelConfig, ...]:
         """Every stage of every schedule."""
-        return self.keyframe_levels + self.levels + self.multi_view_levels + self.single_view_levels
+        return (self.keyframe_levels + self.levels + self.multi_view_levels + self.single_view_levels
+                + self.keyframe_final_levels)
 
     def problems(self) -> list[str]:
         """Cross-field problems (empty = valid): e.g. 'lm' stages need gradient correlation."""
         out = []
         for lv in self.all_levels():
-            if lv.optimizer in ("lm", "scan") and self.similarity != "gc":
+            if lv.optimizer in ("lm", "scan", "roll") and self.similarity != "gc":
                 out.append(f"optimizer {lv.optimizer!r} needs similarity = 'gc'")
         return out
 
@@ -192,7 +233,7 @@ class TrackingConfig:
 
         'ga' (the papers' schedule) also drops ``single_view_levels`` and
         ``multi_view_levels``, so that every instant runs the GA stages of
-        ``levels``.
+        ``levels``. ``keyframe_final_levels`` (local, full resolution) are kept as they are.
         """
         if name not in ("cmaes", "ga"):
             raise InputError(f"optimizer: unknown optimiser {name!r} (choose cmaes or ga)")

@@ -2,7 +2,8 @@
 
 A radiograph is prepared once per frame and pyramid level (:func:`prepare_fixed`):
 converted to a bone-bright polarity (a DRR shows bone bright; fluoroscopy shows
-bone dark on a bright background), its Sobel gradients computed, and the
+bone dark on a bright background; a trial decides each camera's polarity once,
+:func:`decide_sequence_polarity`), its Sobel gradients computed, and the
 circular field of view of an image intensifier masked. Every measure has one
 signature, ``f(fixed, drr, *, roi=None, mask=None) -> float`` with +1 a perfect
 match (:data:`SIMILARITY`):
@@ -23,7 +24,8 @@ import cv2
 import numpy as np
 from numba import njit
 
-__all__ = ["FixedImage", "prepare_fixed", "gradient_correlation", "ncc", "footprint_mask",
+__all__ = ["FixedImage", "prepare_fixed", "PolarityDecision", "decide_polarity", "decide_sequence_polarity",
+           "flat_contrast", "POLARITY_DECISION_PX", "gradient_correlation", "ncc", "footprint_mask",
            "gc_unit_vectors", "gc_fixed_unit_vector",
            "detect_fov_mask", "SIMILARITY", "POLARITIES"]
 
@@ -136,20 +138,89 @@ def detect_fov_mask(image: np.ndarray, *, black_frac: float = 0.05, margin_px: i
     return mask
 
 
-def _decide_polarity(img: np.ndarray, fov: np.ndarray) -> str:
-    """'dark_bone' if the image looks like a radiograph, else 'bright_bone'.
+#: The auto polarity is decided on the radiograph resampled to this size (px, its longer side), whatever
+#: the pyramid level it is prepared for, so that every level of a frame gets the same decision.
+POLARITY_DECISION_PX = 256
 
-    Rule: bones sit in the middle of the field of view, air and soft tissue at
-    its edge. A radiograph (bone dark) is brighter in the outer ring of the field
-    (the 10 % of its size nearest to its edge or the image border) than inside
-    it; a DRR (bone bright on 0) is darker. When the two means are too close to
-    call, the histogram decides: a median above the midpoint of the 1st and
-    99th percentiles means mostly bright pixels, i.e. a bright background.
-    """
+#: |flat-vs-textured contrast| below this (fraction of the 1-99 % intensity range): too close to call,
+#: the edge-ring rule decides (:func:`_decide_polarity`).
+_FLAT_CONTRAST_MIN = 0.1
+
+
+def _decision_image(image, fov_mask="auto") -> tuple[np.ndarray, np.ndarray]:
+    """(image, fov) resampled to :data:`POLARITY_DECISION_PX` (longer side; never enlarged), fov detected there."""
+    raw = _to_gray_float(image)
+    f = min(1.0, POLARITY_DECISION_PX / max(raw.shape))
+    img = _resize(raw, f)
     H, W = img.shape
+    if isinstance(fov_mask, str):
+        fov = detect_fov_mask(img)
+    elif fov_mask is None:
+        fov = np.ones((H, W), bool)
+    else:
+        fm = np.asarray(fov_mask)
+        fov = (cv2.resize(fm.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA) > 0.5
+               if fm.shape != (H, W) else fm.astype(bool))
+    return img, fov
+
+
+def _fov_depth(fov: np.ndarray) -> np.ndarray:
+    """(H, W) float32 distance (px) of each pixel of the field of view from its edge or the image border."""
+    H, W = fov.shape
     pad = np.zeros((H + 2, W + 2), np.uint8)
     pad[1:-1, 1:-1] = fov
-    dist = cv2.distanceTransform(pad, cv2.DIST_L2, 3)[1:-1, 1:-1]
+    return cv2.distanceTransform(pad, cv2.DIST_L2, 3)[1:-1, 1:-1]
+
+
+def flat_contrast(img: np.ndarray, fov: np.ndarray) -> float:
+    """Mean intensity of the flattest 30 % of the inner field minus that of its most textured 30 %.
+
+    Texture is the local standard deviation in a window of about 1/64 of the
+    image (3 px at 128 px, 5 px at 256, 9 px at 512: the same anatomy at every
+    level); the inner field leaves out the outer 10 % of the field of view
+    (vignetting and the intensifier's rim). In a radiograph (bone dark) the
+    flattest pixels are the direct beam and soft tissue, brighter than the
+    bones' edges and trabeculae: the contrast is > 0; in a DRR (bone bright on
+    an empty background) it is < 0. Returned as a fraction of the 1-99 %
+    intensity range of the field (0 for a constant image). Measured (256 px):
+    +0.34..+0.50 on the wrist sample's six radiographs, +0.42..+0.57 on the
+    knee sample's six, +0.51..+0.52 on the phantom; -0.10 (128 px) .. -0.33
+    (512 px) on a phantom DRR; exactly the negative on inverted images.
+    """
+    H, W = img.shape
+    dist = _fov_depth(fov)
+    width = max(2.0, 0.1 * float(dist.max()))
+    inner = fov & (dist > width)
+    if inner.sum() < 50:
+        inner = fov
+    if inner.sum() < 10:
+        return 0.0
+    k = max(3, int(round(min(H, W) / 64)) | 1)
+    m = cv2.blur(img, (k, k))
+    m2 = cv2.blur(img * img, (k, k))
+    sd = np.sqrt(np.maximum(m2 - m * m, 0.0))[inner]
+    v = img[inner]
+    p1, p99 = np.percentile(v, [1, 99])
+    if p99 - p1 <= 1e-12:
+        return 0.0
+    lo, hi = np.percentile(sd, [30, 70])
+    flat = v[sd <= lo]
+    textured = v[sd >= hi] if hi > lo else v[sd > lo]
+    if flat.size == 0 or textured.size == 0:
+        return 0.0
+    return float((flat.mean() - textured.mean()) / (p99 - p1))
+
+
+def _edge_ring_rule(img: np.ndarray, fov: np.ndarray) -> str:
+    """The fallback rule: a radiograph is brighter in the outer ring of its field than inside it.
+
+    (The 10 % of the field's size nearest its edge or the image border.) When
+    the two means are too close to call, the histogram decides: a median above
+    the midpoint of the 1st and 99th percentiles means a bright background.
+    Vignetted real radiographs are darker at the rim: there the flat-contrast
+    rule (:func:`flat_contrast`) decides, not this one.
+    """
+    dist = _fov_depth(fov)
     width = max(2.0, 0.1 * float(dist.max()))
     ring = fov & (dist <= width)
     inner = fov & (dist > width)
@@ -164,14 +235,106 @@ def _decide_polarity(img: np.ndarray, fov: np.ndarray) -> str:
     return "dark_bone" if med > 0.5 * (p1 + p99) else "bright_bone"
 
 
+def _decide_polarity(img: np.ndarray, fov: np.ndarray) -> str:
+    """'dark_bone' if the image looks like a radiograph, else 'bright_bone'.
+
+    :func:`flat_contrast` decides (flat regions bright: bone dark); within
+    +/- 0.1 of 0 (e.g. piecewise-flat images), the edge-ring rule
+    (:func:`_edge_ring_rule`). ``img``, ``fov``: (H, W) at the decision
+    resolution (:func:`_decision_image`).
+    """
+    c = flat_contrast(img, fov)
+    if abs(c) >= _FLAT_CONTRAST_MIN:
+        return "dark_bone" if c > 0 else "bright_bone"
+    return _edge_ring_rule(img, fov)
+
+
+def decide_polarity(image, *, fov_mask="auto") -> tuple[str, float]:
+    """(polarity, flat contrast) of one radiograph, decided at :data:`POLARITY_DECISION_PX`.
+
+    ``image`` (H, W) any resolution; ``fov_mask`` as in :func:`prepare_fixed`.
+    The decision does not depend on the pyramid level the image is prepared for.
+    """
+    img, fov = _decision_image(image, fov_mask)
+    return _decide_polarity(img, fov), flat_contrast(img, fov)
+
+
+@dataclass(frozen=True)
+class PolarityDecision:
+    """One camera's radiograph polarity, decided once for the whole sequence.
+
+    Attributes
+    ----------
+    polarity : 'dark_bone' | 'bright_bone'.
+    source : 'configured' (the run configuration named it) or 'auto'.
+    frames : frame indices sampled (auto).
+    votes : per sampled frame, the single-frame decision (auto).
+    contrasts : per sampled frame, :func:`flat_contrast` (> 0: bone dark).
+    """
+
+    polarity: str
+    source: str = "configured"
+    frames: tuple = ()
+    votes: tuple = ()
+    contrasts: tuple = ()
+
+    @property
+    def sign(self) -> int:
+        """-1 (the image is inverted for scoring) for 'dark_bone', +1 for 'bright_bone'."""
+        return -1 if self.polarity == "dark_bone" else 1
+
+    def text(self) -> str:
+        """One line for ``kneetrack info`` and the GUI, e.g. 'dark_bone (auto: 3 of 3 frames, ...)'."""
+        if self.source != "auto":
+            return f"{self.polarity} (configured)"
+        agree = sum(v == self.polarity for v in self.votes)
+        med = float(np.median(self.contrasts)) if self.contrasts else float("nan")
+        return (f"{self.polarity} (auto: {agree} of {len(self.votes)} frames agree at {POLARITY_DECISION_PX} px, "
+                f"median flat contrast {med:+.2f})")
+
+
+def decide_sequence_polarity(frames, *, max_frames: int = 15, fov_mask="auto") -> PolarityDecision:
+    """The polarity of a camera's whole sequence: the majority of up to ``max_frames`` frames' decisions.
+
+    Parameters
+    ----------
+    frames : sequence of (H, W) radiographs (``len`` and indexing; e.g. a
+        :class:`core.io.radiographs.FrameSequence`).
+    max_frames : frames sampled, evenly spread over the sequence (first and last included).
+    fov_mask : as in :func:`prepare_fixed`.
+
+    Returns
+    -------
+    PolarityDecision (source 'auto'); a tie is broken by the sign of the median
+    flat contrast. Each frame is decided at :data:`POLARITY_DECISION_PX`, so the
+    decision is the same at every pyramid level.
+    """
+    n = len(frames)
+    if n == 0:
+        raise ValueError("decide_sequence_polarity: no frames")
+    idx = sorted(set(np.linspace(0, n - 1, min(n, int(max_frames))).round().astype(int).tolist()))
+    votes, contrasts = [], []
+    for i in idx:
+        pol, c = decide_polarity(frames[i], fov_mask=fov_mask)
+        votes.append(pol)
+        contrasts.append(round(c, 4))
+    dark = sum(v == "dark_bone" for v in votes)
+    if 2 * dark == len(votes):
+        pol = "dark_bone" if float(np.median(contrasts)) > 0 else "bright_bone"
+    else:
+        pol = "dark_bone" if 2 * dark > len(votes) else "bright_bone"
+    return PolarityDecision(pol, "auto", tuple(idx), tuple(votes), tuple(contrasts))
+
+
 def prepare_fixed(image, *, polarity: str = "auto", fov_mask="auto", level_factor: float = 1.0) -> FixedImage:
     """Prepare a radiograph once per frame and pyramid level.
 
     Parameters
     ----------
     image : (H, W) float or uint8/uint16 radiograph (row 0 = top).
-    polarity : 'auto' (decide from the image: a radiograph is brighter at the
-        edge of its field of view than in its middle, see ``_decide_polarity``),
+    polarity : 'auto' (decide from this image at :data:`POLARITY_DECISION_PX`,
+        the same at every level: :func:`decide_polarity`; a trial's cameras are
+        decided once over their sequences instead, :func:`decide_sequence_polarity`),
         'dark_bone' (bone dark: invert) or 'bright_bone' (keep).
     fov_mask : 'auto' (:func:`detect_fov_mask`), None (all pixels), or a bool
         (H, W) array at full or at the level's resolution (True = inside).
@@ -199,7 +362,10 @@ def prepare_fixed(image, *, polarity: str = "auto", fov_mask="auto", level_facto
         if fm.shape != (H, W):
             fm = cv2.resize(fm.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA) > 0.5
         fov = np.ascontiguousarray(fm, dtype=bool)
-    pol = _decide_polarity(img, fov) if polarity == "auto" else polarity
+    if polarity == "auto":
+        pol = _decide_polarity(*_decision_image(raw, fov_mask if not isinstance(fov_mask, str) else "auto"))
+    else:
+        pol = polarity
     sign = -1 if pol == "dark_bone" else 1
     if sign < 0:
         img = np.float32(img.max()) - img

@@ -19,7 +19,8 @@ from core.registration.increment import PoseIncrement
 from core.registration.optimize import least_squares_fd, minimize
 from core.registration.settings import LevelConfig, TrackingConfig
 
-__all__ = ["StageJob", "StageContext", "StageFn", "STAGES", "profile_peak"]
+__all__ = ["StageJob", "StageContext", "StageFn", "STAGES", "profile_peak", "principal_axes_model",
+           "long_axis_increment"]
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,39 @@ def profile_peak(offsets: np.ndarray, scores: np.ndarray, step: float) -> float:
         if a < 0:
             best += float(np.clip(-b / (2 * a), -step, step))
     return best
+
+
+def principal_axes_model(bone) -> tuple[np.ndarray, np.ndarray]:
+    """Principal axes of a bone's attenuation (PCA of its voxels, weighted by attenuation).
+
+    Parameters
+    ----------
+    bone : :class:`core.render.drr.DrrBone`.
+
+    Returns
+    -------
+    axes_model : (3, 3) float64, columns = unit axes in the model frame, by
+        decreasing spread (column 0 = the long axis of a long bone).
+    sd_mm : (3,) the attenuation-weighted standard deviation along each axis, mm.
+    """
+    lev = bone.splat_levels[0]
+    w = lev.weight_mm2.astype(np.float64)
+    x = lev.pts_model_mm.astype(np.float64) - np.asarray(bone.centre_model_mm, float)
+    cov = (x * w[:, None]).T @ x / max(float(w.sum()), 1e-300)
+    ev, vec = np.linalg.eigh(cov)
+    order = np.argsort(ev)[::-1]
+    return vec[:, order], np.sqrt(np.maximum(ev[order], 0.0))
+
+
+def long_axis_increment(ctx: "StageContext", inc: PoseIncrement, bone: str) -> np.ndarray:
+    """(3,) unit rotation axis, in the increment's (camera) axes, of the bone's long (first principal) axis.
+
+    ``inc`` is the increment at the bone's current pose; a rotation ``o`` deg
+    about the long axis through the centre is the increment ``[0, 0, 0, o * axis]``.
+    """
+    axes_model, _ = principal_axes_model(ctx.costs.drr_bones[bone])
+    R_world_from_model = inc.T_world_from_model_init[:3, :3]
+    return inc.R_world_from_axes.T @ (R_world_from_model @ axes_model[:, 0])
 
 
 def _ray_offsets_mm(level: LevelConfig) -> tuple[np.ndarray, float]:
@@ -190,6 +224,45 @@ def tilt_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray)
     return inc.pose(delta) if cost(delta) <= cost(np.zeros(6)) else T_world_from_model
 
 
+def roll_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """A 'roll' stage: a profile of the rotation about the bone's long axis, its best peaks refined by 'lm'.
+
+    A long bone (a radius, a femoral shaft) looks almost the same turned about
+    its own axis: coarse levels are flat there and a local search stays where
+    it starts (the wrist sample's radius: 3.4 deg RMS from starts within 3 deg).
+    Rotations every ``scan_step_deg`` within +/- ``scan_deg`` about the first
+    principal axis of the bone's attenuation (:func:`principal_axes_model`)
+    through its centre are scored (other DOF fixed); the best sample and the
+    best other local maximum at least 2 steps from it (at most 2 candidates in
+    all) are each refined by Gauss-Newton ('lm', ``max_evals``, the job's
+    box); the refinement that scores highest at this level wins, and is kept
+    only if it scores at least as well as the start.
+    """
+    lv = job.level
+    cost, inc = ctx.cost(job, T_world_from_model)
+    axis = long_axis_increment(ctx, inc, job.bone)
+    step_deg = max(float(lv.scan_step_deg), 1e-3)
+    offsets_deg = np.arange(-float(lv.scan_deg), float(lv.scan_deg) + 0.5 * step_deg, step_deg)
+    scores = np.array([-cost(np.r_[0.0, 0.0, 0.0, o * axis]) for o in offsets_deg])
+    order = np.argsort(scores)[::-1]
+    picks = [int(order[0])]
+    for k in order[1:]:
+        k = int(k)
+        is_peak = all(scores[k] >= scores[j] for j in (k - 1, k + 1) if 0 <= j < len(scores))
+        if is_peak and abs(k - picks[0]) >= 2:
+            picks.append(k)
+            break
+    start_score = -cost(np.zeros(6))
+    T_best, best = T_world_from_model, start_score
+    for k in picks:
+        T_k = inc.pose(np.r_[0.0, 0.0, 0.0, offsets_deg[k] * axis])
+        T_k = lm_stage(ctx, job, T_k)
+        s_k = ctx.costs.similarity(job.bone, T_k, job.index, scale=lv.scale, method=lv.drr_method)
+        if s_k > best:
+            T_best, best = T_k, s_k
+    return T_best
+
+
 #: Stage function per ``LevelConfig.optimizer`` (keys equal :data:`core.registration.settings.LEVEL_OPTIMIZERS`).
 STAGES: dict[str, StageFn] = {
     "cmaes": optimiser_stage,
@@ -201,4 +274,5 @@ STAGES: dict[str, StageFn] = {
     "scan": scan_stage,
     "ray": ray_stage,
     "tilt": tilt_stage,
+    "roll": roll_stage,
 }

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -168,9 +168,10 @@ class Tracker:
         self.timeline = self.images.timeline
         self.drr_bones: dict[str, DrrBone] = {
             b: DrrBone.from_volume(trial.load_volume(b), **self.config.drr_bone_options()) for b in self.bones}
-        uses_lm = any(lv.optimizer in ("lm", "scan") for lv in self.config.all_levels())
+        uses_lm = any(lv.optimizer in ("lm", "scan", "roll") for lv in self.config.all_levels())
         if uses_lm and self.config.similarity != "gc":
-            raise InputError("tracking: the 'lm' and 'scan' stages work on gradient correlation only (similarity = 'gc')")
+            raise InputError("tracking: the 'lm', 'scan' and 'roll' stages work on gradient correlation only "
+                             "(similarity = 'gc')")
         self.costs = CostFactory(self.images, self.drr_bones, similarity=self.config.similarity,
                                  roi_margin_px=self.config.roi_margin_px)
         self.stages = StageContext(self.costs, self.config)
@@ -201,14 +202,23 @@ class Tracker:
     def register_bone(self, bone: str, index: int, T_init: np.ndarray, *, wide: bool = True) -> tuple[np.ndarray, float]:
         """Register one bone at one instant from ``T_init``; returns (T_world_from_model, score).
 
-        ``wide``: also run the ``keyframe_levels`` global search first (for a
-        keyframe or a user's pose; tracking from a prediction uses ``levels`` only).
+        ``wide``: also run the ``keyframe_levels`` global search first and, at an
+        instant seen by several views, the ``keyframe_final_levels`` last (for a
+        keyframe or a user's pose; tracking from a prediction runs the instant's
+        stages only). Single-view instants skip the final stages: their depth is
+        set by the instant's 'ray' stages, which a final local search would undo
+        (the phantom's single-plane tibia: mmTRE 3.25 -> 3.79 mm with them).
         """
         return self._register(bone, index, T_init, wide=wide, cancel=None)
 
     def _register(self, bone: str, index: int, T_init: np.ndarray, *, wide: bool,
-                  cancel: CancelToken | None) -> tuple[np.ndarray, float] | None:
-        """:meth:`register_bone`, or None when ``cancel`` is set before one of its stages."""
+                  cancel: CancelToken | None, keyframe_levels: tuple | None = None,
+                  final_levels: tuple | None = None) -> tuple[np.ndarray, float] | None:
+        """:meth:`register_bone`, or None when ``cancel`` is set before one of its stages.
+
+        ``keyframe_levels``, ``final_levels``: the wide stages to run first / last when ``wide``
+        (default: the config's ``keyframe_levels`` / ``keyframe_final_levels``).
+        """
         cfg = self.config
         T_world_from_model = np.asarray(T_init, dtype=float)
         if not tf.is_rigid(T_world_from_model, tol=1e-4):
@@ -219,7 +229,11 @@ class Tracker:
             inc = self.costs.increment(bone, T_world_from_model, index)
             if all(self.stages.ray_pixel_mm(inc, lv) > lv.max_pixel_mm for lv in rays):
                 per_instant = tuple(cfg.levels)  # pixels too coarse for the ray profiles: the plain schedule
-        schedule = (tuple(cfg.keyframe_levels) if wide else ()) + per_instant
+        kf_levels = tuple(cfg.keyframe_levels) if keyframe_levels is None else tuple(keyframe_levels)
+        last_levels = tuple(cfg.keyframe_final_levels) if final_levels is None else tuple(final_levels)
+        if not wide or len(self.views_at(index)) < 2:
+            last_levels = ()
+        schedule = (kf_levels if wide else ()) + per_instant + last_levels
         for k, lv in enumerate(schedule):
             if _cancelled(cancel):
                 return None
@@ -229,6 +243,36 @@ class Tracker:
         last = per_instant[-1]
         final = self.similarity(bone, T_world_from_model, index, scale=last.scale, method=last.drr_method)
         return T_world_from_model, float(final)
+
+    def _score_dropped(self, score: float, previous: float | None) -> bool:
+        """The capture-range test: ``score`` below ``(1 - reacquire_drop)`` times the previous instant's."""
+        drop = self.config.reacquire_drop
+        return bool(drop > 0 and previous is not None and np.isfinite(previous) and previous > 0
+                    and score < (1.0 - drop) * previous)
+
+    def _reacquire(self, bone: str, index: int, got: tuple[np.ndarray, float], starts: Sequence,
+                   cancel: CancelToken | None) -> tuple[np.ndarray, float] | None:
+        """Search ``bone`` at ``index`` again, wider, from each start (4, 4) (None entries skipped).
+
+        The ``keyframe_levels`` with their box ``reacquire_box_factor`` times
+        as wide, then the instant's stages (not the ``keyframe_final_levels``:
+        a rescue, not a keyframe); the best final score among these and ``got``
+        (the normal result, (T_world_from_model, score)) wins. None when
+        ``cancel`` is set.
+        """
+        f = float(self.config.reacquire_box_factor)
+        wide_levels = tuple(replace(lv, box_frac=lv.box_frac * f) for lv in self.config.keyframe_levels)
+        best = got
+        for T0 in starts:
+            if T0 is None:
+                continue
+            cand = self._register(bone, index, T0, wide=True, cancel=cancel, keyframe_levels=wide_levels,
+                                  final_levels=())
+            if cand is None:
+                return None
+            if cand[1] > best[1]:
+                best = cand
+        return best
 
     def register_instant(self, index: int, T_init: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, float]]:
         """Register each bone at ``index`` from the given poses (the user's or a prediction)."""
@@ -328,6 +372,7 @@ class Tracker:
             raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
         keyset = set(keyframes)
         est = {b: np.full((n, 4, 4), np.nan) for b in names}
+        last_score: dict[str, float] = {}
         for k, (index, step) in enumerate(order):
             if _cancelled(cancel):
                 return
@@ -341,9 +386,16 @@ class Tracker:
                 else:
                     T_guess = self._initial_guess(b, index, step, given[b], est[b])
                 t0_s = time.perf_counter()
-                got = self._register(b, index, T_guess, wide=index in keyset or first, cancel=cancel)
+                wide = index in keyset or first
+                got = self._register(b, index, T_guess, wide=wide, cancel=cancel)
                 if got is None:
                     return
+                if not wide and self._score_dropped(got[1], last_score.get(b)):
+                    got = self._reacquire(b, index, got, [T_guess, predict_initial_pose(est[b], index, step,
+                                                                                       mode="previous")], cancel)
+                    if got is None:
+                        return
+                last_score[b] = got[1]
                 secs[b] = time.perf_counter() - t0_s
                 est[b][index] = got[0]
                 poses[b], scores[b] = got

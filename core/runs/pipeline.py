@@ -11,14 +11,15 @@ Output folder (spec ``kneetrack-trial/1``): ``<bone>.tra`` per tracked bone
 (in the bone's pose-file frame: Autoscoper's volume frame for the TIFF bones of
 an Autoscoper cfg, so Autoscoper opens them as they are; initial guesses are
 read in the same frame: :func:`core.io.trial.read_trial_tra`),
-``timeline.csv`` (index, time_s, score_<bone>, seconds_<bone>) and, when femur
+``timeline.csv`` (index, time_s, score_<bone>, seconds_<bone>, then, when the
+run computes them (``tracking.confidence``), the confidence figures
+``<figure>_<bone>`` of :data:`core.analysis.confidence.COLUMNS`) and, when femur
 and tibia are both tracked, ``kinematics.csv`` and ``ligaments.csv``; MbMBT
 adds ``step1/`` and ``step2/`` poses. Every file is written atomically;
 existing outputs are only replaced with ``force``.
 """
 from __future__ import annotations
 
-import io
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +27,12 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from core.analysis.confidence import COLUMNS as CONFIDENCE_COLUMNS
+from core.analysis.confidence import ConfidenceConfig, confidence_arrays, run_confidence
+from core.analysis.review import ReviewConfig
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_write_text
+from core.io.timeline import format_timeline_csv
 from core.io.tra import read_tra
 from core.io.trial import read_trial_tra, write_trial_tra
 from core.knee.export import export_kinematics_for_trial
@@ -36,7 +41,8 @@ from core.registration.tracking import InstantResult, Tracker, track_bones
 from core.runs.config import RunConfig
 
 __all__ = ["METHODS", "RunResult", "RunSummary", "run_trial", "track_trial", "write_run_outputs",
-           "read_init_poses", "write_timeline_csv", "TrackerCache", "InstantResult", "MbmbtProgress"]
+           "read_init_poses", "write_timeline_csv", "TrackerCache", "InstantResult", "MbmbtProgress",
+           "ConfidenceProgress"]
 
 #: Tracking methods a run can use (``--method``).
 METHODS = ("single", "mbmbt")
@@ -57,6 +63,9 @@ class RunResult:
     steps : MbMBT's intermediate poses {'step1': {bone: (N, 4, 4)}, 'step2': ...}; {} for single.
     interrupted : cancelled or Ctrl-C before the end.
     wall_s : wall time of the whole run, s.
+    confidence : instant -> bone -> :class:`core.analysis.confidence.InstantConfidence`
+        ({} when ``tracking.confidence`` is off or the run was interrupted before it).
+    confidence_wall_s : wall time of the confidence pass after the tracking, s (not in ``wall_s``).
     """
 
     method: str
@@ -68,10 +77,37 @@ class RunResult:
     steps: dict = field(default_factory=dict)
     interrupted: bool = False
     wall_s: float = 0.0
+    confidence: dict = field(default_factory=dict)
+    confidence_wall_s: float = 0.0
 
     def tracked(self) -> list[int]:
         """Instants where every bone has a score."""
         return [i for i in self.instants if all(np.isfinite(self.scores[b][i]) for b in self.bones)]
+
+    def confidence_columns(self, review: ReviewConfig | None = None) -> dict[str, dict[str, np.ndarray]]:
+        """bone -> confidence column (:data:`core.analysis.confidence.COLUMNS`) -> (N,), NaN where not computed.
+
+        ``flagged`` is 1 where :meth:`core.analysis.review.ReviewConfig.confidence_reasons` finds a reason.
+        """
+        n = len(next(iter(self.scores.values()))) if self.scores else 0
+        rc = review or ReviewConfig()
+        flags = {(i, b): bool(rc.confidence_reasons(c)) for i, by in self.confidence.items() for b, c in by.items()}
+        return confidence_arrays(self.confidence, self.bones, n, flags=flags)
+
+
+@dataclass
+class ConfidenceProgress:
+    """The confidence figures of one instant, computed after its tracking (``step`` 'confidence').
+
+    ``confidence``: bone -> :class:`core.analysis.confidence.InstantConfidence`;
+    ``done`` of ``total`` instants.
+    """
+
+    index: int
+    confidence: dict
+    done: int = 0
+    total: int = 0
+    step: str = "confidence"
 
 
 @dataclass
@@ -88,6 +124,12 @@ class RunSummary:
         out = [f"tracked {n} instant(s) of {', '.join(r.bones)} "
                f"in {r.wall_s / max(n, 1):.3f} s per instant (wall)"
                + (" (interrupted: partial results written)" if r.interrupted else "")]
+        if r.confidence:
+            cols = r.confidence_columns()
+            n_flag = sum(int(np.nansum(cols[b]["flagged"])) for b in r.bones)
+            n_amb = sum(int(np.nansum(cols[b]["ambiguous"])) for b in r.bones)
+            out.append(f"confidence: {len(r.confidence)} instant(s) in {r.confidence_wall_s:.1f} s; "
+                       f"{n_flag} bone-instant(s) flagged ({n_amb} ambiguous)")
         for b in r.bones:
             s = float(np.nanmean(r.scores[b])) if n else float("nan")
             out.append(f"  {b}: mean similarity {s:.4f}")
@@ -134,15 +176,25 @@ def read_init_poses(init_dir: Path, bones: Sequence[str], n_instants: int, *, tr
 
 
 def write_timeline_csv(path: Path, times_s: np.ndarray, scores: dict[str, np.ndarray],
-                       seconds: dict[str, np.ndarray], *, overwrite: bool) -> None:
-    """timeline.csv: index,time_s,score_<bone>,seconds_<bone> (NaN = not tracked)."""
+                       seconds: dict[str, np.ndarray], *, overwrite: bool,
+                       confidence: dict[str, dict[str, np.ndarray]] | None = None) -> None:
+    """timeline.csv: index,time_s,score_<bone>,seconds_<bone> (NaN = not tracked), then the confidence columns.
+
+    ``confidence``: bone -> column -> (N,) (:meth:`RunResult.confidence_columns`); its columns are
+    appended as ``<column>_<bone>``, column by column (the spec allows added columns after index,time_s).
+    """
     bones = list(scores)
-    buf = io.StringIO()
-    buf.write(",".join(["index", "time_s"] + [f"score_{b}" for b in bones] + [f"seconds_{b}" for b in bones]) + "\n")
-    for i, t in enumerate(times_s):
-        vals = [f"{scores[b][i]:.6f}" for b in bones] + [f"{seconds[b][i]:.4f}" for b in bones]
-        buf.write(f"{i},{t:.6f}," + ",".join(vals) + "\n")
-    atomic_write_text(path, buf.getvalue().replace("nan", "NaN"), overwrite=overwrite)
+    cols: dict[str, np.ndarray] = {}
+    cols.update({f"score_{b}": scores[b] for b in bones})
+    cols.update({f"seconds_{b}": seconds[b] for b in bones})
+    digits = {}
+    if confidence:
+        for c in CONFIDENCE_COLUMNS:
+            for b in bones:
+                if b in confidence:
+                    cols[f"{c}_{b}"] = confidence[b][c]
+                    digits[f"{c}_{b}"] = 0 if c in ("views", "ambiguous", "flagged") else 4
+    atomic_write_text(path, format_timeline_csv(times_s, cols, digits=digits), overwrite=overwrite)
 
 
 def check_run(trial, method: str, bones: Sequence[str] | None, instants: Sequence[int] | None):
@@ -197,6 +249,8 @@ def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: 
     ------
     single: one :class:`core.registration.tracking.InstantResult` per instant;
     mbmbt: one :class:`core.registration.mbmbt.MbmbtProgress` per finished piece;
+    then, with ``tracking.confidence``, one :class:`ConfidenceProgress` per tracked instant
+    (:mod:`core.analysis.confidence`; cancelling stops it, the result keeps what was done);
     then one :class:`RunResult` (the last item).
     """
     bones, instants = check_run(trial, method, bones, instants)
@@ -225,16 +279,35 @@ def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: 
         finally:
             gen.close()
         interrupted = interrupted or (cancel is not None and cancel.is_set())   # also set within an instant
-        yield RunResult(method, bones, instants, poses, scores, secs, {}, interrupted, time.perf_counter() - t0)
-        return
-    res = None
-    for item in run_mbmbt(trial, init, instants, config.tracking, config.mbmbt, cancel=cancel):
-        if isinstance(item, MbmbtResult):
-            res = item
-        else:
-            yield item
-    yield RunResult(method, bones, instants, res.poses, res.scores, res.seconds, res.steps, res.interrupted,
-                    time.perf_counter() - t0)
+        result = RunResult(method, bones, instants, poses, scores, secs, {}, interrupted, 0.0)
+    else:
+        res = None
+        for item in run_mbmbt(trial, init, instants, config.tracking, config.mbmbt, cancel=cancel):
+            if isinstance(item, MbmbtResult):
+                res = item
+            else:
+                yield item
+        result = RunResult(method, bones, instants, res.poses, res.scores, res.seconds, res.steps, res.interrupted)
+        tracker = None
+    result.wall_s = time.perf_counter() - t0
+    if config.tracking.confidence and not result.interrupted:
+        t1 = time.perf_counter()
+        if tracker is None:
+            tracker = trackers.get(trial, bones, config.tracking) if trackers else Tracker(trial, bones,
+                                                                                            config.tracking)
+        done = result.tracked()
+        gen = run_confidence(tracker, result.poses, done, ConfidenceConfig.from_tracking(config.tracking),
+                             cancel=cancel)
+        try:
+            for k, (i, by_bone) in enumerate(gen):
+                result.confidence[i] = by_bone
+                yield ConfidenceProgress(i, by_bone, k + 1, len(done))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            gen.close()
+        result.confidence_wall_s = time.perf_counter() - t1
+    yield result
 
 
 def output_files(trial, method: str, bones: Sequence[str]) -> list[str]:
@@ -261,7 +334,7 @@ def write_run_outputs(trial, result: RunResult, out_dir: Path, *, force: bool = 
         write_trial_tra(trial, b, p, result.poses[b], overwrite=force)
         files.append(p)
     write_timeline_csv(out_dir / "timeline.csv", trial.timeline().times_s, result.scores, result.seconds,
-                       overwrite=force)
+                       overwrite=force, confidence=result.confidence_columns() if result.confidence else None)
     files.append(out_dir / "timeline.csv")
     if "femur" in result.bones and "tibia" in result.bones:
         written = export_kinematics_for_trial(trial, {b: result.poses[b] for b in ("femur", "tibia")}, out_dir,
@@ -288,7 +361,7 @@ def track_trial(trial, init_dir: Path, out_dir: Path, config: RunConfig, *, meth
         if clash:
             raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
     init = read_init_poses(init_dir, bones, trial.timeline().n_instants, trial=trial)
-    total = len(instants) * (4 if method == "mbmbt" else 1)
+    total = len(instants) * (4 if method == "mbmbt" else 1) + (len(instants) if config.tracking.confidence else 0)
     bar = progress(total, method) if progress else None
     result = None
     try:

@@ -27,7 +27,8 @@ def test_track_writes_outputs_and_refuses_overwrite(small, tmp_path, capsys):
     truth = read_tra(small / "truth" / "tibia.tra")
     assert np.linalg.norm(P[0][:3, 3] - truth[0][:3, 3]) < 8.0  # started 3 mm / 3 deg off
     head = (out / "timeline.csv").read_text().splitlines()
-    assert head[0] == "index,time_s,score_tibia,seconds_tibia" and len(head) == 4
+    assert head[0].startswith("index,time_s,score_tibia,seconds_tibia,") and len(head) == 4
+    assert head[0].endswith(",flagged_tibia")          # then the confidence figures (core.analysis.confidence)
     before = (out / "tibia.tra").read_bytes()
     rc = main(["track", str(small / "trial"), "--init", str(small / "init"), "--out", str(out), "--bones", "tibia",
                "--quiet"])

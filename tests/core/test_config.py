@@ -109,10 +109,12 @@ def _stage(scale, optimizer, max_evals=None, box_frac=0.25, **kw):
     return LevelConfig(scale, optimizer, max_evals, box_frac, "splat", **kw)
 
 
-#: A cheap configuration in which every stage kind runs (2 DRR pyramid levels, small budgets).
+#: A cheap configuration in which every stage kind runs (2 DRR pyramid levels, small budgets);
+#: the confidence figures (a pass after the tracking, no effect on poses) are off, and tested apart.
 PROBE_TRACKING = replace(
-    TrackingConfig(), processes=1,
+    TrackingConfig(), processes=1, confidence=False,
     keyframe_levels=(_stage(0.25, "cmaes", 24, 1.0),),
+    keyframe_final_levels=(_stage(0.5, "roll", 8, 0.1, scan_deg=3.0, scan_step_deg=1.0),),
     levels=(_stage(0.25, "cmaes", 16, 0.6), _stage(0.5, "powell", 12, 0.1)),
     single_view_levels=(_stage(0.25, "cmaes", 16, 0.6, max_block_px=1.0),
                         _stage(0.5, "tilt", box_frac=0.25, scan_deg=2.0, scan_step_deg=1.0),
@@ -142,12 +144,14 @@ TRACKING_VARIANTS = {
     "search_rotation_deg": ({}, {"search_rotation_deg": 2.0}),
     "out_of_plane_factor": ({}, {"out_of_plane_factor": 0.5}),
     "keyframe_levels": ({}, {"keyframe_levels": (_stage(0.5, "powell", 24, 0.5),)}),   # a local search: it moves
+    "keyframe_final_levels": ({}, {"keyframe_final_levels": ()}),     # biplane only (single view skips them)
     "levels": ({"single_view_levels": ()}, {"single_view_levels": (), "levels": (_stage(0.25, "cmaes", 16, 0.6),)}),
     "single_view_levels": ({}, {"single_view_levels": PROBE_TRACKING.single_view_levels[:2]}),
     "multi_view_levels": ({}, {"multi_view_levels": PROBE_TRACKING.multi_view_levels[:1]}),
-    "similarity": ({"single_view_levels": _sv(s3={"optimizer": "powell"}), "multi_view_levels": ()},   # 'lm' needs gc
+    "similarity": ({"single_view_levels": _sv(s3={"optimizer": "powell"}), "multi_view_levels": (),   # 'lm', 'roll'
+                    "keyframe_final_levels": ()},                                                    # need gc
                    {"single_view_levels": _sv(s3={"optimizer": "powell"}), "multi_view_levels": (),
-                    "similarity": "ncc"}),
+                    "keyframe_final_levels": (), "similarity": "ncc"}),
     "polarity": ({"polarity": "dark_bone"}, {"polarity": "bright_bone"}),
     "prediction": ({}, {"prediction": "previous"}),
     "roi_margin_px": ({}, {"roi_margin_px": 40}),
@@ -158,6 +162,21 @@ TRACKING_VARIANTS = {
                        {"drr_bone_model": "auto", "drr_threshold_hu": -400.0}),
     "drr_threshold_hu": ({"drr_bone_model": "threshold"}, {"drr_bone_model": "threshold", "drr_threshold_hu": -400.0}),
     "drr_subtract_hu": ({"drr_bone_model": "threshold"}, {"drr_bone_model": "threshold", "drr_subtract_hu": 50.0}),
+    # the capture range, on the tibia (it moves 26-71 mm a frame on the 12-frame probe: at instant 2 the
+    # score drops and the wide search runs); 0 = off
+    "reacquire_drop": ({"reacquire_drop": 0.0}, {"reacquire_drop": 0.25}),
+    "reacquire_box_factor": ({}, {"reacquire_box_factor": 1.5}),
+    # the confidence pass changes the figures, not the poses: tested by test_confidence_settings_change_the_figures
+    "confidence": None,
+    "confidence_margin": None,
+    "confidence_scan_mm": None,   # the probes have no second optimum: tests/core/test_confidence.py plants one
+    "confidence_restarts": None,
+}
+#: confidence setting -> (probe change, variant change) of test_confidence_settings_change_the_figures.
+CONFIDENCE_VARIANTS = {
+    "confidence": ({"confidence": False}, {}),
+    "confidence_margin": ({}, {"confidence_margin": 0.05}),
+    "confidence_restarts": ({}, {"confidence_restarts": 1}),
 }
 #: LevelConfig field -> single-view schedule of the variant (probe: PROBE_TRACKING.single_view_levels).
 LEVEL_VARIANTS = {
@@ -195,6 +214,8 @@ MBMBT_VARIANTS = {
 
 def test_every_setting_has_a_variant():
     assert set(TRACKING_VARIANTS) == {f.name for f in dataclasses.fields(TrackingConfig)}
+    confidence_keys = {k for k in TRACKING_VARIANTS if k.startswith("confidence")}
+    assert set(CONFIDENCE_VARIANTS) | {"confidence_scan_mm"} == confidence_keys
     assert set(LEVEL_VARIANTS) == {f.name for f in dataclasses.fields(LevelConfig)}
     assert set(MBMBT_VARIANTS) == {f.name for f in dataclasses.fields(MbmbtConfig)}
     for name, v in LEVEL_VARIANTS.items():    # each variant changes exactly that field of one stage
@@ -250,8 +271,13 @@ def test_probe_runs_are_deterministic(trials):
 @pytest.mark.parametrize("name", [k for k, v in TRACKING_VARIANTS.items() if v is not None])
 def test_tracking_setting_changes_the_run(trials, name):
     probe_change, variant_change = TRACKING_VARIANTS[name]
-    views = "biplane" if name == "multi_view_levels" else "ml"
+    views = "biplane" if name in ("multi_view_levels", "keyframe_final_levels") else "ml"
     instants = {"optimizer": (0,), "prediction": (0, 1, 2, 3)}.get(name, (0, 1))   # velocity: from instant 2 on
+    if name.startswith("reacquire"):   # instant 2's score falls to 40 % of instant 1's on the probe: it fires
+        a = _track(trials, views, replace(PROBE_TRACKING, **probe_change), bones=("tibia",), instants=(0, 1, 2))
+        b = _track(trials, views, replace(PROBE_TRACKING, **variant_change), bones=("tibia",), instants=(0, 1, 2))
+        assert _differ(a, b), f"tracking.{name} did not change the run"
+        return
     a = _probe_run(trials, views, probe_change, instants)
     variant = replace(PROBE_TRACKING, **variant_change)
     if name == "optimizer":   # the papers' GA (as `optimizer = "ga"` in a file), 120 evaluations a stage here
@@ -296,6 +322,23 @@ def test_mbmbt_setting_changes_the_run(mbmbt_probe, name):
         assert not np.array_equal(probe.steps["step2"][b][:6], probe.poses[b][:6])
     assert any(not np.array_equal(res.poses[b], probe.poses[b]) for b in ("femur", "tibia")), \
         f"mbmbt.{name} did not change the run"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(CONFIDENCE_VARIANTS))
+def test_confidence_settings_change_the_figures(trials, name):
+    """Each confidence setting changes the figures of the same poses (or whether there are any)."""
+    probe_change, variant_change = CONFIDENCE_VARIANTS[name]
+    on = replace(PROBE_TRACKING, confidence=True)
+    a = _track(trials, "ml", replace(on, **probe_change), instants=(0,))
+    b = _track(trials, "ml", replace(on, **variant_change), instants=(0,))
+    assert not _differ(a, b)                                   # the same poses and scores
+    ca, cb = a.confidence_columns(), b.confidence_columns()
+    if not a.confidence or not b.confidence:
+        assert bool(a.confidence) != bool(b.confidence), f"tracking.{name} did not change the figures"
+        return
+    assert any(not np.array_equal(ca["femur"][c], cb["femur"][c], equal_nan=True) for c in ca["femur"]), \
+        f"tracking.{name} did not change the figures"
 
 
 def test_processes_starts_a_helper(trials, monkeypatch):
