@@ -5,6 +5,14 @@ Each subcommand lives in ``app/commands/<name>.py`` and provides
 and ``run(args) -> int``. Bad input (``core.errors.InputError``) prints one
 line on stderr and exits 2; ``--debug`` shows the traceback. Warnings (e.g. an
 Autoscoper cfg's assumed frame rate) print as one line on stderr each.
+
+Exit statuses: 0 success; 1 no command; 2 bad input (one line naming the file
+and the problem); 3 internal error (a bug: one line, ``--debug`` for the
+traceback); 4 ``track`` finished but lost a bone at some instants (all outputs
+written; the line says how many); 130 interrupted by Ctrl-C (SIGINT), 143 by
+SIGTERM: what was finished is kept in ``OUT.partial`` (``--resume``), complete
+results are never replaced. Library noise (OpenCV, ITK, FFmpeg messages on
+stderr) is silenced: their problems reach the user as the one-line error.
 """
 from __future__ import annotations
 
@@ -14,11 +22,11 @@ import os
 import sys
 import warnings
 
-from core.errors import InputError
+from core.errors import InputError, RunInterrupted
 from core.threads import limit_blas_threads
 
 #: Subcommands in the order ``--help`` lists them.
-COMMANDS = ["demo", "phantom", "info", "track", "evaluate", "kinematics", "autoscoper", "gui"]
+COMMANDS = ["demo", "phantom", "info", "track", "batch", "evaluate", "kinematics", "autoscoper", "ssm", "gui"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,8 +46,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Exit status of a ``track`` run that lost a bone at some instants (all outputs written).
+EXIT_LOST = 4
+
+
+def _quiet_libraries() -> None:
+    """Silence the C libraries' own stderr lines (their errors reach us as exceptions)."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    os.environ.setdefault("OPENCV_VIDEOIO_DEBUG", "0")
+    try:
+        import cv2
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except Exception:       # not installed / an older API: nothing to silence
+        pass
+    try:
+        import SimpleITK as sitk
+        sitk.ProcessObject_SetGlobalWarningDisplay(False)
+    except Exception:
+        pass
+
+
+_signal_seen: list[int] = []
+
+
+def _on_sigterm(signum, frame):
+    _signal_seen.append(signum)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     limit_blas_threads()
+    _quiet_libraries()
+    _signal_seen.clear()
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)     # like Ctrl-C: keep what is finished, exit 143
+    except ValueError:                                 # not the main thread (e.g. called from a test thread)
+        pass
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -58,9 +103,15 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"kneetrack {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except RunInterrupted as exc:
+        if exc.summary is not None:
+            for line in exc.summary.lines():
+                print(line)
+        print(f"kneetrack {args.command}: {exc}", file=sys.stderr)
+        return 128 + (exc.signum or (_signal_seen[-1] if _signal_seen else signal.SIGINT))
     except KeyboardInterrupt:
-        print(f"kneetrack {args.command}: interrupted", file=sys.stderr)
-        return 130
+        print(f"kneetrack {args.command}: interrupted (nothing written)", file=sys.stderr)
+        return 128 + (_signal_seen[-1] if _signal_seen else signal.SIGINT)
     except BrokenPipeError:  # e.g. `kneetrack info T | head`: the reader left, not an error of ours
         try:
             sys.stdout = open(os.devnull, "w")

@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 
 from core.errors import InputError, OutputExistsError
-from core.io.atomic import atomic_path, atomic_write_bytes
+from core.io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from core.io.timeline import format_timeline_csv
 from core.io.kinematics_csv import read_kinematics_csv, write_mot
 from core.io.tra import write_tra
 from core.knee.export import export_kinematics_for_trial
@@ -31,7 +32,7 @@ def export_tra(state, resources, out_dir, *, force: bool = False) -> list[Path]:
     """``<bone>.tra`` for every bone (NaN lines where an instant has no pose), in each bone's
     pose-file frame (Autoscoper's volume frame for the TIFF bones of an Autoscoper cfg)."""
     out = Path(out_dir)
-    names = [f"{b}.tra" for b in state.bone_names]
+    names = [f"{b}.tra" for b in state.bone_names] + ["timeline.csv"]
     _check(out, names, force)
     files = []
     for b in state.bone_names:
@@ -41,6 +42,15 @@ def export_tra(state, resources, out_dir, *, force: bool = False) -> list[Path]:
             P = state.trial.poses_to_tra(b, P)
         write_tra(p, P, overwrite=force)
         files.append(p)
+    # timeline.csv as a tracking output folder has it, plus each bone's status and the keyframes, so that
+    # opening this folder as --init (or File > Load results) gives these results back as results
+    cols = {f"score_{b}": state.scores[b] for b in state.bone_names}
+    cols.update({f"status_{b}": state.status[b].astype(float) for b in state.bone_names})
+    cols["keyframe"] = np.array([1.0 if i in state.keyframes else 0.0 for i in range(state.n_instants)])
+    digits = {k: 0 for k in cols if not k.startswith("score_")}
+    p = out / "timeline.csv"
+    atomic_write_text(p, format_timeline_csv(state.times_s, cols, digits=digits), overwrite=force)
+    files.append(p)
     return files
 
 

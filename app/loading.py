@@ -21,7 +21,7 @@ from core.knee.export import reference_pose_for
 from core.render.drr import DrrBone
 from core.runs.config import load_run_config
 
-__all__ = ["Resources", "open_trial", "default_pose_for", "knee_model_reason", "build_knee_model_for",
+__all__ = ["Resources", "open_trial", "default_pose_for", "starting_poses", "knee_model_reason", "build_knee_model_for",
            "knee_model_job", "load_init_dir", "reference_pose"]
 
 
@@ -67,6 +67,34 @@ def default_pose_for(cameras: list, centre_model_mm: np.ndarray) -> np.ndarray:
     return T
 
 
+def starting_poses(cameras: list, bone_names, centres_model_mm: dict, acs: dict | None = None) -> dict:
+    """Poses shown for an untracked trial: every bone moved by ONE rigid transform, so the bones keep
+    their relative pose in the CT (femur and tibia articulate, not on top of each other), with the
+    middle of their centres where the cameras' optical axes meet (:func:`default_pose_for`) and,
+    when the femur's or tibia's anatomical frame is known, its proximal axis along the first
+    camera's image "up" and its anterior axis along the image's x (a lateral view's knee).
+
+    Returns bone -> T_world_from_model (4, 4).
+    """
+    names = list(bone_names)
+    if not names:
+        return {}
+    c_model = np.mean([np.asarray(centres_model_mm[b], float) for b in names], axis=0)
+    R = np.eye(3)
+    ref = next((acs[b] for b in ("femur", "tibia") if acs and b in acs), None)
+    if ref is not None and cameras:
+        cam = cameras[0]
+        up_world, right_world = -cam.R[1], cam.R[0]           # image up (v decreases), image right
+        A = np.asarray(ref, float)[:3, :3]                     # model <- acs: columns x anterior, y proximal, z right
+        M_model = np.column_stack([A[:, 1], A[:, 0], np.cross(A[:, 1], A[:, 0])])
+        M_world = np.column_stack([up_world, right_world, np.cross(up_world, right_world)])
+        R = M_world @ M_model.T
+    T = default_pose_for(cameras, np.zeros(3))
+    T[:3, :3] = R
+    T[:3, 3] = T[:3, 3] - R @ c_model
+    return {b: T.copy() for b in names}
+
+
 def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
     """Load ``trial.toml`` -> (SessionState, Resources).
 
@@ -92,8 +120,8 @@ def open_trial(path, *, init_dir=None) -> tuple[SessionState, Resources]:
     state = SessionState(trial.bone_names, trial.camera_names, tl.times_s, trial=trial,
                          centres_model_mm=centres, cameras=cams, camera_frames=tl.camera_frames,
                          side=trial.side, trial_path=str(Path(trial.path).resolve()))
-    for b in trial.bone_names:
-        state.set_default_pose(b, default_pose_for(list(cams.values()), centres[b]))
+    for b, T in starting_poses(list(cams.values()), trial.bone_names, centres, res.acs).items():
+        state.set_default_pose(b, T)
     if init_dir is not None:
         load_init_dir(state, init_dir)
     state.dirty = False
@@ -197,23 +225,41 @@ def knee_model_job(trial, res: Resources, poses: dict | None = None):
 
 
 def load_init_dir(state: SessionState, init_dir) -> list[str]:
-    """Load ``<bone>.tra`` initial guesses from a folder (each in its bone's pose-file frame,
-    :func:`core.io.trial.read_trial_tra`); returns the bones loaded. A tracking output folder's
-    ``timeline.csv`` confidence figures come with them (the timeline shows them)."""
+    """Load ``<bone>.tra`` files from a folder (each in its bone's pose-file frame,
+    :func:`core.io.trial.read_trial_tra`); returns the bones loaded.
+
+    A tracking output folder (a ``timeline.csv`` with ``score_<bone>`` columns, as ``kneetrack track``
+    and the GUI's .tra export write it) is loaded as *results*: each filled instant keeps its score and
+    its status (``status_<bone>`` column where there is one, else automatic), only the ``keyframe``
+    column's instants are keyframes, and the confidence figures come with them (the timeline shows
+    them, the suspects are found again). Otherwise the files are initial guesses: their filled instants
+    become hand-set keyframes.
+    """
     d = Path(init_dir)
+    cols = {}
+    tl = d / "timeline.csv"
+    if tl.is_file():
+        try:
+            cols = read_timeline_csv(tl)[1]
+        except InputError:
+            cols = {}                  # not a kneetrack timeline.csv: the poses alone
+    results = any(f"score_{b}" in cols for b in state.bone_names)
     loaded = []
+    keys = np.flatnonzero(np.nan_to_num(cols.get("keyframe", np.zeros(0))) == 1.0) if results else ()
     for b in state.bone_names:
         f = d / f"{b}.tra"
         if f.is_file():
             P = read_tra(f, n_instants=state.n_instants)
             if state.trial is not None:
                 P = state.trial.poses_from_tra(b, P)
-            state.set_initial_poses(b, P)
+            if results:
+                state.set_result_poses(b, P, scores=cols.get(f"score_{b}"), status=cols.get(f"status_{b}"),
+                                       keyframes=keys)
+            else:
+                state.set_initial_poses(b, P)
             loaded.append(b)
-    tl = d / "timeline.csv"            # a tracking output folder: its confidence figures, if any
-    if loaded and tl.is_file():
-        try:
-            state.load_confidence_columns(read_timeline_csv(tl)[1])
-        except InputError:
-            pass                       # not a kneetrack timeline.csv: the poses alone
+    if loaded:
+        state.init_dir = str(d.resolve())
+    if loaded and cols:
+        state.load_confidence_columns(cols)
     return loaded

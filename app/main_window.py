@@ -6,11 +6,13 @@ boxes to it, and owns the views and the background workers.
 """
 from __future__ import annotations
 
+import gc
+import sys
 import traceback
 from pathlib import Path
 
 from qtpy.QtCore import Qt, QTimer, Signal
-from qtpy.QtWidgets import QApplication, QFileDialog, QLabel, QMainWindow, QMessageBox
+from qtpy.QtWidgets import QApplication, QDialog, QFileDialog, QLabel, QMainWindow, QMessageBox
 
 from app.logic import Workspace, keybindings_markdown, load_keybindings
 from app.logic.keys import default_steps
@@ -18,7 +20,7 @@ from app.widgets.assemble_dialog import AssembleTrialDialog
 from app.widgets.key_filter import KeyFilter
 from app.widgets.menus import RecentFiles, build_menus
 from app.widgets.trial_docks import TrialDocks
-from app.workers import GeneratorWorker, RegistrationRunner
+from app.workers import BackgroundFsync, GeneratorWorker, RegistrationRunner
 from core.errors import InputError
 
 __all__ = ["MainWindow"]
@@ -49,11 +51,16 @@ class MainWindow(QMainWindow):
     def __init__(self, *, enable_3d: bool = True, journal_dir=None, interactive: bool = True,
                  auto_answer: bool = True, keybindings: dict | None = None, build_knee_model: bool = True):
         super().__init__()
+        # a worker thread (a registration, a render) holds the GIL in slices of this length: 1 ms instead of
+        # Python's 5 ms keeps the event loop's waits for it short (process-wide; the numba kernels release it)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
         self.enable_3d, self.interactive, self.auto_answer = enable_3d, interactive, auto_answer
         self.build_knee_model = build_knee_model
         self.messages: list[str] = []
         self.kb = keybindings or load_keybindings()
         self.logic = Workspace(journal_dir=journal_dir, ask=self.ask, steps=default_steps(self.kb))
+        self._fsync = BackgroundFsync()
+        self.logic.journal_sync = self._fsync
         self.logic.message.connect(self.info)
         self.logic.closing.connect(self._teardown)
         self.logic.opened.connect(self._build_views)
@@ -63,7 +70,7 @@ class MainWindow(QMainWindow):
         self._export_worker: GeneratorWorker | None = None
         self._closed = False
         self.setWindowTitle("kneetrack")
-        self.resize(1500, 950)
+        self.resize(1360, 740)   # fits a 1366 x 768 screen; larger screens: maximise
         placeholder = QLabel("Open a trial (File ▸ Open trial…) or the demo (File ▸ Open demo).")
         placeholder.setAlignment(Qt.AlignCenter)
         self.setCentralWidget(placeholder)
@@ -121,7 +128,7 @@ class MainWindow(QMainWindow):
     def _slots(self) -> dict:
         lg = self.logic
         return {"open_trial": self._open_trial_dialog, "import_cfg": self._import_cfg_dialog,
-                "assemble": self._assemble_dialog, "open_demo": self.open_demo, "open_session": self._open_session_dialog,
+                "assemble": self._assemble_dialog, "ssm_reconstruct": self._ssm_dialog, "open_demo": self.open_demo, "open_session": self._open_session_dialog,
                 "save_session": self.save_session, "save_session_as": lambda: self.save_session(ask_path=True),
                 **{f"export_{k}": (lambda k=k: self._export_dialog(k))
                    for k in ("tra", "kinematics", "ligaments", "png", "mp4")},
@@ -130,6 +137,10 @@ class MainWindow(QMainWindow):
                 "optimise_instant": self.optimise_instant, "track_forward": lambda: self.track("forward"),
                 "track_backward": lambda: self.track("backward"), "cancel": self.cancel_run,
                 "fit_images": lambda: [w.fit() for w in self.views], "show_keys": self.show_keys,
+                "copy_pose": lg.copy_pose, "paste_pose": lg.paste_pose, "interpolate": lg.interpolate,
+                "place_bone": self.start_place, "track_dialog": self.track_dialog,
+                "load_results": self._load_results_dialog,
+                "frame_3d": lambda: self.scene_view.frame_bones() if self.scene_view is not None else None,
                 "about": lambda: QMessageBox.about(self, "kneetrack", "kneetrack: 3D knee kinematics from "
                                                    "fluoroscopy by 2D/3D registration.")}
 
@@ -142,9 +153,10 @@ class MainWindow(QMainWindow):
 
     def _update_enabled(self, *_):
         for name, reason in self.logic.reasons().items():
-            if name in self.commands:
-                self.commands[name].setEnabled(reason is None)
-                self.commands[name].setToolTip(reason or "")
+            a = self.commands.get(name)
+            if a is not None and (a.isEnabled() != (reason is None) or a.toolTip() != (reason or "")):
+                a.setEnabled(reason is None)      # only what changed: setToolTip costs ~0.1 ms per action
+                a.setToolTip(reason or "")
 
     def handle_key(self, ev) -> bool:
         """Dispatch a key press; True if it was a binding."""
@@ -175,7 +187,28 @@ class MainWindow(QMainWindow):
         return property(lambda self: getattr(self.logic, name), doc=f"``Workspace.{name}`` (app.logic).")
 
     open_trial, open_session = _delegate("open_trial"), _delegate("open_session")
-    open_path, open_demo = _delegate("open_path"), _delegate("open_demo")
+    open_demo = _delegate("open_demo")
+
+    def open_path(self, path) -> bool:
+        """Open a trial, a session or an Autoscoper ``.cfg`` (asking what the cfg lacks first)."""
+        if str(path).lower().endswith(".cfg"):
+            answers = self.ask_cfg_options(path)
+            return False if answers is None else self.logic.open_cfg(path, answers)
+        return self.logic.open_path(path)
+
+    def ask_cfg_options(self, cfg_path) -> dict | None:
+        """The cfg-options dialog's answers for ``cfg_path`` (None: cancelled). Non-interactive windows
+        call ``cfg_dialog_hook(dialog) -> bool`` (accept?) instead of showing it (tests answer there)."""
+        from app.widgets.cfg_dialog import CfgOptionsDialog
+        dlg = CfgOptionsDialog(self.logic.cfg_questions(cfg_path), self)
+        if self.interactive:
+            ok = dlg.exec() == QDialog.Accepted
+        else:
+            hook = getattr(self, "cfg_dialog_hook", None)
+            ok = bool(hook(dlg)) if hook is not None else self.auto_answer
+        answers = dlg.answers() if ok else None
+        dlg.deleteLater()
+        return answers
 
     def _pick(self, title: str, filt: str, start: str = "", *, save: bool = False) -> str:
         """A file chosen in a dialog ('' if cancelled; a save dialog asks before replacing)."""
@@ -193,10 +226,56 @@ class MainWindow(QMainWindow):
 
     def _import_cfg_dialog(self):
         p = self._pick("Import Autoscoper .cfg", "Autoscoper config (*.cfg)")
-        out = p and self._pick("Write trial.toml", "trial.toml (*.toml)", str(Path(p).with_name("trial.toml")),
-                               save=True)
+        answers = self.ask_cfg_options(p) if p else None
+        out = answers is not None and self._pick("Write trial.toml", "trial.toml (*.toml)",
+                                                 str(Path(p).with_name("trial.toml")), save=True)
         if out:
-            self.logic.import_cfg(p, out, overwrite=True)  # the save dialog asked about replacing
+            self.logic.import_cfg(p, out, overwrite=True, answers=answers)  # the save dialog asked about replacing
+
+    def _load_results_dialog(self):
+        d = QFileDialog.getExistingDirectory(self, "Tracking results folder (<bone>.tra + timeline.csv)",
+                                             str(Path(self.state.trial_path).parent))
+        if d:
+            self.logic.load_results(d)
+
+    # ================================================================= click-to-place
+    def start_place(self, *, optimise: bool = True):
+        """Place the active bone: click its centre in each view imaging this instant (one view: its depth
+        is kept); then, with ``optimise``, the instant is optimised from there. Esc stops placing."""
+        st = self.state
+        if st is None:
+            return
+        cams = st.cameras_at(st.current_index)
+        self._place = {"bone": st.active_bone, "clicks": {}, "cams": cams, "optimise": optimise}
+        for v in self.views:
+            v.on_place = self._place_click if v.camera_name in cams else None
+            v.schedule()
+        self.info(f"placing {st.active_bone}: click its centre in {' and '.join(cams)}")
+
+    def _place_click(self, cam_name: str, u_px: float, v_px: float):
+        pl = getattr(self, "_place", None)
+        if pl is None:
+            return
+        view = next(v for v in self.views if v.camera_name == cam_name)
+        pl["clicks"][cam_name] = (view._image_camera(), (u_px, v_px))
+        view.on_place = None
+        view.schedule()
+        if set(pl["clicks"]) >= set(pl["cams"]):
+            self.stop_place()
+            self._guard(self.logic.place_bone, pl["bone"], list(pl["clicks"].values()))
+            if pl["optimise"] and self.runner is not None and not self.runner.running:
+                self._guard(self.optimise_instant)
+
+    def stop_place(self):
+        self._place = None
+        for v in self.views:
+            if v.on_place is not None:
+                v.on_place = None
+                v.schedule()
+
+    def _ssm_dialog(self):
+        from app.widgets.ssm_dialog import SsmDialog   # SSM reconstruction (issue 17)
+        SsmDialog(self, target_trial=str(getattr(self.state, "trial_path", "") or "")).exec()
 
     def _assemble_dialog(self):
         dlg = AssembleTrialDialog(self)
@@ -212,13 +291,14 @@ class MainWindow(QMainWindow):
         rp.fwd_btn.clicked.connect(lambda: self._guard(self.track, "forward"))
         rp.back_btn.clicked.connect(lambda: self._guard(self.track, "backward"))
         rp.cancel_btn.clicked.connect(self.cancel_run)
+        rp.dialog_btn.clicked.connect(lambda: self._guard(self.track_dialog))
         self.runner = RegistrationRunner(st, self)
         self.runner.progress.connect(rp.set_progress)
         self.runner.finished.connect(self._run_finished)
         st.run_status_changed.connect(self._update_enabled)
         st.undo_changed.connect(self._update_enabled)
         st.dirty_changed.connect(self.setWindowModified)
-        self._suspect_timer = QTimer(self, singleShot=True, interval=300)
+        self._suspect_timer = QTimer(self, singleShot=True, interval=800)
         self._suspect_timer.timeout.connect(lambda: self._guard(self.logic.update_suspects))
         st.poses_changed.connect(lambda *a: self._suspect_timer.start())
         st.confidence_changed.connect(lambda *a: self._suspect_timer.start())
@@ -228,6 +308,11 @@ class MainWindow(QMainWindow):
         for v in self.views:
             v.schedule()
         self._start_knee_model()
+        # what is loaded now (volumes, meshes, caches: millions of objects) is kept for the whole session:
+        # exempt it from the cyclic garbage collector, whose full passes over it stalled the event loop
+        # (1-2 s pauses while a run streamed results)
+        gc.collect()
+        gc.freeze()
 
     def _teardown(self):
         """Stop this trial's workers and close its views (idempotent)."""
@@ -301,8 +386,29 @@ class MainWindow(QMainWindow):
             self.runner.track_mbmbt() if method == "mbmbt" else self.runner.track(direction)
 
     def cancel_run(self):
+        if getattr(self, "_place", None) is not None:
+            self.stop_place()
+            return
         if self.runner is not None:
             self.runner.cancel()
+
+    def track_dialog(self, options: dict | None = None):
+        """Register > Track…: range, direction, passes, suspects only (``options``: skip the dialog)."""
+        if options is None:
+            from app.widgets.track_dialog import TrackDialog
+            dlg = TrackDialog(self.state, self)
+            hook = getattr(self, "track_dialog_hook", None)
+            ok = (dlg.exec() == QDialog.Accepted) if self.interactive else bool(hook(dlg) if hook else False)
+            options = dlg.options() if ok else None
+            dlg.deleteLater()
+            if options is None:
+                return
+        if not self._prepare_run("single"):
+            return
+        self.state.update_view(follow_tracker=bool(options.get("follow", self.state.view.follow_tracker)))
+        self.runner.track_range(options["start"], options["stop"], options.get("direction", "forward"),
+                                passes=int(options.get("passes", 1)),
+                                suspects_only=bool(options.get("suspects_only", False)))
 
     def _run_finished(self, cancelled: bool, error: str):
         self._guard(self.logic.update_suspects)
@@ -328,7 +434,7 @@ class MainWindow(QMainWindow):
             p = self._pick(f"Export overlay {kind.upper()}", f"*.{kind}", str(here.with_name(f"overlay.{kind}")),
                            save=True)
             if p:
-                self.logic.export_overlay(kind, self.renderer, p)
+                self.export_overlay(kind, p)
             return
         d = QFileDialog.getExistingDirectory(self, "Export folder", str(here.parent))
         if d:
@@ -349,6 +455,23 @@ class MainWindow(QMainWindow):
             lambda: self.logic.export_job(kind, out_dir, force=force), lambda files: result.setdefault("files", files),
             lambda msg: result.setdefault("error", msg), parent=self,
             on_done=lambda _c: self._export_done(result.get("files", []), result.get("error", ""), out_dir))
+        return None
+
+    def export_overlay(self, kind: str, path):
+        """PNG of this instant, or MP4 of all instants in a worker thread (its own renderer, so the views'
+        caches are not shared); the result arrives via ``export_finished``."""
+        if kind == "png":
+            return self.logic.export_overlay(kind, self.renderer, path)
+        from app.exports import export_overlay_mp4
+        from app.overlay import OverlayRenderer
+        renderer = OverlayRenderer(self.state, self.resources)
+        result = {}
+        self.statusBar().showMessage(f"writing {path} in the background…")
+        self._export_worker = self._background(
+            lambda: iter([export_overlay_mp4(renderer, path, overwrite=True)]),   # the file dialog asked
+            lambda f: result.setdefault("files", [f]), lambda msg: result.setdefault("error", msg), parent=self,
+            on_done=lambda _c: self._export_done(result.get("files", []), result.get("error", ""),
+                                                 Path(path).parent))
         return None
 
     def _export_done(self, files: list, err: str, out_dir) -> None:
@@ -380,3 +503,4 @@ class MainWindow(QMainWindow):
             pass
         self.logic.close()
         self._teardown()
+        self._fsync.stop()

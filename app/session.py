@@ -11,10 +11,12 @@ Written atomically; an existing file is replaced only when the caller says so
 (the GUI asks first).
 
 Autosave journal (JSON lines, append-only, each line flushed and fsync'd):
-line 1 is a header ``{"op": "open", "trial": ..., "session": ... | null}``;
+line 1 is a header ``{"op": "open", "trial": ..., "session": ... | null, "init": INIT_DIR | null}``;
 each following line is one :class:`app.state.SessionState` record (final
 values, e.g. ``{"op": "pose", "bone", "index", "T", "status", "score"}``).
-A crash or kill therefore loses at most the record being written; a torn last
+The current instant (``{"op": "current", "index"}``) and each camera's display settings
+(``{"op": "display", "camera", "settings"}``) are recorded too, flushed but not fsync'd, and only
+once an edit has started the journal. A crash or kill therefore loses at most the record being written; a torn last
 line is ignored on replay. Saving the session starts a fresh journal; a clean
 close deletes it. On reopening the same trial, a journal with records offers
 recovery: the header's session (if any) is loaded, then the records replayed.
@@ -31,10 +33,17 @@ from app.state import SessionState
 from core.errors import InputError
 from core.io.atomic import atomic_write_text
 
-__all__ = ["SESSION_FORMAT", "save_session", "read_session", "apply_session", "Journal",
+__all__ = ["SESSION_FORMAT", "LIGHT_OPS", "edit_records", "save_session", "read_session", "apply_session", "Journal",
            "journal_path_for", "default_journal_dir", "read_journal"]
 
 SESSION_FORMAT = "kneetrack-session/1"
+#: journal records that are not edits (current instant, display settings): replayed, never counted as changes
+LIGHT_OPS = ("current", "display")
+
+
+def edit_records(recs: list[dict]) -> list[dict]:
+    """The records of a journal that are edits (poses, flags, keyframes)."""
+    return [r for r in recs if r.get("op") not in LIGHT_OPS]
 
 
 def save_session(path, state: SessionState, *, overwrite: bool = False) -> Path:
@@ -114,13 +123,15 @@ def read_journal(path) -> tuple[dict | None, list[dict]]:
 class Journal:
     """Append-only autosave journal attached to a state's ``recorded`` event."""
 
-    def __init__(self, path, state: SessionState, *, session_path=None):
+    def __init__(self, path, state: SessionState, *, session_path=None, sync=None):
         self.path = Path(path)
+        self.sync = sync               # callable(fd): fsync off the GUI thread (None: here, now)
         self.state = state
         self.session_path = None if session_path is None else str(session_path)
         self._fh = None
         self.n_records = 0
         self.paused = False
+        self._light: dict = {}
         state.recorded.connect(self._on_record)
 
     def _open(self):
@@ -128,19 +139,35 @@ class Journal:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = open(self.path, "w", encoding="utf-8")
             self._write({"op": "open", "trial": self.state.trial_path, "session": self.session_path,
+                         "init": getattr(self.state, "init_dir", None),
                          "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
         return self._fh
 
-    def _write(self, rec: dict) -> None:
+    def _write(self, rec: dict, *, durable: bool = True) -> None:
         fh = self._fh
         fh.write(json.dumps(rec, separators=(",", ":")) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
+        fh.flush()                     # in the kernel now: survives a crash or kill -9 of the GUI
+        if durable:
+            if self.sync is not None:
+                self.sync(fh.fileno())  # fsync in a background thread (app.workers.BackgroundFsync)
+            else:
+                os.fsync(fh.fileno())
 
     def _on_record(self, rec: dict) -> None:
         if self.paused:
             return
+        if rec.get("op") in LIGHT_OPS:
+            # the current instant and display settings: kept, but they alone start no journal (nothing to
+            # recover) and are not fsync'd (a scrub must not wait for the disk)
+            self._light[(rec["op"], rec.get("camera"))] = rec
+            if self._fh is not None:
+                self._write(rec, durable=False)
+            return
+        fresh = self._fh is None
         self._open()
+        if fresh:
+            for r in self._light.values():
+                self._write(r, durable=False)
         self._write(rec)
         self.n_records += 1
 
@@ -153,6 +180,8 @@ class Journal:
 
     def close_file(self) -> None:
         if self._fh is not None:
+            if self.sync is not None and hasattr(self.sync, "flush"):
+                self.sync.flush()          # the pending background fsync is done before the file closes
             self._fh.close()
             self._fh = None
 

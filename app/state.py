@@ -15,7 +15,7 @@ journal (``app/session.py``) appends to disk and can replay with
 from __future__ import annotations
 
 import enum
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Callable
 
 import numpy as np
@@ -25,8 +25,8 @@ from core.analysis.review import ReviewConfig, suspect_instants
 from core.errors import InputError
 from core.geometry.transforms import invert, perturb_about
 
-__all__ = ["Signal", "InstantStatus", "RunStatus", "ViewSettings", "StepSizes",
-           "SessionState", "BONE_COLOURS_RGB"]
+__all__ = ["Signal", "InstantStatus", "RunStatus", "ViewSettings", "CameraDisplay", "StepSizes",
+           "SessionState", "BONE_COLOURS_RGB", "STATUS_RANK"]
 
 #: Default overlay colour per bone (RGB 0-255), then a cycle for other bones.
 BONE_COLOURS_RGB = {"femur": (255, 170, 0), "tibia": (0, 200, 255)}
@@ -61,6 +61,12 @@ class InstantStatus(enum.IntEnum):
     AUTOMATIC = 1
     EDITED = 2      # edited by hand
     FLAGGED = 3     # flagged as suspect by the user (per instant only)
+    INTERPOLATED = 4  # filled between keyframes (Edit > Interpolate), not registered
+
+
+#: aggregation rank of a status over the bones of an instant (the highest wins)
+STATUS_RANK = {InstantStatus.UNTRACKED: 0, InstantStatus.INTERPOLATED: 1, InstantStatus.AUTOMATIC: 2,
+               InstantStatus.EDITED: 3, InstantStatus.FLAGGED: 4}
 
 
 class RunStatus(enum.Enum):
@@ -92,6 +98,29 @@ class ViewSettings:
     brightness: float = 0.0
     image_filter: str = "raw"
     show_3d: bool = True
+    #: width of the 'edges' overlay lines in screen pixels, whatever the zoom
+    edge_width_px: float = 2.0
+    #: camera name -> :class:`CameraDisplay` fields (window/level, gamma, CLAHE): display only
+    cameras: dict = field(default_factory=dict)
+    #: during a run, show each newly tracked instant (off: the user scrubs freely)
+    follow_tracker: bool = False
+    #: show the image the similarity scores as an inset in each view's corner, beside the radiograph
+    scored_inset: bool = False
+
+
+@dataclass
+class CameraDisplay:
+    """Display mapping of one camera's radiograph (never changes what is scored).
+
+    The stored image x in [0, 1] is shown as ``((clahe(x) - (level - window / 2)) / window) ** gamma``,
+    clipped to [0, 1]; ``clahe``: OpenCV contrast-limited adaptive histogram equalisation
+    (``clahe_clip`` clip limit, 8 x 8 tiles) before the window.
+    """
+    window: float = 1.0
+    level: float = 0.5
+    gamma: float = 1.0
+    clahe: bool = False
+    clahe_clip: float = 2.0
 
 
 class SessionState:
@@ -142,6 +171,8 @@ class SessionState:
                             for i, b in enumerate(self.bone_names)}
         self.run_status = RunStatus.IDLE
         self.run_message = ""
+        self.init_dir: str | None = None       # the folder initial guesses / results were loaded from
+        self.clipboard: dict[str, np.ndarray] = {}   # bone -> T_world_from_model copied (Ctrl+C)
         self.dirty = False
         self._undo: list[dict] = []
         self._redo: list[dict] = []
@@ -178,6 +209,7 @@ class SessionState:
         if i != self.current_index:
             self.current_index = i
             self.current_changed.emit(i)
+            self.recorded.emit({"op": "current", "index": i})
 
     def step_current(self, delta: int) -> None:
         self.set_current(self.current_index + int(delta))
@@ -215,6 +247,23 @@ class SessionState:
             if not hasattr(self.view, k):
                 raise AttributeError(f"no view setting {k!r}")
             setattr(self.view, k, v)
+        self.settings_changed.emit()
+
+    def camera_display(self, cam: str) -> CameraDisplay:
+        """The display mapping of camera ``cam`` (defaults where none was set)."""
+        d = self.view.cameras.get(cam) or {}
+        names = {f.name for f in fields(CameraDisplay)}
+        return CameraDisplay(**{k: v for k, v in d.items() if k in names})
+
+    def update_camera_display(self, cam: str, **kw) -> None:
+        """Change one camera's display mapping (``window=0.4``, ``gamma=0.7``, ``clahe=True``, ...)."""
+        cur = asdict(self.camera_display(cam))
+        for k, v in kw.items():
+            if k not in cur:
+                raise AttributeError(f"no display setting {k!r}")
+            cur[k] = bool(v) if k == "clahe" else float(v)
+        self.view.cameras = {**self.view.cameras, cam: cur}
+        self.recorded.emit({"op": "display", "camera": cam, "settings": cur})
         self.settings_changed.emit()
 
     def update_steps(self, **kw) -> None:
@@ -346,14 +395,19 @@ class SessionState:
             return InstantStatus.FLAGGED
         if not self.bone_names:
             return InstantStatus.UNTRACKED
-        return InstantStatus(int(max(self.status[b][i] for b in self.bone_names)))
+        return max((InstantStatus(int(self.status[b][i])) for b in self.bone_names), key=STATUS_RANK.get)
 
     def instant_statuses(self) -> np.ndarray:
         """(N,) int8 aggregated status per instant."""
         if not self.bone_names:
             s = np.zeros(self.n_instants, dtype=np.int8)
         else:
-            s = np.max(np.stack([self.status[b] for b in self.bone_names]), axis=0).astype(np.int8)
+            rank = np.zeros(max(int(x) for x in InstantStatus) + 1, np.int8)
+            for st_, r in STATUS_RANK.items():
+                rank[int(st_)] = r
+            by_rank = np.array(sorted(InstantStatus, key=lambda x: STATUS_RANK[x]), np.int8)
+            S = np.stack([self.status[b] for b in self.bone_names]).astype(np.int64)
+            s = by_rank[np.max(rank[S], axis=0)].astype(np.int8)
         s[self.flagged] = int(InstantStatus.FLAGGED)
         return s
 
@@ -595,6 +649,13 @@ class SessionState:
             self._apply_flag(int(rec["index"]), bool(rec["on"]))
         elif op == "keyframe":
             self._apply_keyframe(int(rec["index"]), bool(rec["on"]))
+        elif op == "display":
+            self.view.cameras = {**self.view.cameras, str(rec["camera"]): dict(rec.get("settings", {}))}
+            self.settings_changed.emit()
+            return
+        elif op == "current":
+            self.set_current(int(rec["index"]))
+            return
         else:
             return
         self._set_dirty(True)
@@ -662,6 +723,93 @@ class SessionState:
         self.settings_changed.emit()
         self.active_changed.emit()
         self.current_changed.emit(self.current_index)
+
+    # ------------------------------------------------------------------ copy / paste, interpolation, results
+    def copy_poses(self, i: int | None = None) -> dict[str, np.ndarray]:
+        """Copy every bone's displayed pose at instant ``i`` (default current) to :attr:`clipboard`."""
+        i = self.current_index if i is None else int(i)
+        self.clipboard = {b: self.display_pose(b, i) for b in self.bone_names}
+        return {b: T.copy() for b, T in self.clipboard.items()}
+
+    def paste_poses(self, i: int | None = None, bones=None) -> list[str]:
+        """Set the copied poses at instant ``i`` (default current) as hand edits (one undo step);
+        ``bones``: only these (default: every copied bone). Returns the bones pasted."""
+        i = self.current_index if i is None else int(i)
+        names = [b for b in (bones or self.bone_names) if b in self.clipboard]
+        if not names:
+            return []
+        self.begin_group("paste pose")
+        for b in names:
+            self.set_pose(b, i, self.clipboard[b], status=InstantStatus.EDITED, label="paste pose")
+        self.end_group()
+        return names
+
+    def interpolate_keyframes(self, bones=None, *, overwrite_automatic: bool = False) -> int:
+        """Fill the instants between consecutive keyframes by interpolation (one undo step).
+
+        For each bone, between two keyframes ``a < b`` (instants in :attr:`keyframes` where the bone
+        has a pose), every instant without a pose (and, with ``overwrite_automatic``, every
+        automatic one) gets the pose whose bone centre moves linearly in time and whose rotation is
+        the spherical linear interpolation (SLERP) of the two keyframes' rotations, status
+        ``INTERPOLATED``. Hand edits are never replaced. Returns the number of poses written.
+        """
+        from scipy.spatial.transform import Rotation, Slerp
+        n = 0
+        self.begin_group("interpolate")
+        for b in (bones or self.bone_names):
+            keys = sorted(k for k in self.keyframes if self.has_pose(b, k))
+            c_model = self.centres_model_mm[b]
+            for a, z in zip(keys[:-1], keys[1:]):
+                Ta, Tz = self.poses[b][a], self.poses[b][z]
+                ta, tz = float(self.times_s[a]), float(self.times_s[z])
+                if tz <= ta:
+                    continue
+                slerp = Slerp([ta, tz], Rotation.from_matrix(np.stack([Ta[:3, :3], Tz[:3, :3]])))
+                ca, cz = Ta[:3, :3] @ c_model + Ta[:3, 3], Tz[:3, :3] @ c_model + Tz[:3, 3]
+                for i in range(a + 1, z):
+                    st = int(self.status[b][i])
+                    if self.has_pose(b, i) and not (overwrite_automatic and st in (InstantStatus.AUTOMATIC,
+                                                                                    InstantStatus.INTERPOLATED)):
+                        continue
+                    if st == InstantStatus.EDITED:
+                        continue
+                    u = (float(self.times_s[i]) - ta) / (tz - ta)
+                    R = slerp([float(self.times_s[i])]).as_matrix()[0]
+                    c = (1.0 - u) * ca + u * cz
+                    T = np.eye(4)
+                    T[:3, :3] = R
+                    T[:3, 3] = c - R @ c_model
+                    self.set_pose(b, i, T, status=InstantStatus.INTERPOLATED, label="interpolate")
+                    n += 1
+        self.end_group()
+        return n
+
+    def set_result_poses(self, bone: str, poses: np.ndarray, scores: np.ndarray | None = None,
+                         status: np.ndarray | None = None, keyframes=()) -> int:
+        """Load tracking results (not undoable; used at trial load): every filled instant becomes
+        ``AUTOMATIC`` with its score (or the given per-instant ``status``), not a keyframe; ``keyframes``
+        are marked as such. Returns the number of poses loaded."""
+        P = np.asarray(poses, float).reshape(-1, 4, 4)
+        n = 0
+        for i in range(min(len(P), self.n_instants)):
+            if not np.all(np.isfinite(P[i])):
+                continue
+            self.poses[bone][i] = P[i]
+            st = int(InstantStatus.AUTOMATIC)
+            if status is not None and i < len(status) and np.isfinite(status[i]) and int(status[i]) in \
+                    {int(x) for x in InstantStatus} and int(status[i]) != InstantStatus.FLAGGED:
+                st = int(status[i])
+            self.status[bone][i] = st
+            if scores is not None and i < len(scores):
+                self.scores[bone][i] = float(scores[i])
+            n += 1
+        for k in keyframes:
+            if 0 <= int(k) < self.n_instants:
+                self.keyframes.add(int(k))
+        self.poses_changed.emit(bone, self.current_index)
+        self.keyframes_changed.emit()
+        self.status_changed.emit(-1)
+        return n
 
     def poses_array(self, bone: str) -> np.ndarray:
         """(N, 4, 4) copy of a bone's stored poses (NaN where none)."""

@@ -32,7 +32,57 @@ from core.registration.tracking import InstantResult
 from core.runs.config import RunConfig, load_run_config
 from core.runs.pipeline import ConfidenceProgress, RunResult, TrackerCache, run_trial
 
-__all__ = ["GeneratorWorker", "RegistrationRunner"]
+__all__ = ["GeneratorWorker", "RegistrationRunner", "BackgroundFsync"]
+
+
+class BackgroundFsync:
+    """fsync a file descriptor in a daemon thread, so that the GUI thread never waits for the disk.
+
+    ``syncer(fd)`` asks for an fsync of ``fd`` (coalesced: several requests before the thread gets to
+    it are one fsync); :meth:`flush` waits until the requests so far are done (before closing the file).
+    """
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._pending: set[int] = set()
+        self._busy = False
+        self._stop = False
+        self._thread = threading.Thread(target=self._loop, name="kneetrack-fsync", daemon=True)
+        self._thread.start()
+
+    def __call__(self, fd: int) -> None:
+        with self._cv:
+            self._pending.add(int(fd))
+            self._cv.notify_all()
+
+    def _loop(self) -> None:
+        import os
+        while True:
+            with self._cv:
+                while not self._pending and not self._stop:
+                    self._cv.wait()
+                if self._stop and not self._pending:
+                    return
+                fds, self._pending = self._pending, set()
+                self._busy = True
+            for fd in fds:
+                try:
+                    os.fsync(fd)
+                except OSError:
+                    pass               # the file was closed meanwhile: its data was flushed by then
+            with self._cv:
+                self._busy = False
+                self._cv.notify_all()
+
+    def flush(self, timeout_s: float = 10.0) -> None:
+        with self._cv:
+            self._cv.wait_for(lambda: not self._pending and not self._busy, timeout=timeout_s)
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._thread.join(10.0)
 
 
 class _Runner(QObject):
@@ -151,6 +201,16 @@ class RegistrationRunner(QObject):
         self._done = 0
         self._error = ""
         self._cancelled_inside = False
+        self._keep: set = set()
+        self._user_edits: set = set()      # (bone, instant) the user edited while the run went on: kept
+        self._writing = False
+        self._passes_left = 0
+        self._next_pass = None
+        state.poses_changed.connect(self._on_pose_changed)
+
+    def _on_pose_changed(self, bone: str, i: int) -> None:
+        if self.worker is not None and self.state.run_status != RunStatus.IDLE and not self._writing:
+            self._user_edits.add((bone, int(i)))
 
     @property
     def running(self) -> bool:
@@ -208,6 +268,38 @@ class RegistrationRunner(QObject):
         self._start(dict(method="single", init=self._init(st.bone_names, s), instants=instants, direction=direction),
                     len(instants), f"tracking {direction} from instant {s}", keep=set(st.keyframes))
 
+    def track_range(self, start: int, stop: int, direction: str = "forward", *, passes: int = 1,
+                    suspects_only: bool = False) -> None:
+        """The tracking dialog's run: instants ``start`` .. ``stop`` (inclusive, either order; tracked in
+        ``direction``), ``passes`` times (each pass after the first re-registers every instant of the
+        range from its pose of the pass before), or only the suspect instants of the range (each from
+        its current pose, wide search)."""
+        st = self.state
+        lo, hi = sorted((int(np.clip(start, 0, st.n_instants - 1)), int(np.clip(stop, 0, st.n_instants - 1))))
+        rng = list(range(lo, hi + 1)) if direction == "forward" else list(range(hi, lo - 1, -1))
+        if suspects_only:
+            sus = set(st.suspect_indices())
+            rng = [i for i in rng if i in sus]
+            if not rng:
+                raise InputError(f"no suspect instant between {lo} and {hi}")
+            self._start_instants(rng, direction, f"re-tracking {len(rng)} suspect instant(s)", all_from_pose=True)
+            return
+        self._passes_left = max(int(passes), 1) - 1
+        self._next_pass = (rng, direction)
+        self._start_instants(rng, direction, f"tracking {direction}, instants {lo}-{hi}"
+                             + (f", pass 1 of {passes}" if passes > 1 else ""), all_from_pose=False)
+
+    def _start_instants(self, instants: list, direction: str, message: str, *, all_from_pose: bool) -> None:
+        st = self.state
+        first = instants[0]
+        init = self._init(st.bone_names, first)
+        if all_from_pose:
+            for b in st.bone_names:
+                for i in instants:
+                    init[b][i] = st.display_pose(b, i)
+        self._start(dict(method="single", init=init, instants=instants, direction=direction),
+                    len(instants), message, keep=set(st.keyframes))
+
     def track_mbmbt(self) -> None:
         """Multibody MbMBT over the whole timeline (its step 3 needs every instant).
 
@@ -225,6 +317,7 @@ class RegistrationRunner(QObject):
             raise RuntimeError("a registration is already running")
         config = self._run_config()
         self._total, self._done, self._error, self._keep = total, 0, "", keep
+        self._user_edits = set()
         token = CancelToken()
 
         def gen():
@@ -243,6 +336,7 @@ class RegistrationRunner(QObject):
         self.worker.start()
 
     def cancel(self) -> None:
+        self._passes_left = 0
         if self.running:
             self.state.set_run_status(RunStatus.CANCELLING, "cancelling…")
             self.worker.cancel()
@@ -250,10 +344,16 @@ class RegistrationRunner(QObject):
     # ---------------------------------------------------------------- results (GUI thread)
     def _set(self, bone: str, i: int, T: np.ndarray, score) -> None:
         st = self.state
-        if i in self._keep and st.status[bone][i] == InstantStatus.EDITED and st.has_pose(bone, i):
-            st.set_pose(bone, i, st.poses[bone][i], status=InstantStatus.EDITED, score=score)  # keep the user's
-        else:
-            st.set_pose(bone, i, T, status=InstantStatus.AUTOMATIC, score=score)
+        self._writing = True
+        try:
+            if (bone, i) in self._user_edits:
+                return                                   # edited by the user during the run: theirs
+            if i in self._keep and st.status[bone][i] == InstantStatus.EDITED and st.has_pose(bone, i):
+                st.set_pose(bone, i, st.poses[bone][i], status=InstantStatus.EDITED, score=score)  # keep the user's
+            else:
+                st.set_pose(bone, i, T, status=InstantStatus.AUTOMATIC, score=score)
+        finally:
+            self._writing = False
 
     def _on_item(self, item) -> None:
         st = self.state
@@ -263,8 +363,8 @@ class RegistrationRunner(QObject):
                 self._set(b, item.index, T, item.scores.get(b))
             st.end_group()
             self._done += 1
-            if st.run_status == RunStatus.RUNNING:
-                st.set_current(item.index)
+            if st.run_status == RunStatus.RUNNING and st.view.follow_tracker:
+                st.set_current(item.index)         # only when asked: the user may be reviewing elsewhere
             self.progress.emit(self._done, self._total, f"instant {item.index}: score " +
                                ", ".join(f"{b} {s:.3f}" for b, s in item.scores.items()))
         elif isinstance(item, MbmbtProgress):
@@ -289,11 +389,23 @@ class RegistrationRunner(QObject):
         cancelled = cancelled or self._cancelled_inside
         self._cancelled_inside = False
         self.worker = None
+        if not cancelled and not self._error and self._passes_left > 0 and self._next_pass is not None:
+            self._passes_left -= 1                 # the next pass: every instant from the last pass's pose
+            rng, direction = self._next_pass
+            self._start_instants(rng, direction, f"tracking {direction}, another pass "
+                                 f"({self._passes_left} more after it)", all_from_pose=True)
+            return
+        self._passes_left, self._next_pass = 0, None
         self.state.set_run_status(RunStatus.IDLE, "cancelled" if cancelled else (self._error or "done"))
         self.finished.emit(cancelled, self._error)
 
     def shutdown(self) -> None:
         """Cancel and wait for the thread (window close)."""
+        self._passes_left = 0
+        try:
+            self.state.poses_changed.disconnect(self._on_pose_changed)
+        except Exception:  # noqa: BLE001
+            pass
         if self.worker is not None:
             self.worker.cancel()
             self.worker.wait(60000)

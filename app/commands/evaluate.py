@@ -34,6 +34,19 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
+    from pathlib import Path
+
+    from core.errors import InputError, OutputExistsError
+
+    if not 10 <= args.points <= 1_000_000:
+        raise InputError(f"--points {args.points}: must be 10..1000000 surface points")
+    if not (math.isfinite(args.success_mm) and args.success_mm > 0):
+        raise InputError(f"--success-mm {args.success_mm}: must be a positive number of mm")
+    if args.json and Path(args.json).exists() and not args.force:
+        raise OutputExistsError(f"{args.json}: already exists (use --force to replace it)")
+    from core.runs.outputs import verify_folder
+    verify_folder(Path(args.out_dir))            # a run folder whose files are not the set its run wrote
     trial = load_trial_arg(args.trial, args)
     result = evaluate_output(args.out_dir, args.truth, trial, n_points=args.points,
                              success_mm=args.success_mm, camera=args.camera)

@@ -49,8 +49,13 @@ def run(args) -> int:
             raise InputError(f"{trial.path}: the trial has no {b!r} bone{hint}")
         if not (Path(args.poses) / f"{b}.tra").is_file():
             raise InputError(f"{Path(args.poses) / (b + '.tra')}: pose file not found")
+    from core.io.trial import check_for_run
+    from core.runs.outputs import verify_folder
+    verify_folder(Path(args.poses))              # a run folder whose files are not the set its run wrote
+    check_for_run(trial, ["femur", "tibia"])     # meshes inside their volumes: else the kinematics mean nothing
     n = trial.timeline().n_instants
-    poses = {b: read_trial_tra(trial, b, Path(args.poses) / f"{b}.tra", n_instants=n) for b in ("femur", "tibia")}
+    poses = {b: read_trial_tra(trial, b, Path(args.poses) / f"{b}.tra", n_instants=n, exact=True)
+             for b in ("femur", "tibia")}
     acs = None
     if args.landmarks:
         acs = load_landmark_frames(args.landmarks, side=trial.side)

@@ -14,14 +14,15 @@ __all__ = ["ALWAYS", "NEEDS_TRIAL", "RUN_COMMANDS", "command_reasons", "run_reas
            "joint_reason", "kinematics_reason"]
 
 #: commands available with or without a trial
-ALWAYS = ("open_trial", "import_cfg", "assemble", "open_demo", "open_session", "quit", "show_keys", "about")
+ALWAYS = ("open_trial", "import_cfg", "assemble", "ssm_reconstruct", "open_demo", "open_session", "quit", "show_keys", "about")
 #: commands that need an open trial
 NEEDS_TRIAL = ("save_session", "save_session_as", "export_tra", "export_kinematics", "export_ligaments",
                "export_png", "export_mp4", "undo", "redo", "keyframe", "flag", "next_suspect",
                "previous_suspect", "next_bone", "next_camera", "overlay_mode", "fit_images",
-               "optimise_instant", "track_forward", "track_backward", "cancel")
+               "optimise_instant", "track_forward", "track_backward", "cancel", "copy_pose", "paste_pose",
+               "interpolate", "place_bone", "track_dialog", "load_results", "frame_3d")
 #: commands that start a registration
-RUN_COMMANDS = ("optimise_instant", "track_forward", "track_backward")
+RUN_COMMANDS = ("optimise_instant", "track_forward", "track_backward", "track_dialog")
 
 _NO_TRIAL = "open a trial first"
 _BUSY = "a registration is running (Cancel stops it)"

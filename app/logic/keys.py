@@ -7,7 +7,7 @@ import tomllib
 from importlib import resources as ir
 from pathlib import Path
 
-__all__ = ["NUDGE_DOFS", "JOINT_DOFS", "load_keybindings", "keybindings_markdown", "default_steps"]
+__all__ = ["NUDGE_DOFS", "JOINT_DOFS", "DEFAULT_ACTIONS", "load_keybindings", "keybindings_markdown", "default_steps"]
 
 #: nudge key -> SessionState.nudge dof (camera axes: translation x, y, z, rotation x, y, z)
 NUDGE_DOFS = {"tx": 0, "ty": 1, "tz": 2, "rx": 3, "ry": 4, "rz": 5}
@@ -16,13 +16,25 @@ NUDGE_DOFS = {"tx": 0, "ty": 1, "tz": 2, "rx": 3, "ry": 4, "rz": 5}
 JOINT_DOFS = {"tx": (5, +1), "ty": (4, -1), "tz": (3, +1), "rx": (0, +1), "ry": (1, +1), "rz": (2, +1)}
 
 
+#: actions bound by default where the table does not bind them (a table entry wins)
+DEFAULT_ACTIONS = {"copy_pose": "Ctrl+C", "paste_pose": "Ctrl+V", "interpolate": "Ctrl+I",
+                   "place_bone": "P", "track_dialog": "Ctrl+T"}
+
+
 def load_keybindings(path=None) -> dict:
-    """The key binding table (``resources/keybindings.toml`` unless ``path``)."""
+    """The key binding table (``resources/keybindings.toml`` unless ``path``), with
+    :data:`DEFAULT_ACTIONS` for the actions it leaves out."""
     if path is None:
         text = ir.files("resources").joinpath("keybindings.toml").read_text(encoding="utf-8")
     else:
         text = Path(path).read_text(encoding="utf-8")
-    return tomllib.loads(text)
+    kb = tomllib.loads(text)
+    actions = kb.setdefault("actions", {})
+    used = set(actions.values())
+    for name, key in DEFAULT_ACTIONS.items():
+        if name not in actions and key not in used:
+            actions[name] = key
+    return kb
 
 
 def default_steps(kb: dict) -> dict[str, float]:

@@ -12,17 +12,23 @@ model, calls a command and checks the result without a display.
 """
 from __future__ import annotations
 
+import hashlib
+import os
 import warnings
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from app import exports, loading
 from app.demo_data import demo_init_dir, demo_trial_path
+from app.logic import pose_entry
 from app.logic.commands import command_reasons, joint_reason, mbmbt_reason, run_reason
 from app.logic.keys import JOINT_DOFS, NUDGE_DOFS
 from app.session import (
     Journal,
     apply_session,
+    edit_records,
     journal_path_for,
     read_journal,
     read_session,
@@ -30,7 +36,13 @@ from app.session import (
 )
 from app.state import RunStatus, SessionState, Signal
 from core.errors import InputError, OutputExistsError
-from core.io.autoscoper_cfg import cfg_to_trial_dict, read_autoscoper_cfg, read_cfg_options, sidecar_path_for
+from core.io.autoscoper_cfg import (
+    SIDECAR_SUFFIX,
+    cfg_to_trial_dict,
+    effective_cfg_options,
+    read_autoscoper_cfg,
+    write_cfg_options,
+)
 from core.io.trial import write_trial_toml
 from core.knee.kinematics import (
     JointCoordinates,
@@ -42,7 +54,7 @@ from core.runs.config import RunConfig, load_run_config
 __all__ = ["Workspace", "EXPORT_FILES"]
 
 #: export kind -> the file names it writes (``{bone}`` per bone)
-EXPORT_FILES = {"tra": ["{bone}.tra"], "kinematics": ["kinematics.csv", "kinematics.mot"],
+EXPORT_FILES = {"tra": ["{bone}.tra", "timeline.csv"], "kinematics": ["kinematics.csv", "kinematics.mot"],
                 "ligaments": ["kinematics.csv", "kinematics.mot", "ligaments.csv"]}
 _EXPORTERS = {"tra": exports.export_tra, "kinematics": exports.export_kinematics,
               "ligaments": exports.export_ligaments}
@@ -71,6 +83,7 @@ class Workspace:
         self.journal: Journal | None = None
         self.session_path: Path | None = None
         self.config_override: RunConfig | None = None  # replaces the panel's choice (scripts, tests)
+        self.journal_sync = None   # callable(fd) fsyncing the journal elsewhere (the GUI: a background thread)
         self.message = Signal()
         self.closing = Signal()
         self.opened = Signal()
@@ -117,21 +130,27 @@ class Workspace:
         state = self.state
         jpath = journal_path_for(state.trial_path, self.journal_dir)
         header, recs = read_journal(jpath)
+        edits = edit_records(recs)
+        if not edits:
+            recs = []
         want = False
         if recs:
             want = recover if recover is not None else self.ask(
                 "Recover unsaved edits?",
-                f"An autosave journal with {len(recs)} unsaved change(s) exists for this trial "
+                f"An autosave journal with {len(edits)} unsaved change(s) exists for this trial "
                 f"(from {header.get('time_utc', '?')}). Recover them?")
             base = header.get("session")
             if want and base and Path(base).is_file() and session_doc is None:
                 apply_session(state, read_session(base))
                 self.session_path = Path(base)
-        self.journal = Journal(jpath, state, session_path=self.session_path)
+            init = header.get("init")
+            if want and init and state.init_dir is None and Path(init).is_dir() and session_doc is None:
+                loading.load_init_dir(state, init)   # the edits were made on top of these
+        self.journal = Journal(jpath, state, session_path=self.session_path, sync=self.journal_sync)
         if recs and want:
             for r in recs:
                 state.apply_record(r)
-            return len(recs)
+            return len(edits)
         if recs:
             self.journal.restart(self.session_path)
         return 0
@@ -173,12 +192,43 @@ class Workspace:
             self.journal.discard() if (self.state is not None and not self.state.dirty) else self.journal.detach()
             self.journal = None
 
-    def import_cfg(self, cfg_path, out_toml, *, overwrite: bool = False) -> Path:
-        """Autoscoper .cfg -> trial.toml (atomic, no silent overwrite) -> open it."""
+    # ------------------------------------------------------------------ Autoscoper cfg
+    @staticmethod
+    def cfg_questions(cfg_path) -> dict:
+        """What the cfg-options dialog shows: ``volumes`` (stems, cfg order), ``cameras`` (count) and
+        ``options``: the effective options so far (the sidecar beside the cfg, if any)."""
+        cfg_path, opts = effective_cfg_options(cfg_path)
+        cfg = read_autoscoper_cfg(cfg_path, check_files=False)
+        stems = [Path(v.path).name for v in cfg.volumes]
+        return {"cfg": cfg_path, "volumes": stems, "cameras": len(cfg.cameras), "options": opts}
+
+    @staticmethod
+    def cfg_cache_dir() -> Path:
+        """``$XDG_CACHE_HOME/kneetrack/cfg``: where the GUI keeps the answers given for a cfg, as a sidecar
+        (the folder ``kneetrack gui --side ...`` writes its sidecars to)."""
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        return Path(base) / "kneetrack" / "cfg"
+
+    def persist_cfg_answers(self, cfg_path, answers: dict) -> Path:
+        """The sidecar (``NAME-<hash>.kneetrack.toml`` in :meth:`cfg_cache_dir`) of cfg ``cfg_path`` with the
+        dialog's ``answers`` over its own sidecar's options (core's :func:`effective_cfg_options`, as the CLI)."""
+        cfg, opts = effective_cfg_options(cfg_path, answers)
+        opts = dict(opts, cfg=str(cfg))
+        key = repr(sorted((k, repr(v)) for k, v in opts.items())).encode()
+        out = self.cfg_cache_dir() / f"{cfg.stem}-{hashlib.sha1(key).hexdigest()[:10]}{SIDECAR_SUFFIX}"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return write_cfg_options(out, opts, overwrite=True)
+
+    def open_cfg(self, cfg_path, answers: dict) -> bool:
+        """Open an Autoscoper cfg with the answers to what it lacks (side, frame rate, roles, rescale)."""
+        return self.open_trial(self.persist_cfg_answers(cfg_path, answers))
+
+    def import_cfg(self, cfg_path, out_toml, *, overwrite: bool = False, answers: dict | None = None) -> Path:
+        """Autoscoper .cfg -> trial.toml (atomic, no silent overwrite) -> open it. ``answers``: the
+        cfg-options dialog's (over the sidecar beside the cfg)."""
         with warnings.catch_warnings(record=True) as warned:
             warnings.simplefilter("always")
-            side = sidecar_path_for(cfg_path)  # NAME.kneetrack.toml beside the cfg: side, frame rate, roles
-            opts = read_cfg_options(side) if side.is_file() else {}
+            _cfg, opts = effective_cfg_options(cfg_path, answers or None)   # sidecar, then the answers
             d = cfg_to_trial_dict(read_autoscoper_cfg(cfg_path, check_files=True), Path(out_toml).parent,
                                   options=opts)
         try:
@@ -266,7 +316,7 @@ class Workspace:
     def nudge_key(self, dof: str, sign: int, *, coarse: bool = False) -> None:
         """One nudge step of key ``dof`` ('tx' … 'rz'): camera axes, or joint axes in joint mode."""
         st = self.state
-        if st is None or self.busy():
+        if st is None:       # allowed while a run goes on: the runner keeps what the user edits meanwhile
             return
         if st.joint_mode and st.active_bone == "tibia":
             self.joint_nudge(dof, sign, coarse=coarse)
@@ -332,7 +382,91 @@ class Workspace:
                 "next_bone": st.cycle_active_bone, "next_camera": st.cycle_nudge_camera,
                 "joint_mode": self.toggle_joint_mode, "keyframe": st.toggle_keyframe, "flag": st.toggle_flag,
                 "next_suspect": lambda: self.go_to_suspect(+1), "previous_suspect": lambda: self.go_to_suspect(-1),
-                "undo": self.undo, "redo": self.redo, "overlay_mode": self.cycle_overlay}.get(name)
+                "undo": self.undo, "redo": self.redo, "overlay_mode": self.cycle_overlay,
+                "copy_pose": self.copy_pose, "paste_pose": self.paste_pose,
+                "interpolate": self.interpolate}.get(name)
+
+    # ------------------------------------------------------------------ typed poses, copy / paste, interpolation
+    def typed_values(self, bone: str, frame: str) -> np.ndarray:
+        """(6,) values of ``bone`` at the current instant in ``frame`` (a camera name, or 'joint' for the
+        tibia's Grood–Suntay coordinates): :mod:`app.logic.pose_entry`."""
+        st = self.state
+        if frame == "joint":
+            r = self.joint_reason()
+            if r:
+                raise InputError(f"no joint coordinates: {r}")
+            return pose_entry.joint_values(st.display_pose("femur"), st.display_pose("tibia"),
+                                           self.resources.acs["femur"], self.resources.acs["tibia"], st.side)
+        if frame not in st.cameras:
+            raise InputError(f"no camera named {frame!r}")
+        return pose_entry.camera_values(st.display_pose(bone), st.centres_model_mm[bone], st.cameras[frame])
+
+    def set_typed_values(self, bone: str, frame: str, values) -> np.ndarray:
+        """Set ``bone``'s pose at the current instant from typed values (one undo step); returns the pose.
+        ``frame == 'joint'`` moves the tibia (the femur stays)."""
+        st = self.state
+        if frame == "joint":
+            r = self.joint_reason()
+            if r:
+                raise InputError(f"no joint coordinates: {r}")
+            bone = "tibia"
+            T = pose_entry.tibia_pose_from_joint_values(values, st.display_pose("femur"), self.resources.acs["femur"],
+                                                        self.resources.acs["tibia"], st.side)
+        else:
+            if frame not in st.cameras:
+                raise InputError(f"no camera named {frame!r}")
+            T = pose_entry.pose_from_camera_values(values, st.centres_model_mm[bone], st.cameras[frame])
+        st.set_pose(bone, st.current_index, T, label="typed pose")
+        return T
+
+    def copy_pose(self) -> None:
+        if self.state is not None:
+            self.state.copy_poses()
+            self.message.emit(f"copied the poses of instant {self.state.current_index}")
+
+    def paste_pose(self) -> None:
+        st = self.state
+        if st is None:
+            return
+        if not st.clipboard:
+            self.message.emit("nothing to paste: copy a pose first (Ctrl+C)")
+            return
+        names = st.paste_poses()
+        self.message.emit(f"pasted {', '.join(names)} at instant {st.current_index}")
+
+    def interpolate(self) -> int:
+        """Fill the untracked instants between keyframes (Edit > Interpolate between keyframes)."""
+        st = self.state
+        if st is None:
+            return 0
+        if len(st.keyframes) < 2:
+            self.message.emit("interpolation needs at least two keyframes (M sets one)")
+            return 0
+        n = st.interpolate_keyframes()
+        self.message.emit(f"interpolated {n} pose(s) between {len(st.keyframes)} keyframes")
+        return n
+
+    def place_bone(self, bone: str, clicks) -> np.ndarray:
+        """Move ``bone`` at the current instant so that its centre is under the clicks
+        ((camera, (u, v)) pairs, the ``core.geometry.camera.Camera`` of the image clicked); one undo step."""
+        st = self.state
+        T = pose_entry.place_centre_from_clicks(st.display_pose(bone), st.centres_model_mm[bone], clicks)
+        st.set_pose(bone, st.current_index, T, label="place bone")
+        return T
+
+    def load_results(self, folder) -> list[str]:
+        """Load a tracking output folder (``<bone>.tra`` + ``timeline.csv``) into the open trial as results."""
+        st = self.state
+        if st is None:
+            raise InputError("open a trial first")
+        d = Path(folder)
+        if not any((d / f"{b}.tra").is_file() for b in st.bone_names):
+            raise InputError(f"{d}: no <bone>.tra of this trial's bones ({', '.join(st.bone_names)})")
+        got = loading.load_init_dir(st, d)
+        st._set_dirty(True)
+        self.update_suspects()
+        self.message.emit(f"loaded {', '.join(got)} from {d}")
+        return got
 
     # ------------------------------------------------------------------ registration
     def run_config(self, preset: str = "normal", optimizer: str | None = None) -> RunConfig:

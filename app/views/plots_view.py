@@ -3,18 +3,19 @@
 Left: the six Grood–Suntay coordinates of the tibia relative to the femur over
 time (angles in degrees, translations in mm), the current instant marked.
 Right: ACL/PCL/MCL/LCL lengths over time when the knee model is available.
-Curves are recomputed (debounced) when poses change; the instant marker moves
-on scrubbing without recomputation.
+Curves are recomputed (debounced) when poses change and drawn by matplotlib
+(Agg) in a worker thread; the instant marker is a line painted over the image,
+so scrubbing never redraws the figure.
 """
 from __future__ import annotations
 
 import textwrap
 
 import numpy as np
-from matplotlib.backends.backend_qtagg import FigureCanvasQTAgg
 from matplotlib.figure import Figure
-from qtpy.QtCore import QTimer
-from qtpy.QtWidgets import QLabel, QVBoxLayout, QWidget
+from qtpy.QtCore import QPointF, QTimer
+from qtpy.QtGui import QColor, QImage, QPainter, QPen
+from qtpy.QtWidgets import QLabel, QSizePolicy, QVBoxLayout, QWidget
 
 from app.loading import Resources, knee_model_reason
 from app.state import SessionState
@@ -22,7 +23,7 @@ from core.geometry.transforms import invert
 from core.knee.kinematics import grood_suntay
 from core.knee.model import ligament_lengths_mm
 
-__all__ = ["PlotsView", "compute_kinematics", "compute_ligaments"]
+__all__ = ["PlotsView", "compute_kinematics", "compute_ligaments", "draw_plots"]
 
 JC_LABELS = [("flexion_deg", "flexion"), ("adduction_deg", "adduction"), ("internal_rotation_deg", "int. rotation"),
              ("anterior_mm", "anterior"), ("proximal_mm", "proximal"), ("medial_mm", "medial")]
@@ -67,99 +68,245 @@ def compute_ligaments(state, res) -> dict | None:
     return out
 
 
+def draw_plots(times_s: np.ndarray, kinematics: np.ndarray | None, ligaments: dict | None, reasons: dict,
+               width_px: int, height_px: int, dpi: float = 90.0) -> tuple[np.ndarray, list]:
+    """Draw the three plots into an image (no Qt; runs in a worker thread).
+
+    Parameters
+    ----------
+    times_s : (N,) instant times.
+    kinematics : (N, 6) joint coordinates (:data:`JC_LABELS` order) or None.
+    ligaments : name -> (N,) lengths, mm, or None.
+    reasons : 'kinematics' / 'ligaments' -> the text shown instead of a plot.
+    width_px, height_px : image size.
+
+    Returns
+    -------
+    (H, W, 4) uint8 RGBA image, and per axes ``(x0_px, x1_px, y0_px, y1_px, t_min_s, t_max_s)``
+    (pixels from the image's top-left) to draw the current-instant cursor on it.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    W, H = max(int(width_px), 200), max(int(height_px), 80)
+    fig = Figure(figsize=(W / dpi, H / dpi), dpi=dpi)
+    fig.patch.set_facecolor("#f4f4f4")
+    canvas = FigureCanvasAgg(fig)
+    axes = [fig.add_subplot(1, 3, k + 1) for k in range(3)]
+    t = np.asarray(times_s, float)
+    for ax, title in zip(axes, ("joint angles (deg)", "joint translations (mm)", "ligament lengths (mm)")):
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("time (s)", fontsize=7)
+    if kinematics is None:
+        for ax in axes[:2]:
+            ax.text(0.5, 0.5, textwrap.fill(reasons.get("kinematics", ""), 40), ha="center", va="center",
+                    transform=ax.transAxes, fontsize=8)
+    else:
+        for k, (_, lab) in enumerate(JC_LABELS):
+            (axes[0] if k < 3 else axes[1]).plot(t, kinematics[:, k], ".-", lw=1, ms=3, label=lab)
+        axes[0].legend(fontsize=6, loc="best")
+        axes[1].legend(fontsize=6, loc="best")
+    if ligaments is None:
+        axes[2].text(0.5, 0.5, textwrap.fill(reasons.get("ligaments", ""), 40), ha="center", va="center",
+                     transform=axes[2].transAxes, fontsize=8)
+    else:
+        for k, v in ligaments.items():
+            axes[2].plot(t, v, ".-", lw=1, ms=3, label=k)
+        axes[2].legend(fontsize=6, loc="best")
+    lo, hi = (float(t[0]), float(t[-1])) if len(t) else (0.0, 1.0)
+    pad = 0.02 * (hi - lo) if hi > lo else 0.5
+    for ax in axes:
+        ax.set_xlim(lo - pad, hi + pad)
+    try:
+        fig.tight_layout(pad=0.4)
+    except Exception:  # noqa: BLE001 - a cramped layout is still a layout
+        pass
+    canvas.draw()
+    img = np.asarray(canvas.buffer_rgba()).copy()
+    boxes = []
+    for ax in axes:
+        bb = ax.get_window_extent()           # display pixels, origin bottom-left
+        x0, x1 = ax.get_xlim()
+        boxes.append((float(bb.x0), float(bb.x1), float(H - bb.y1), float(H - bb.y0), float(x0), float(x1)))
+    return img, boxes
+
+
+class _PlotImage(QWidget):
+    """The plots' image (drawn in a worker) with the current-instant cursor painted over it."""
+
+    def __init__(self, parent=None):
+        super().__init__(parent)
+        self.qimage: QImage | None = None
+        self.boxes: list = []
+        self.cursor_s: float | None = None
+        self.setMinimumHeight(110)
+        self.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Expanding)
+
+    def paintEvent(self, ev):
+        p = QPainter(self)
+        p.fillRect(self.rect(), QColor(244, 244, 244))
+        if self.qimage is None:
+            return
+        # drawn 1:1 (the worker draws at this widget's size; after a resize, until it has redrawn, the
+        # image is clipped or padded rather than rescaled: a scaled draw costs tens of ms per cursor move)
+        r = ev.rect()
+        p.drawImage(r, self.qimage, r)
+        if self.cursor_s is None:
+            return
+        pen = QPen(QColor(0, 0, 0, 160))
+        pen.setWidth(1)
+        p.setPen(pen)
+        for x in self.cursor_xs():
+            for x0, x1, y0, y1, t0, t1 in self.boxes:
+                if x0 - 1 <= x <= x1 + 1:
+                    p.drawLine(QPointF(x, y0), QPointF(x, y1))
+
+    def cursor_xs(self) -> list[float]:
+        """Image x (px) of the cursor in each plot."""
+        if self.cursor_s is None:
+            return []
+        return [x0 + (self.cursor_s - t0) / (t1 - t0) * (x1 - x0) for x0, x1, y0, y1, t0, t1 in self.boxes if t1 > t0]
+
+    def set_cursor(self, t_s: float) -> None:
+        """Move the cursor: repaint the strips under the old and the new lines only."""
+        old = self.cursor_xs()
+        self.cursor_s = float(t_s)
+        for x in old + self.cursor_xs():
+            self.update(int(x) - 2, 0, 5, self.height())
+
+
 class PlotsView(QWidget):
+    """Kinematics and ligament plots. The curves are computed in the GUI thread (milliseconds) and drawn
+    by matplotlib in a worker thread into an image (app.workers); moving the current instant only
+    repaints the cursor line over that image, so neither scrubbing nor a run's stream of poses waits
+    for matplotlib."""
+
     def __init__(self, state: SessionState, res: Resources, parent=None):
         super().__init__(parent)
         self.state = state
         self.res = res
         lay = QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
-        self.fig = Figure(figsize=(8, 2.4), dpi=90, tight_layout=True)
-        self.fig.patch.set_facecolor("#f4f4f4")
-        self.canvas = FigureCanvasQTAgg(self.fig)
-        self.canvas.setMinimumHeight(180)
-        lay.addWidget(self.canvas)
+        lay.setSpacing(1)
+        self.canvas = _PlotImage()
+        lay.addWidget(self.canvas, 1)
         self.current = QLabel()
-        self.current.setStyleSheet("font-family: monospace;")
+        self.current.setStyleSheet("font-family: monospace; font-size: 8pt;")
         lay.addWidget(self.current)
         self.note = QLabel()
         self.note.setWordWrap(True)
         lay.addWidget(self.note)
-        self.ax_ang = self.fig.add_subplot(1, 3, 1)
-        self.ax_tr = self.fig.add_subplot(1, 3, 2)
-        self.ax_lig = self.fig.add_subplot(1, 3, 3)
-        self._markers = []
         self.kinematics = None
         self.ligaments = None
+        self.draw_count = 0
+        self._reasons: dict = {}
+        self._worker = None
+        self._again = False
+        self._detached = False
         self._timer = QTimer(self)
         self._timer.setSingleShot(True)
         self._timer.setInterval(300)
         self._timer.timeout.connect(self.recompute)
+        self._resize_timer = QTimer(self)
+        self._resize_timer.setSingleShot(True)
+        self._resize_timer.setInterval(150)
+        self._resize_timer.timeout.connect(self.redraw)
         state.poses_changed.connect(self._poses_changed)
         state.current_changed.connect(self._move_marker)
         self.recompute()
 
+    @property
+    def cursor_time_s(self) -> float | None:
+        """Time of the cursor line drawn over the plots (the current instant's)."""
+        return self.canvas.cursor_s
+
     def detach(self):
+        self._detached = True
         self._timer.stop()
+        self._resize_timer.stop()
         self.state.poses_changed.disconnect(self._poses_changed)
         self.state.current_changed.disconnect(self._move_marker)
+        if self._worker is not None:
+            self._worker.wait(30000)
+            self._worker = None
 
     def _poses_changed(self, *a):
         self._timer.start()
 
     def recompute(self):
+        """Recompute the curves (GUI thread, cheap) and redraw them in the background."""
         st = self.state
-        t = st.times_s
         notes = []
-        for ax in (self.ax_ang, self.ax_tr, self.ax_lig):
-            ax.clear()
-            ax.tick_params(labelsize=7)
-            ax.grid(alpha=0.3)
-        self.ax_ang.set_title("joint angles (deg)", fontsize=8)
-        self.ax_tr.set_title("joint translations (mm)", fontsize=8)
-        self.ax_lig.set_title("ligament lengths (mm)", fontsize=8)
+        self._reasons = {}
         r = kinematics_reason(st, self.res)
         if r:
             notes.append(f"no kinematics: {r}")
+            self._reasons["kinematics"] = r
             self.kinematics = None
-            for ax in (self.ax_ang, self.ax_tr):
-                ax.text(0.5, 0.5, textwrap.fill(r, 40), ha="center", va="center", transform=ax.transAxes,
-                        fontsize=8)
         else:
             try:
-                self.kinematics = jc = compute_kinematics(st, self.res)
-                for k, (_, lab) in enumerate(JC_LABELS):
-                    ax = self.ax_ang if k < 3 else self.ax_tr
-                    ax.plot(t, jc[:, k], ".-", lw=1, ms=3, label=lab)
-                self.ax_ang.legend(fontsize=6, loc="best")
-                self.ax_tr.legend(fontsize=6, loc="best")
+                self.kinematics = compute_kinematics(st, self.res)
             except Exception as exc:  # noqa: BLE001 - a plot never takes the window down
+                self.kinematics = None
                 notes.append(f"kinematics: {type(exc).__name__}: {exc}")
+                self._reasons["kinematics"] = str(exc)
         rl = ligaments_reason(st, self.res)
         if rl:
             notes.append(f"no ligament lengths: {rl}")
+            self._reasons["ligaments"] = rl
             self.ligaments = None
-            self.ax_lig.text(0.5, 0.5, textwrap.fill(rl, 40), ha="center", va="center",
-                             transform=self.ax_lig.transAxes, fontsize=8)
         else:
             try:
-                self.ligaments = lig = compute_ligaments(st, self.res)
-                for k, v in lig.items():
-                    self.ax_lig.plot(t, v, ".-", lw=1, ms=3, label=k)
-                self.ax_lig.legend(fontsize=6, loc="best")
+                self.ligaments = compute_ligaments(st, self.res)
             except Exception as exc:  # noqa: BLE001
+                self.ligaments = None
                 notes.append(f"ligaments: {type(exc).__name__}: {exc}")
-        for ax in (self.ax_ang, self.ax_tr, self.ax_lig):
-            ax.set_xlabel("time (s)", fontsize=7)
-            if st.n_instants > 1:
-                pad = 0.02 * float(t[-1] - t[0])
-                ax.set_xlim(float(t[0]) - pad, float(t[-1]) + pad)
-        self._markers = [ax.axvline(t[st.current_index] if st.n_instants else 0, color="k", lw=1, alpha=0.6)
-                         for ax in (self.ax_ang, self.ax_tr, self.ax_lig)]
+                self._reasons["ligaments"] = str(exc)
         self.note.setText("\n".join(notes))
         self.note.setVisible(bool(notes))
-        self._current_values(st.current_index)
-        self.canvas.draw_idle()
+        self._move_marker(st.current_index)
+        self.redraw()
+
+    def redraw(self):
+        """Draw the current curves in a worker thread (one at a time; the latest request wins)."""
+        if self._detached:
+            return
+        if self._worker is not None and self._worker.running:
+            self._again = True
+            return
+        from app.workers import GeneratorWorker
+        args = (self.state.times_s.copy(), None if self.kinematics is None else self.kinematics.copy(),
+                None if self.ligaments is None else {k: v.copy() for k, v in self.ligaments.items()},
+                dict(self._reasons), max(self.canvas.width(), 400), max(self.canvas.height(), 120))
+
+        def job():
+            yield draw_plots(*args)
+        got = {}
+        w = GeneratorWorker(job, self)
+        w.yielded.connect(lambda res: got.setdefault("img", res))
+        w.failed.connect(lambda msg: self.note.setText(f"plots: {msg}"))
+        w.finished.connect(lambda _c: self._drawn(got))
+        w.finished.connect(w.deleteLater)
+        self._worker = w
+        w.start()
+
+    def _drawn(self, got: dict):
+        self._worker = None
+        if "img" in got and not self._detached:
+            img, boxes = got["img"]
+            H, W = img.shape[:2]
+            self._img_buf = np.ascontiguousarray(img)
+            self.canvas.qimage = QImage(self._img_buf.data, W, H, 4 * W, QImage.Format_RGBA8888)
+            self.canvas.boxes = boxes
+            self.canvas.update()
+            self.draw_count += 1
+        if self._again and not self._detached:
+            self._again = False
+            self.redraw()
+
+    def resizeEvent(self, ev):
+        super().resizeEvent(ev)
+        self._resize_timer.start()
 
     def _current_values(self, i):
         parts = []
@@ -181,8 +328,7 @@ class PlotsView(QWidget):
         self.recompute()
 
     def _move_marker(self, i):
-        x = self.state.times_s[i]
-        for m in self._markers:
-            m.set_xdata([x, x])
+        """Move the cursor: a repaint of the image's cursor line, no matplotlib draw."""
+        if self.state.n_instants:
+            self.canvas.set_cursor(float(self.state.times_s[i]))
         self._current_values(i)
-        self.canvas.draw_idle()

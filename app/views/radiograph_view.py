@@ -7,8 +7,14 @@ Left drag: move the active bone in the image plane (one undo step);
 Ctrl + left drag: rotate it in the image plane about its projected centre.
 
 Redraws are coalesced: a state change schedules one render on the next event
-loop turn with the fast DRR ('splat'); after ``refine_delay_ms`` of stillness
-the view re-renders with the accurate one ('raymarch').
+loop turn with the fast DRR ('splat') and paints it at once; after
+``refine_delay_ms`` of stillness the accurate DRR ('raymarch') is rendered in a
+worker thread (app.workers) and shown when it is done, if nothing moved
+meanwhile, so the GUI thread never waits for it. A pose change at another
+instant than the one shown (a run tracking elsewhere) redraws nothing.
+
+Click-to-place: while :attr:`RadiographView.on_place` is set, a left click calls
+``on_place(camera, u_px, v_px)`` instead of starting a drag.
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ from qtpy.QtWidgets import QGraphicsPixmapItem, QGraphicsScene, QGraphicsView
 
 from app.overlay import OverlayRenderer
 from app.state import InstantStatus, SessionState
+from app.workers import GeneratorWorker
 from core.geometry.transforms import perturb_about
 
 __all__ = ["RadiographView"]
@@ -62,24 +69,49 @@ class RadiographView(QGraphicsView):
         self._pan = None
         self._refine = QTimer(self)
         self._refine.setSingleShot(True)
-        self._refine.timeout.connect(lambda: self.render_now("raymarch"))
-        for sig in (state.poses_changed, state.current_changed, state.settings_changed,
-                    state.active_changed, state.status_changed):
+        self._refine.timeout.connect(self.refine_async)
+        self._refine_worker: GeneratorWorker | None = None
+        self._refine_again = False
+        self.refine_count = 0
+        self.last_render_t = 0.0
+        self.last_paint_t = 0.0
+        self.paint_count = 0
+        self.on_place = None            # click-to-place: callable(camera, u_px, v_px) while placing
+        self._inset: tuple | None = None   # (frame, QImage) of the scored image shown in the corner
+        self._inset_worker: GeneratorWorker | None = None
+        for sig in self._signals():
             sig.connect(self._on_state)
+        state.poses_changed.connect(self._on_pose)
         self._connected = True
+
+    def _signals(self):
+        st = self.state
+        return (st.current_changed, st.settings_changed, st.active_changed, st.status_changed)
 
     # ---------------------------------------------------------------- state
     def detach(self) -> None:
         """Disconnect from the state (window close)."""
         if self._connected:
-            for sig in (self.state.poses_changed, self.state.current_changed, self.state.settings_changed,
-                        self.state.active_changed, self.state.status_changed):
+            for sig in self._signals():
                 sig.disconnect(self._on_state)
+            self.state.poses_changed.disconnect(self._on_pose)
             self._connected = False
         self._refine.stop()
+        if self._refine_worker is not None:
+            self._refine_worker.wait(30000)
+            self._refine_worker = None
+        if self._inset_worker is not None:
+            self._inset_worker.wait(30000)
+            self._inset_worker = None
 
     def _on_state(self, *args) -> None:
         self.schedule()
+
+    def _on_pose(self, bone: str, i: int) -> None:
+        """Redraw only if the pose shown here may have changed (the instant shown, or one it holds from)."""
+        st = self.state
+        if i < 0 or i == st.current_index or bone not in st.poses or not st.has_pose(bone, st.current_index):
+            self.schedule()
 
     def schedule(self) -> None:
         """Coalesce redraws: one fast render on the next event loop turn."""
@@ -92,15 +124,75 @@ class RadiographView(QGraphicsView):
             return
         self._pending = False
         self.render_now("splat" if self.renderer.has_drr else "mesh")
+        self.viewport().repaint()          # on screen now, before anything else queued (the 3D view)
         if self.renderer.has_drr:
             self._refine.start(self.refine_delay_ms)
+
+    def display_scale(self) -> float:
+        """Resolution (fraction of the radiograph's) the overlay is rendered at: the screen's when the view
+        is zoomed out (rounded up to a tenth, so small zoom changes re-render nothing), at most the file's."""
+        if not self._fitted and not self.scene().sceneRect().width():
+            return 1.0
+        s = abs(self.transform().m11()) * self.devicePixelRatioF()
+        if s <= 0 or not np.isfinite(s):
+            return 1.0
+        return float(min(1.0, math.ceil(s * 10.0) / 10.0))
+
+    def edge_px(self) -> int:
+        """Pixels (of the image rendered) of an 'edges' line ``view.edge_width_px`` screen pixels wide."""
+        screen_per_px = abs(self.transform().m11()) * self.devicePixelRatioF() / self.display_scale() or 1.0
+        return int(max(1, round(float(self.state.view.edge_width_px) / screen_per_px)))
+
+    def _refine_key(self):
+        st = self.state
+        i = st.current_index
+        return (i, tuple(np.round(st.display_pose(b, i), 12).tobytes() for b in st.bone_names),
+                st.view.overlay_mode, self.display_scale())
+
+    def refine_async(self) -> None:
+        """Render the accurate DRR of the pose shown in a worker thread; shown when done if still current."""
+        if not self.renderer.has_drr or self.state.view.overlay_mode == "off" or self.last_image is None:
+            return
+        if self._refine_worker is not None and self._refine_worker.running:
+            self._refine_again = True
+            return
+        st = self.state
+        i = st.current_index
+        base = self.renderer.display_base(self.camera_name, i, self.display_scale())
+        if base is None:
+            return
+        key = self._refine_key()
+        poses = st.display_poses(i)
+        job = self.renderer.weights_job(self.camera_name, poses, base.shape, "raymarch")
+        got = {}
+        w = GeneratorWorker(job, self)
+        w.yielded.connect(lambda res: got.setdefault("w", res))
+        w.failed.connect(lambda msg: got.setdefault("error", msg))
+        w.finished.connect(lambda _c: self._refined(key, base.shape, got))
+        w.finished.connect(w.deleteLater)
+        self._refine_worker = w
+        w.start()
+
+    def _refined(self, key, shape, got: dict) -> None:
+        self._refine_worker = None
+        if "w" in got:
+            self.renderer.store_weights(self.camera_name, "raymarch", shape, got["w"])
+            if key == self._refine_key() and self._connected:
+                self.render_now("raymarch")
+                self.viewport().update()
+                self.refine_count += 1
+        if self._refine_again and self._connected:
+            self._refine_again = False
+            self._refine.start(0)
 
     def render_now(self, method: str = "splat") -> float:
         """Render synchronously; returns the milliseconds it took."""
         t0 = time.perf_counter()
         st = self.state
+        scale = self.display_scale()
         img = self.renderer.render(self.camera_name, st.current_index,
-                                   method="raymarch" if method == "raymarch" else "splat")
+                                   method="raymarch" if method == "raymarch" else "splat", edge_px=self.edge_px(),
+                                   scale=scale)
         if img is None:
             cam = st.cameras.get(self.camera_name)
             H, W = (cam.height_px, cam.width_px) if cam is not None else (256, 256)
@@ -110,14 +202,21 @@ class RadiographView(QGraphicsView):
             not_imaged = False
         self.last_image = img
         H, W = img.shape[:2]
+        base = self.renderer.base_image(self.camera_name, st.current_index)
+        Hn, Wn = base.shape[:2] if base is not None else (H, W)   # scene units: the radiograph's pixels
+        self._native_shape = (Hn, Wn)
+        self._shown_scale = W / float(Wn)
         self._qimage = QImage(img.data, W, H, 3 * W, QImage.Format_RGB888)
         self._pix.setPixmap(QPixmap.fromImage(self._qimage))
-        self.scene().setSceneRect(QRectF(0, 0, W, H))
+        self._pix.setScale(1.0 / self._shown_scale)
+        self.scene().setSceneRect(QRectF(0, 0, Wn, Hn))
         if not self._fitted:
             self.fit()
         self._update_label(not_imaged)
+        self._want_inset()
         self.viewport().update()
-        ms = (time.perf_counter() - t0) * 1000.0
+        self.last_render_t = time.perf_counter()
+        ms = (self.last_render_t - t0) * 1000.0
         self.render_count += 1
         self.last_method = method
         self.rendered.emit(method, ms)
@@ -128,9 +227,13 @@ class RadiographView(QGraphicsView):
         i = st.current_index
         f = int(st.camera_frames[self.camera_name][i])
         status = InstantStatus(st.instant_status(i)).name.lower()
-        lines = [f"{self.camera_name}  frame {f if f >= 0 else '-'}  instant {i}  t={st.times_s[i]:.3f} s  [{status}]"]
+        num = self.frame_number(f)
+        frame = "-" if f < 0 else (f"{num} (#{f})" if num is not None and num != f else f"{f}")
+        lines = [f"{self.camera_name}  frame {frame}", f"instant {i}  t={st.times_s[i]:.3f} s  [{status}]"]
         if st.nudge_camera == self.camera_name:
             lines[0] += "  (nudge axes)"
+        if self.on_place is not None:
+            lines.append("click the centre of the active bone (Esc: stop placing)")
         if not_imaged:
             lines.append("this camera did not image this instant")
         if self.renderer.fallback_label:
@@ -138,12 +241,57 @@ class RadiographView(QGraphicsView):
         self._label_lines = lines
         self._label_warn = bool(self.renderer.fallback_label) or not_imaged
 
+    def _want_inset(self) -> None:
+        """Start computing the scored image of the frame shown (a worker) when the inset is on and stale."""
+        st = self.state
+        f = int(st.camera_frames[self.camera_name][st.current_index])
+        if not st.view.scored_inset or f < 0 or (self._inset is not None and self._inset[0] == f):
+            return
+        if self._inset_worker is not None and self._inset_worker.running:
+            return
+        got = {}
+        w = GeneratorWorker(self.renderer.scored_job(self.camera_name, st.current_index), self)
+        w.yielded.connect(lambda res: got.setdefault("img", res))
+        w.finished.connect(lambda _c: self._inset_done(got))
+        w.finished.connect(w.deleteLater)
+        self._inset_worker = w
+        w.start()
+
+    def _inset_done(self, got: dict) -> None:
+        self._inset_worker = None
+        res = got.get("img")
+        if res is not None and self._connected:
+            f, u8 = res
+            self._inset_buf = u8
+            H, W = u8.shape
+            self._inset = (f, QImage(u8.data, W, H, W, QImage.Format_Grayscale8))
+            self.viewport().update()
+            self._want_inset()          # the frame may have changed meanwhile
+
+    def frame_number(self, f: int):
+        """The number frame ``f`` (sequence index) carries in its file name (``frame_numbers = "names"``), else None."""
+        trial = self.state.trial
+        if f < 0 or trial is None or not hasattr(trial, "frame_numbers"):
+            return None
+        try:
+            nums = trial.frame_numbers(self.camera_name)
+        except Exception:  # noqa: BLE001 - a header never fails the view
+            return None
+        return None if nums is None or f >= len(nums) else int(nums[f])
+
     # ---------------------------------------------------------------- zoom / pan
     def fit(self) -> None:
         r = self.scene().sceneRect()
         if r.width() > 0 and self.viewport().width() > 10:
             self.fitInView(r, Qt.KeepAspectRatio)
             self._fitted = True
+            self._rescaled()
+
+    def _rescaled(self) -> None:
+        """The zoom changed: render again if the resolution to render at or the edge width changed."""
+        if self.last_image is not None and (abs(self.display_scale() - getattr(self, "_shown_scale", 1.0)) > 0.051
+                                            or self.state.view.overlay_mode == "edges"):
+            self.schedule()
 
     def resizeEvent(self, ev):
         super().resizeEvent(ev)
@@ -154,6 +302,7 @@ class RadiographView(QGraphicsView):
         f = 1.15 ** (ev.angleDelta().y() / 120.0)
         self.scale(f, f)
         self._fitted = False
+        self._rescaled()               # the resolution shown, and the edge lines' width on screen
 
     def mouseDoubleClickEvent(self, ev):
         self.fit()
@@ -164,7 +313,11 @@ class RadiographView(QGraphicsView):
         if ev.button() in (Qt.MiddleButton, Qt.RightButton):
             self._pan = ev.position() if hasattr(ev, "position") else QPointF(ev.pos())
             return
-        if ev.button() == Qt.LeftButton and self.state.bone_names and self.state.run_status.value == "idle":
+        if ev.button() == Qt.LeftButton and self.on_place is not None:
+            p = self.mapToScene(ev.pos())
+            self.on_place(self.camera_name, p.x() - 0.5, p.y() - 0.5)   # scene -> pixel-centre coordinates
+            return
+        if ev.button() == Qt.LeftButton and self.state.bone_names:
             p = self.mapToScene(ev.pos())
             self.begin_drag(p.x(), p.y(), rotate=bool(ev.modifiers() & Qt.ControlModifier))
             return
@@ -196,8 +349,8 @@ class RadiographView(QGraphicsView):
 
     # ---------------------------------------------------------------- drag (also used by tests)
     def _image_camera(self):
-        img = self.last_image
-        shape = img.shape[:2] if img is not None else None
+        """The camera of the scene's pixel grid (the radiograph's, whatever resolution is shown)."""
+        shape = getattr(self, "_native_shape", None)
         cam = self.state.cameras[self.camera_name]
         return self.renderer.camera_for(self.camera_name, shape) if shape else cam
 
@@ -243,6 +396,8 @@ class RadiographView(QGraphicsView):
         ev.ignore()  # key bindings are handled by the main window
 
     def drawForeground(self, painter: QPainter, rect) -> None:
+        self.paint_count += 1
+        self.last_paint_t = time.perf_counter()
         if not self._label_lines:
             return
         painter.save()
@@ -259,6 +414,20 @@ class RadiographView(QGraphicsView):
             warn = self._label_warn and k > 0
             painter.setPen(QColor(255, 110, 110) if warn else QColor(255, 255, 150))
             painter.drawText(8, 6 + fm.ascent() + k * h, t)
+        # the scored image, beside the radiograph (bottom right), when asked for
+        st = self.state
+        f_now = int(st.camera_frames[self.camera_name][st.current_index])
+        if st.view.scored_inset and self._inset is not None and self._inset[0] == f_now:
+            q = self._inset[1]
+            vw, vh = self.viewport().width(), self.viewport().height()
+            side = int(min(vw, vh) * 0.3)
+            k = side / max(q.width(), q.height(), 1)
+            w_, h_ = int(q.width() * k), int(q.height() * k)
+            x0, y0 = vw - w_ - 6, vh - h_ - 6
+            painter.drawImage(QRectF(x0, y0, w_, h_), q)
+            painter.setPen(QColor(255, 255, 150))
+            painter.drawRect(x0, y0, w_, h_)
+            painter.drawText(x0 + 4, y0 + fm.ascent() + 2, "scored")
         # bone colour legend
         x = 8
         y = 10 + h * (len(self._label_lines) + 1)

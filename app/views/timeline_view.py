@@ -29,6 +29,7 @@ STATUS_COLOURS = {
     InstantStatus.AUTOMATIC: QColor(60, 170, 80),
     InstantStatus.EDITED: QColor(60, 120, 230),
     InstantStatus.FLAGGED: QColor(220, 50, 50),
+    InstantStatus.INTERPOLATED: QColor(120, 110, 150),
 }
 
 
@@ -40,9 +41,11 @@ class TimelineBar(QWidget):
         self.state = state
         self.setMinimumHeight(46)
         self.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Fixed)
-        self.setToolTip("Timeline: grey untracked, green automatic, blue edited by hand, red flagged; "
+        self.setToolTip("Timeline: grey untracked, grey-violet interpolated, green automatic, blue edited by hand, "
+                        "red flagged; "
                         "yellow = keyframe; orange = automatic suspect (N / Shift+N jump to it); violet = low "
-                        "confidence (ambiguous optimum or large uncertainty); white line = score. "
+                        "confidence (ambiguous optimum or large uncertainty); lines = each bone's score, in its "
+                        "colour. "
                         "Click or drag to scrub.")
         for sig in self._signals():
             sig.connect(self._changed)
@@ -81,22 +84,23 @@ class TimelineBar(QWidget):
         for i in range(n):
             x = 4 + i * cw
             p.fillRect(QRectF(x, y0, max(cw - (1 if cw > 4 else 0), 1), hs), STATUS_COLOURS[InstantStatus(int(status[i]))])
-        # score line (0..1 over 2..22 px)
-        sc = st.instant_scores()
-        pen = QPen(QColor(240, 240, 240))
-        pen.setWidthF(1.5)
-        p.setPen(pen)
-        prev = None
-        for i in range(n):
-            if np.isfinite(sc[i]):
-                pt = QPointF(self._x(i), 22 - 20 * float(np.clip(sc[i], 0, 1)))
-                if prev is not None:
-                    p.drawLine(prev, pt)
+        # one score strip per bone (0..1 over 2..22 px), in the bone's colour
+        for b in st.bone_names:
+            sc = st.scores[b]
+            pen = QPen(QColor(*st.colours_rgb[b]))
+            pen.setWidthF(1.5)
+            p.setPen(pen)
+            prev = None
+            for i in range(n):
+                if np.isfinite(sc[i]):
+                    pt = QPointF(self._x(i), 22 - 20 * float(np.clip(sc[i], 0, 1)))
+                    if prev is not None:
+                        p.drawLine(prev, pt)
+                    else:
+                        p.drawPoint(pt)
+                    prev = pt
                 else:
-                    p.drawPoint(pt)
-                prev = pt
-            else:
-                prev = None
+                    prev = None
         # low confidence: violet bars across the bottom of the status cells
         p.setPen(Qt.NoPen)
         for k in np.flatnonzero(st.confidence_flags()):

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 from qtpy.QtCore import Qt
-from qtpy.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGridLayout,
-                            QHBoxLayout, QLabel, QProgressBar, QPushButton, QSlider, QVBoxLayout, QWidget)
+from qtpy.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGridLayout, QGroupBox,
+                            QHBoxLayout, QLabel, QListWidget, QListWidgetItem, QProgressBar, QPushButton, QSlider,
+                            QVBoxLayout, QWidget)
 
 from app.state import InstantStatus, RunStatus, SessionState
 from core.geometry.transforms import params_from_pose
@@ -25,10 +26,15 @@ def _disable(w, reason: str | None) -> None:
 class PosePanel(QWidget):
     """Active bone, nudge camera, joint mode, step sizes, pose readout."""
 
-    def __init__(self, state: SessionState, parent=None, *, joint_reason: str | None = None):
+    def __init__(self, state: SessionState, parent=None, *, joint_reason: str | None = None,
+                 typed_values=None, set_typed_values=None, on_error=None):
         super().__init__(parent)
         self.state = state
+        self._typed_values, self._set_typed_values = typed_values, set_typed_values
+        self._on_error = on_error or (lambda msg: None)
+        self._joint_reason = joint_reason
         lay = QVBoxLayout(self)
+        lay.setContentsMargins(4, 4, 4, 4)
         form = QFormLayout()
         self.bone = QComboBox()
         self.bone.addItems(state.bone_names)
@@ -70,10 +76,64 @@ class PosePanel(QWidget):
         btns.addWidget(self.key_btn)
         btns.addWidget(self.flag_btn)
         lay.addLayout(btns)
+        self.copy_btn = QPushButton("Copy pose")
+        self.copy_btn.setToolTip("Copy every bone's pose at this instant (Ctrl+C)")
+        self.copy_btn.clicked.connect(lambda: state.copy_poses())
+        self.paste_btn = QPushButton("Paste pose")
+        self.paste_btn.setToolTip("Set the copied poses at this instant (Ctrl+V; one undo step)")
+        self.paste_btn.clicked.connect(lambda: state.paste_poses())
+        btns2 = QHBoxLayout()
+        btns2.addWidget(self.copy_btn)
+        btns2.addWidget(self.paste_btn)
+        lay.addLayout(btns2)
+        # typed 6-DOF values (app.logic.pose_entry)
+        box = QGroupBox("Type a pose")
+        grid = QGridLayout(box)
+        grid.setContentsMargins(4, 4, 4, 4)
+        self.frame = QComboBox()
+        for c in state.camera_names:
+            self.frame.addItem(f"{c} frame (active bone)", c)
+        self.frame.addItem("joint coordinates (tibia)", "joint")
+        if joint_reason or not {"femur", "tibia"} <= set(state.bone_names):
+            item = self.frame.model().item(self.frame.count() - 1)
+            item.setEnabled(False)
+            item.setToolTip(joint_reason or "the trial needs a femur and a tibia")
+        self.frame.setToolTip("Camera frame: the bone centre in the camera's axes (x right, y down, z away "
+                              "from the source, mm) and x-y-z Euler angles of its rotation (deg). Joint: "
+                              "Grood–Suntay flexion, adduction, internal rotation (deg), anterior, proximal, "
+                              "medial (mm) of the tibia; the femur stays")
+        self.frame.currentIndexChanged.connect(lambda *_: self._fill_fields(force=True))
+        grid.addWidget(self.frame, 0, 0, 1, 4)
+        self.fields: list[QDoubleSpinBox] = []
+        self.field_labels: list[QLabel] = []
+        for k in range(6):
+            lab = QLabel()
+            sp = QDoubleSpinBox()
+            sp.setRange(-1e6, 1e6)
+            sp.setDecimals(3)
+            sp.setKeyboardTracking(False)
+            sp.setButtonSymbols(QDoubleSpinBox.NoButtons)
+            self.fields.append(sp)
+            self.field_labels.append(lab)
+            grid.addWidget(lab, 1 + k % 3, 2 * (k // 3))
+            grid.addWidget(sp, 1 + k % 3, 2 * (k // 3) + 1)
+        self.apply_btn = QPushButton("Apply")
+        self.apply_btn.setToolTip("Set the typed values at this instant (one undo step)")
+        self.apply_btn.clicked.connect(self.apply_typed)
+        grid.addWidget(self.apply_btn, 4, 0, 1, 4)
+        lay.addWidget(box)
         self.readout = QLabel()
         self.readout.setTextInteractionFlags(Qt.TextSelectableByMouse)
-        self.readout.setStyleSheet("font-family: monospace;")
+        self.readout.setStyleSheet("font-family: monospace; font-size: 8pt;")
+        self.readout.setWordWrap(True)
         lay.addWidget(self.readout)
+        lay.addWidget(QLabel("Suspect instants (click to go there; N / Shift+N):"))
+        self.suspects = QListWidget()
+        self.suspects.setMaximumHeight(110)
+        self.suspects.itemClicked.connect(lambda it: state.set_current(int(it.data(Qt.UserRole))))
+        lay.addWidget(self.suspects)
+        state.suspects_changed.connect(self._fill_suspects)
+        self._fill_suspects()
         lay.addStretch(1)
         for sig in (state.poses_changed, state.current_changed, state.active_changed, state.settings_changed,
                     state.keyframes_changed, state.status_changed, state.suspects_changed):
@@ -85,6 +145,15 @@ class PosePanel(QWidget):
                     self.state.settings_changed, self.state.keyframes_changed, self.state.status_changed,
                     self.state.suspects_changed):
             sig.disconnect(self.sync)
+        self.state.suspects_changed.disconnect(self._fill_suspects)
+
+    def _fill_suspects(self, *a):
+        """One line per suspect (instant, bone, reason), in instant order."""
+        self.suspects.clear()
+        for sus in self.state.suspects:
+            it = QListWidgetItem(f"{sus.index}: {sus.bone}: {sus.reason}")
+            it.setData(Qt.UserRole, int(sus.index))
+            self.suspects.addItem(it)
 
     def sync(self, *a):
         st = self.state
@@ -115,36 +184,124 @@ class PosePanel(QWidget):
                         f"  rv_deg{p[3]:8.2f} {p[4]:8.2f} {p[5]:8.2f}")
         rows += [f"suspect - {r}" for r in st.suspect_reasons(i)]
         self.readout.setText("\n".join(rows))
+        self._fill_fields()
+
+    def typed_frame(self) -> str:
+        return self.frame.currentData() or ""
+
+    def _fill_fields(self, force: bool = False):
+        """Show the current pose in the typed fields (not while the user is typing in one)."""
+        from app.logic.pose_entry import CAMERA_FIELDS, JOINT_FIELDS
+        frame = self.typed_frame()
+        names = JOINT_FIELDS if frame == "joint" else CAMERA_FIELDS
+        for lab, n in zip(self.field_labels, names):
+            lab.setText(n.replace("_deg", " °").replace("_mm", " mm").replace("internal_rotation", "int. rot."))
+        if self._typed_values is None or not frame:
+            return
+        if not force and any(f.hasFocus() for f in self.fields):
+            return
+        try:
+            vals = self._typed_values(self.state.active_bone, frame)
+        except Exception:  # noqa: BLE001 - e.g. no anatomical frames: the fields stay as they are
+            return
+        for f, v in zip(self.fields, vals):
+            f.blockSignals(True)
+            f.setValue(float(v))
+            f.blockSignals(False)
+
+    def typed(self) -> list[float]:
+        return [float(f.value()) for f in self.fields]
+
+    def set_typed(self, values) -> None:
+        for f, v in zip(self.fields, values):
+            f.setValue(float(v))
+
+    def apply_typed(self):
+        """Set the pose from the typed fields (Apply)."""
+        if self._set_typed_values is None:
+            return
+        try:
+            self._set_typed_values(self.state.active_bone, self.typed_frame(), self.typed())
+        except Exception as exc:  # noqa: BLE001 - one line in the status bar
+            self._on_error(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
 
 
 class DisplayPanel(QWidget):
-    """Overlay and image display settings."""
+    """Overlay settings and each view's display mapping (window/level, gamma, CLAHE).
 
-    def __init__(self, state: SessionState, parent=None):
+    The mapping is per camera (the view last clicked is the one edited), stored in the session and
+    display only: tracking scores the radiographs as stored unless the image filter shows the scored one.
+    """
+
+    def __init__(self, state: SessionState, parent=None, *, base_image=None):
         super().__init__(parent)
         self.state = state
+        self._base_image = base_image      # callable(camera) -> (H, W) [0, 1] image shown, for "Auto"
         form = QFormLayout(self)
+        form.setContentsMargins(4, 4, 4, 4)
         self.mode = QComboBox()
         self.mode.addItems(["blend", "edges", "off"])
         self.mode.setToolTip("Overlay: DRR blended in the bone colour, DRR edges only, or off (V cycles)")
         self.mode.currentTextChanged.connect(lambda m: state.update_view(overlay_mode=m))
         self.opacity = self._slider(0, 100, lambda v: state.update_view(overlay_opacity=v / 100.0))
-        self.contrast = self._slider(20, 400, lambda v: state.update_view(contrast=v / 100.0))
-        self.brightness = self._slider(-50, 50, lambda v: state.update_view(brightness=v / 100.0))
+        self.edge_width = QDoubleSpinBox()
+        self.edge_width.setRange(0.5, 10.0)
+        self.edge_width.setSingleStep(0.5)
+        self.edge_width.setSuffix(" px")
+        self.edge_width.setToolTip("Width of the edge overlay on screen, whatever the zoom")
+        self.edge_width.valueChanged.connect(lambda v: state.update_view(edge_width_px=float(v)))
         self.filter = QComboBox()
         self.filter.addItems(["raw", "similarity"])
         self.filter.setToolTip("'similarity' shows the image exactly as the similarity metric scores it")
         self.filter.currentTextChanged.connect(lambda f: state.update_view(image_filter=f))
+        self.inset = QCheckBox("scored image beside (inset)")
+        self.inset.setToolTip("Each view also shows, in its corner, the image the similarity scores")
+        self.inset.toggled.connect(lambda on: state.update_view(scored_inset=bool(on)))
+        self.camera = QComboBox()
+        self.camera.addItems(state.camera_names)
+        self.camera.setToolTip("The view whose display mapping the controls below change (click a view)")
+        self.camera.currentTextChanged.connect(lambda c: self.sync())
+        self.window = self._slider(2, 100, lambda v: self._set(window=v / 100.0))
+        self.window.setToolTip("Window: the range of stored values spread over black..white (%)")
+        self.level = self._slider(0, 100, lambda v: self._set(level=v / 100.0))
+        self.level.setToolTip("Level: the stored value shown mid-grey (%)")
+        self.gamma = self._slider(20, 300, lambda v: self._set(gamma=v / 100.0))
+        self.gamma.setToolTip("Gamma: < 1 brightens the dark bones, > 1 darkens")
+        self.clahe = QCheckBox("CLAHE (local contrast)")
+        self.clahe.setToolTip("OpenCV contrast-limited adaptive histogram equalisation, display only")
+        self.clahe.toggled.connect(lambda on: self._set(clahe=on))
+        btns = QHBoxLayout()
+        self.auto_btn = QPushButton("Auto")
+        self.auto_btn.setToolTip("Window/level over the knee: 1-99 % of the pixels that are neither saturated "
+                                 "nor black")
+        self.auto_btn.clicked.connect(self.auto)
+        self.reset_btn = QPushButton("Reset")
+        self.reset_btn.clicked.connect(lambda: self._set(window=1.0, level=0.5, gamma=1.0, clahe=False))
+        btns.addWidget(self.auto_btn)
+        btns.addWidget(self.reset_btn)
         form.addRow("Overlay", self.mode)
         form.addRow("Opacity", self.opacity)
-        form.addRow("Contrast", self.contrast)
-        form.addRow("Brightness", self.brightness)
+        form.addRow("Edge width", self.edge_width)
         form.addRow("Image filter", self.filter)
+        form.addRow(self.inset)
+        form.addRow("View", self.camera)
+        form.addRow("Window", self.window)
+        form.addRow("Level", self.level)
+        form.addRow("Gamma", self.gamma)
+        form.addRow(self.clahe)
+        form.addRow(btns)
         state.settings_changed.connect(self.sync)
+        state.active_changed.connect(self._follow_camera)
         self.sync()
 
     def detach(self):
         self.state.settings_changed.disconnect(self.sync)
+        self.state.active_changed.disconnect(self._follow_camera)
+
+    def _follow_camera(self, *a):
+        c = self.state.nudge_camera
+        if c and c != self.camera.currentText():
+            self.camera.setCurrentText(c)
 
     def _slider(self, lo, hi, cb):
         s = QSlider(Qt.Horizontal)
@@ -152,14 +309,45 @@ class DisplayPanel(QWidget):
         s.valueChanged.connect(cb)
         return s
 
+    def _set(self, **kw):
+        cam = self.camera.currentText()
+        if cam:
+            self.state.update_camera_display(cam, **kw)
+
+    def auto(self):
+        """Window/level from the current image of the selected view (:func:`app.overlay.auto_window`)."""
+        from app.overlay import auto_window
+        cam = self.camera.currentText()
+        img = self._base_image(cam) if (cam and self._base_image) else None
+        if img is not None:
+            win, lev = auto_window(img)
+            self._set(window=win, level=lev)
+
     def sync(self, *a):
         v = self.state.view
-        for w, val in ((self.opacity, int(round(v.overlay_opacity * 100))), (self.contrast, int(round(v.contrast * 100))),
-                       (self.brightness, int(round(v.brightness * 100)))):
+        cam = self.camera.currentText()
+        d = self.state.camera_display(cam) if cam else None
+        vals = [(self.opacity, int(round(v.overlay_opacity * 100)))]
+        if d is not None:
+            vals += [(self.window, int(round(d.window * 100))), (self.level, int(round(d.level * 100))),
+                     (self.gamma, int(round(d.gamma * 100)))]
+        for w, val in vals:
             if w.value() != val:
                 w.blockSignals(True)
                 w.setValue(val)
                 w.blockSignals(False)
+        if abs(self.edge_width.value() - float(v.edge_width_px)) > 1e-9:
+            self.edge_width.blockSignals(True)
+            self.edge_width.setValue(float(v.edge_width_px))
+            self.edge_width.blockSignals(False)
+        if self.inset.isChecked() != bool(v.scored_inset):
+            self.inset.blockSignals(True)
+            self.inset.setChecked(bool(v.scored_inset))
+            self.inset.blockSignals(False)
+        if d is not None and self.clahe.isChecked() != bool(d.clahe):
+            self.clahe.blockSignals(True)
+            self.clahe.setChecked(bool(d.clahe))
+            self.clahe.blockSignals(False)
         for w, val in ((self.mode, v.overlay_mode), (self.filter, v.image_filter)):
             if w.currentText() != val:
                 w.blockSignals(True)
@@ -204,12 +392,20 @@ class RegistrationPanel(QWidget):
         self.fwd_btn = QPushButton("Track forward ▶")
         self.fwd_btn.setToolTip("Track from this instant to the last (Ctrl+])")
         self.cancel_btn = QPushButton("Cancel")
-        self.cancel_btn.setToolTip("Stop after the instant being registered (Esc)")
+        self.cancel_btn.setToolTip("Stop the run within a fraction of a second (Esc); finished instants stay")
         self.cancel_btn.setEnabled(False)
+        self.dialog_btn = QPushButton("Track…")
+        self.dialog_btn.setToolTip("Range, direction, passes, suspects only (Ctrl+T)")
+        self.follow = QCheckBox("Follow the tracker")
+        self.follow.setToolTip("Show each instant as it is tracked (off: keep reviewing where you are)")
+        self.follow.setChecked(bool(state.view.follow_tracker))
+        self.follow.toggled.connect(lambda on: state.update_view(follow_tracker=bool(on)))
         grid.addWidget(self.optimise_btn, 0, 0, 1, 2)
         grid.addWidget(self.back_btn, 1, 0)
         grid.addWidget(self.fwd_btn, 1, 1)
-        grid.addWidget(self.cancel_btn, 2, 0, 1, 2)
+        grid.addWidget(self.dialog_btn, 2, 0)
+        grid.addWidget(self.cancel_btn, 2, 1)
+        grid.addWidget(self.follow, 3, 0, 1, 2)
         lay.addLayout(grid)
         self.progress = QProgressBar()
         self.progress.setRange(0, 1)
@@ -220,7 +416,7 @@ class RegistrationPanel(QWidget):
         lay.addWidget(self.message)
         lay.addStretch(1)
         self._run_reason = run_reason
-        for b in (self.optimise_btn, self.back_btn, self.fwd_btn):
+        for b in (self.optimise_btn, self.back_btn, self.fwd_btn, self.dialog_btn):
             _disable(b, run_reason)
         state.run_status_changed.connect(self.sync)
 
@@ -229,7 +425,7 @@ class RegistrationPanel(QWidget):
 
     def sync(self, status: RunStatus, message: str = ""):
         running = status != RunStatus.IDLE
-        for b in (self.optimise_btn, self.back_btn, self.fwd_btn):
+        for b in (self.optimise_btn, self.back_btn, self.fwd_btn, self.dialog_btn):
             b.setEnabled(not running and not self._run_reason)
         self.cancel_btn.setEnabled(status == RunStatus.RUNNING)
         self.message.setText(f"{status.value}: {message}" if message else status.value)

@@ -10,7 +10,7 @@ import traceback
 from collections.abc import Callable
 
 from qtpy.QtCore import Qt
-from qtpy.QtWidgets import QDockWidget, QGridLayout, QMainWindow, QWidget
+from qtpy.QtWidgets import QDockWidget, QGridLayout, QMainWindow, QScrollArea, QWidget
 
 from app.loading import Resources
 from app.logic import joint_reason, mbmbt_reason, run_reason
@@ -51,12 +51,20 @@ class TrialDocks:
         window.setCorner(Qt.BottomRightCorner, Qt.BottomDockWidgetArea)
         self.timeline = TimelineWidget(state)
         tl_dock = self._dock("Timeline", self.timeline, Qt.BottomDockWidgetArea, "timeline")
-        self.pose_panel = PosePanel(state, joint_reason=joint_reason(state, res))
-        self._dock("Pose", self.pose_panel, Qt.RightDockWidgetArea, "pose")
-        self.display_panel = DisplayPanel(state)
-        self._dock("Display", self.display_panel, Qt.RightDockWidgetArea, "display")
+        logic = getattr(window, "logic", None)
+        self.pose_panel = PosePanel(state, joint_reason=joint_reason(state, res),
+                                    typed_values=getattr(logic, "typed_values", None),
+                                    set_typed_values=getattr(logic, "set_typed_values", None), on_error=on_message)
+        d_pose = self._dock("Pose", self.pose_panel, Qt.RightDockWidgetArea, "pose", scroll=True)
+        self.display_panel = DisplayPanel(state, base_image=lambda cam: self.renderer.base_image(
+            cam, state.current_index))
+        d_disp = self._dock("Display", self.display_panel, Qt.RightDockWidgetArea, "display", scroll=True)
         self.reg_panel = RegistrationPanel(state, run_reason=run_reason(state), mbmbt_reason=mbmbt_reason(state))
-        self._dock("Registration", self.reg_panel, Qt.RightDockWidgetArea, "registration")
+        d_reg = self._dock("Registration", self.reg_panel, Qt.RightDockWidgetArea, "registration", scroll=True)
+        # tabs on the right: the window fits a 1366 x 768 screen (laptops, 1080p with a taskbar)
+        window.tabifyDockWidget(d_pose, d_disp)
+        window.tabifyDockWidget(d_disp, d_reg)
+        d_pose.raise_()
         self.scene_view = None
         if enable_3d:
             try:
@@ -65,6 +73,7 @@ class TrialDocks:
                 )
                 self.scene_view = SceneView(state, res)
                 self._dock("3D", self.scene_view, Qt.LeftDockWidgetArea, "scene3d")
+                window.resizeDocks([self._docks[-1]], [300], Qt.Horizontal)
             except Exception as exc:  # noqa: BLE001 - 3D is optional (no OpenGL)
                 traceback.print_exc()
                 on_message(f"3D view unavailable: {type(exc).__name__}: {exc}")
@@ -73,10 +82,19 @@ class TrialDocks:
         pd = self._dock("Kinematics and ligaments", self.plots, Qt.BottomDockWidgetArea, "plots")
         window.splitDockWidget(pd, tl_dock, Qt.Vertical)
 
-    def _dock(self, title: str, w: QWidget, area, name: str) -> QDockWidget:
+    def _dock(self, title: str, w: QWidget, area, name: str, *, scroll: bool = False) -> QDockWidget:
         d = QDockWidget(title, self.window)
         d.setObjectName(name)
-        d.setWidget(w)
+        if scroll:                 # a tall panel scrolls instead of forcing the window's minimum height
+            sa = QScrollArea()
+            sa.setWidgetResizable(True)
+            sa.setFrameShape(QScrollArea.NoFrame)
+            sa.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
+            sa.setWidget(w)
+            sa.setMinimumWidth(w.sizeHint().width() + 16)
+            d.setWidget(sa)
+        else:
+            d.setWidget(w)
         self.window.addDockWidget(area, d)
         self._docks.append(d)
         self._panels.append(w)

@@ -29,23 +29,38 @@ def read_mesh(path) -> trimesh.Trimesh:
     """Read a triangle mesh -> ``trimesh.Trimesh`` (vertices (V, 3) mm, faces (F, 3)).
 
     Raises InputError naming the file if it is missing, of an unsupported
-    type, unreadable, empty, or holds non-finite vertices.
+    type, unreadable, empty, holds non-finite vertices (checked before
+    trimesh's processing, which would drop them silently), or is degenerate
+    (fewer than 4 triangles, no area, or flat: a bone surface has extent in
+    all three axes).
     """
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{p}: is a folder, not a mesh file")
     if not p.is_file():
-        raise InputError(f"{p}: mesh file not found")
+        raise InputError(f"{p}: mesh file not found" if not p.is_symlink() else f"{p}: broken symbolic link")
     suf = p.suffix.lower()
     if suf not in MESH_SUFFIXES:
         raise InputError(f"{p}: unsupported mesh format {suf!r} (expected .stl, .ply or .obj)")
     try:
-        mesh = trimesh.load(str(p), file_type=suf[1:], force="mesh", process=True)
+        raw = trimesh.load(str(p), file_type=suf[1:], force="mesh", process=False)
     except Exception as exc:
         msg = str(exc).strip().splitlines()
         raise InputError(f"{p}: unreadable mesh ({msg[0] if msg else type(exc).__name__})") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+    if not isinstance(raw, trimesh.Trimesh) or len(raw.faces) == 0 or len(raw.vertices) == 0:
         raise InputError(f"{p}: mesh is empty (no triangles)")
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise InputError(f"{p}: mesh has non-finite vertex coordinates")
+    v = np.asarray(raw.vertices, float)
+    if not np.all(np.isfinite(v)):
+        bad = int(np.sum(~np.all(np.isfinite(v), axis=1)))
+        raise InputError(f"{p}: mesh has {bad} vertex(es) with non-finite coordinates")
+    mesh = trimesh.Trimesh(raw.vertices, raw.faces, process=True)
+    if len(mesh.faces) < 4:
+        raise InputError(f"{p}: degenerate mesh ({len(mesh.faces)} triangle(s); a bone surface needs many)")
+    ext = np.ptp(np.asarray(mesh.vertices, float), axis=0)
+    if not float(mesh.area) > 0 or np.min(ext) <= 1e-6 * max(float(np.max(ext)), 1e-12):
+        raise InputError(f"{p}: degenerate mesh (flat or no area: extent {', '.join(f'{e:.3g}' for e in ext)} mm)")
+    if np.max(ext) > 5000.0:
+        raise InputError(f"{p}: mesh is {np.max(ext):.3g} mm across: not a bone in mm")
     return mesh
 
 

@@ -51,7 +51,15 @@ def frame_number_from_name(name: str) -> int | None:
 
 
 def _to_unit_gray(img: np.ndarray, path) -> np.ndarray:
-    """uint8/uint16/float image (H, W[, C]) -> (H, W) float32 in [0, 1]."""
+    """uint8/uint16/float image (H, W[, C]) -> (H, W) float32 in [0, 1].
+
+    Integer images are divided by their type's maximum. Float images already
+    in [0, 1] are kept; other float ranges (e.g. raw detector values 0..4000)
+    are mapped linearly from [min, max] to [0, 1] (never clipped: the
+    similarity is unaffected by a linear change of intensity). A frame with a
+    NaN or infinite pixel is an InputError naming the file (a blank frame is
+    for the run to check: :func:`core.io.trial.check_for_run`).
+    """
     a = np.asarray(img)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
@@ -67,13 +75,21 @@ def _to_unit_gray(img: np.ndarray, path) -> np.ndarray:
         s = 1.0
     else:
         raise InputError(f"{path}: unsupported pixel type {a.dtype} (expected 8- or 16-bit)")
-    a = a.astype(np.float32) / np.float32(s)
+    with np.errstate(over="ignore", invalid="ignore"):     # float64 beyond float32: inf, refused below
+        a = a.astype(np.float32) / np.float32(s)
     if a.ndim == 3:
         if a.shape[2] not in (3, 4):
             raise InputError(f"{path}: unsupported image with {a.shape[2]} channels")
         a = a[:, :, :3] @ np.array([0.299, 0.587, 0.114], dtype=np.float32)  # RGB order
     if a.ndim != 2:
         raise InputError(f"{path}: expected a 2-D image, got shape {a.shape}")
+    if a.size == 0:
+        raise InputError(f"{path}: empty image (0 pixels)")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{path}: image has {int(np.sum(~np.isfinite(a)))} NaN or infinite pixel(s)")
+    lo, hi = float(a.min()), float(a.max())
+    if (lo < 0.0 or hi > 1.0) and hi > lo:          # float data in another range: linear, not clipped
+        a = ((a - np.float32(lo)) / np.float32(hi - lo)).astype(np.float32)
     return np.clip(a, 0.0, 1.0, out=a)
 
 

@@ -37,21 +37,38 @@ from core.errors import InputError
 from core.io.atomic import atomic_write_text
 from core.io.volumes import tiff_T_model_from_voxel
 
-__all__ = ["read_tra", "write_tra", "keyframe_indices", "autoscoper_T_volume_from_voxel",
+__all__ = ["MAX_TRANSLATION_MM", "read_tra", "write_tra", "keyframe_indices", "autoscoper_T_volume_from_voxel",
            "T_model_from_autoscoper", "autoscoper_from_kneetrack", "kneetrack_from_autoscoper", "apply_frame"]
 
 
-def read_tra(path, *, column_major: bool = False, n_instants: int | None = None) -> np.ndarray:
+#: A pose whose translation exceeds this (mm) is not a pose of a bone in a lab (10 m).
+MAX_TRANSLATION_MM = 1.0e4
+
+
+def read_tra(path, *, column_major: bool = False, n_instants: int | None = None, exact: bool = False) -> np.ndarray:
     """Read a .tra file -> (N, 4, 4) float64 poses, NaN where an instant has none.
 
-    ``n_instants``: pad with NaN to this many lines (an initial-guess file may
-    be shorter than the timeline); longer files are an error.
+    Every filled line must be a proper rigid transform: finite, rotation
+    orthonormal with determinant +1 (a mirror is not a pose), last row
+    ``0,0,0,1``, translation within :data:`MAX_TRANSLATION_MM`.
+
+    ``n_instants``: the timeline's length; a longer file is an error. A shorter
+    one is padded with NaN lines (an initial-guess file may stop after its
+    last keyframe), unless ``exact`` (tracked or exported poses: one line per
+    instant, so a file cut short is an error).
     """
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{p}: is a folder, not a pose file")
     if not p.is_file():
-        raise InputError(f"{p}: pose file not found")
+        raise InputError(f"{p}: pose file not found" if not p.is_symlink() else f"{p}: broken symbolic link")
     rows = []
-    text_lines = p.read_text(encoding="utf-8-sig").splitlines()
+    try:
+        text_lines = p.read_text(encoding="utf-8-sig").splitlines()
+    except UnicodeDecodeError:
+        raise InputError(f"{p}: not a text pose file (not UTF-8)") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the pose file ({exc.strerror or exc})") from None
     while text_lines and not text_lines[-1].strip():
         text_lines.pop()  # trailing blank lines are harmless
     for lineno, line in enumerate(text_lines, 1):
@@ -72,17 +89,27 @@ def read_tra(path, *, column_major: bool = False, n_instants: int | None = None)
             rows.append(np.full((4, 4), np.nan))
             continue
         if not np.all(np.isfinite(M)):
-            raise InputError(f"{p}:{lineno}: partly missing pose (some but not all values NaN)")
+            raise InputError(f"{p}:{lineno}: partly missing pose (some values NaN or infinite)")
         R = M[:3, :3]
         if not np.allclose(M[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R.T @ R, np.eye(3), atol=1e-3):
             hint = "" if column_major else " (column-major file? use the column-major option)"
             raise InputError(f"{p}:{lineno}: not a rigid transform{hint}")
+        if np.linalg.det(R) < 0:
+            raise InputError(f"{p}:{lineno}: rotation has determinant -1 (a mirror, not a rigid pose)")
+        if np.linalg.norm(M[:3, 3]) > MAX_TRANSLATION_MM:
+            raise InputError(f"{p}:{lineno}: translation {np.linalg.norm(M[:3, 3]):.3g} mm is not a plausible "
+                             f"pose (more than {MAX_TRANSLATION_MM:g} mm from the origin)")
         rows.append(M)
+    if not rows:
+        raise InputError(f"{p}: empty pose file (no line)")
     out = np.array(rows).reshape(-1, 4, 4)
     if n_instants is not None:
         if len(out) > n_instants:
             raise InputError(f"{p}: {len(out)} lines but the timeline has {n_instants} instants")
         if len(out) < n_instants:
+            if exact:
+                raise InputError(f"{p}: {len(out)} lines but the timeline has {n_instants} instants "
+                                 f"(one line per instant; 16 NaN for an instant without a pose)")
             out = np.concatenate([out, np.full((n_instants - len(out), 4, 4), np.nan)])
     return out
 

@@ -32,6 +32,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -364,6 +365,20 @@ def _read_bone(d: dict, i: int, root: Path, p: Path, seen: set) -> BoneSpec:
     return spec
 
 
+def _missing(p: Path, what: str) -> str:
+    """Why ``p`` is not a readable file: a folder, a broken link, a link loop, or absent."""
+    if p.is_dir():
+        return f"{p}: is a folder, not a {what}"
+    if p.is_symlink():
+        try:
+            p.resolve(strict=True)
+        except RuntimeError:
+            return f"{p}: symbolic link loop"
+        except OSError:
+            return f"{p}: broken symbolic link"
+    return f"{p}: {what} not found"
+
+
 def is_cfg_path(path) -> bool:
     """True for an Autoscoper ``.cfg`` or a ``NAME.kneetrack.toml`` sidecar (see :func:`load_trial`)."""
     n = Path(path).name.lower()
@@ -400,18 +415,25 @@ def load_trial(path, *, cfg_options: dict | None = None) -> Trial:
     if cfg_options:
         raise InputError(f"{p}: Autoscoper cfg options ({', '.join(sorted(cfg_options))}) apply to a .cfg "
                          f"trial only, not to a trial.toml")
+    if p.is_dir() and p.suffix.lower() == ".toml":
+        raise InputError(f"{p}: is a folder, not a trial file")
     if p.is_dir():
         p = p / "trial.toml"
     if not p.is_file():
-        raise InputError(f"{p}: trial file not found")
-    p = p.resolve()
+        raise InputError(_missing(p, "trial file"))
+    try:
+        p = p.resolve()
+    except (OSError, RuntimeError):
+        raise InputError(f"{p}: symbolic link loop") from None
     root = p.parent
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+        doc = tomllib.loads(p.read_text(encoding="utf-8-sig"))   # a UTF-8 BOM is harmless, as elsewhere
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{p}: not valid TOML ({exc})") from None
     except UnicodeDecodeError:
         raise InputError(f"{p}: not a UTF-8 text file") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the trial file ({exc.strerror or exc})") from None
     return _trial_from_doc(doc, root, p)
 
 
@@ -611,16 +633,66 @@ def problems(trial: Trial) -> list[str]:
     return out
 
 
+def _frame_name(seq, i: int) -> str:
+    files = getattr(seq, "files", None) or getattr(seq, "paths", None)
+    try:
+        return str(files[i])
+    except (TypeError, IndexError, KeyError):
+        return str(getattr(seq, "path", "radiographs"))
+
+
+def check_for_run(trial: Trial, bones: Sequence[str] | None = None) -> None:
+    """What a tracking run needs, checked before any work; InputError (one line) naming the file.
+
+    For each bone (default: all): the volume loads and holds bone-like values
+    (some voxel of 300 HU or more), the mesh loads (or can be made) and lies
+    inside its volume's box (at most 10 % of its vertices more than 5 mm
+    outside: a mesh in another frame, or another bone's mesh, gives
+    kinematics that mean nothing); for each camera the first and last frames
+    read as images with some contrast.
+    """
+    names = list(bones) if bones else trial.bone_names
+    for c in trial.cameras:
+        seq = trial.frames(c.name)
+        for i in sorted({0, len(seq) - 1}):
+            img = seq[i]                 # raises InputError naming the frame file when unreadable
+            if float(img.max()) == float(img.min()):
+                raise InputError(f"{_frame_name(seq, i)}: blank radiograph (every pixel {float(img.min()):g}) "
+                                 f"in camera {c.name}, frame {i}")
+    for name in names:
+        b = trial.bone(name)
+        vol = trial.load_volume(name)
+        vmax = float(vol.voxels_hu.max())
+        if not vmax >= 300:
+            raise InputError(f"{b.volume_path}: no bone-like values (maximum {vmax:.0f} < 300 HU): not a bone CT "
+                             f"in HU (give rescale_slope / rescale_intercept)")
+        mesh = trial.load_mesh(name)
+        pts = np.asarray(mesh.vertices, float)
+        ijk = vol.model_to_voxel(pts)
+        sp = np.linalg.norm(np.asarray(vol.T_model_from_voxel, float)[:3, :3], axis=0)
+        pad = 5.0 / sp                                   # 5 mm in voxels, per axis
+        outside = np.any((ijk < -0.5 - pad) | (ijk > np.array(vol.shape, float) - 0.5 + pad), axis=1)
+        if outside.mean() > 0.10:
+            what = b.mesh_path if b.mesh_path is not None else f"bone {name}'s mesh"
+            centre_mm = vol.T_model_from_voxel[:3, :3] @ ((np.array(vol.shape, float) - 1) / 2) \
+                + vol.T_model_from_voxel[:3, 3]
+            dist = float(np.linalg.norm(pts.mean(axis=0) - centre_mm))
+            raise InputError(f"{what}: {100 * outside.mean():.0f} % of the mesh lies outside its volume "
+                             f"{b.volume_path.name} (centres {dist:.0f} mm apart): another bone's mesh, or a "
+                             f"mesh in another frame")
+
+
 # --- pose files of a trial's bones ------------------------------------------------
 
 def read_trial_tra(trial: Trial, bone_name: str, path, *, n_instants: int | None = None,
-                   column_major: bool = False) -> np.ndarray:
+                   column_major: bool = False, exact: bool = False) -> np.ndarray:
     """A pose file of ``bone_name`` -> (N, 4, 4) ``T_world_from_model`` (NaN = no pose).
 
     :func:`core.io.tra.read_tra`, then the bone's pose-file frame converted into
     its model frame (Autoscoper's volume frame for ``autoscoper_frame`` bones).
     """
-    return trial.poses_from_tra(bone_name, read_tra(path, n_instants=n_instants, column_major=column_major))
+    return trial.poses_from_tra(bone_name, read_tra(path, n_instants=n_instants, column_major=column_major,
+                                                   exact=exact))
 
 
 def write_trial_tra(trial: Trial, bone_name: str, path, poses: np.ndarray, *, overwrite: bool = False) -> None:

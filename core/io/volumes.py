@@ -244,6 +244,26 @@ def _read_any(p: Path, voxel_size_mm):
     return _read_tiff(p, voxel_size_mm)
 
 
+#: Plausible CT grids: at least this many voxels along each axis, voxels of this size (mm).
+MIN_VOXELS_PER_AXIS = 2
+VOXEL_MM_RANGE = (0.01, 10.0)
+
+
+def _check_plausible(p: Path, data: np.ndarray, A: np.ndarray) -> None:
+    """A bone's CT: 3-D with some extent along every axis, voxel sizes of a CT (mm).
+
+    (Whether it holds bone-like HU is for the run to check: :func:`core.io.trial.check_for_run`;
+    ``kneetrack info`` lists it as a problem.)"""
+    if data.ndim != 3 or min(data.shape) < MIN_VOXELS_PER_AXIS:
+        raise InputError(f"{p}: volume of {'x'.join(map(str, data.shape))} voxels is too small for a bone "
+                         f"(at least {MIN_VOXELS_PER_AXIS} along each axis)")
+    sp = np.linalg.norm(np.asarray(A, float)[:3, :3], axis=0)
+    lo, hi = VOXEL_MM_RANGE
+    if np.any(sp < lo) or np.any(sp > hi):
+        raise InputError(f"{p}: voxel size {', '.join(f'{v:.4g}' for v in sp)} mm is not a CT's "
+                         f"({lo:g}..{hi:g} mm; units in m or a missing spacing?)")
+
+
 def read_volume(path, *, voxel_size_mm=None, mask_path=None, rescale_slope: float = 1.0,
                 rescale_intercept: float = 0.0, offset_mm=None, flip=None) -> Volume:
     """Read a CT volume (format from the name; a folder is a DICOM series).
@@ -313,6 +333,7 @@ def read_volume(path, *, voxel_size_mm=None, mask_path=None, rescale_slope: floa
                              f"{[round(float(s), 6) for s in sp]}")
     if not np.all(np.isfinite(data)):
         raise InputError(f"{p}: volume contains NaN or infinite values")
+    _check_plausible(p, data, A)
     mask = None
     if mask_path is not None:
         mp = Path(mask_path)

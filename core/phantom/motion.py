@@ -30,6 +30,10 @@ Profiles (``s`` = normalised time 0..1, ``w = (1 - cos 2 pi s) / 2``):
   flexion/70; medial = 0.5 mm x sin(2 pi s).
 * ``'lunge'``: flexion 0 -> 95 -> 0 deg, 1.3 x the Walker rotation, anterior up to
   7 mm, larger adduction.
+* ``'hop'``: two hops, flexion 0 -> 80 -> 0 deg twice (``80 (1 - cos 4 pi s) / 2``):
+  peak angular speed 2.3 x the flexion profile's (160 pi vs 70 pi deg per trial
+  duration), 1.1 x the Walker rotation, anterior up to 5 mm (interleaved
+  phantoms: fast enough that the 1/60 s between the two cameras matters).
 
 ``joint_offset`` adds a constant to every component (a knee built from real
 meshes starts from the meshes' own relative pose, not from zero).
@@ -52,7 +56,7 @@ __all__ = ["WALKER_FLEXION_DEG", "WALKER_ROTATION_DEG", "walker_internal_rotatio
 
 WALKER_FLEXION_DEG = np.array([0.0, 20.0, 40.0, 60.0, 80.0, 100.0])
 WALKER_ROTATION_DEG = np.array([0.0, 6.3, 10.5, 13.2, 14.6, 15.0])
-MOTIONS = ("flexion", "lunge")
+MOTIONS = ("flexion", "lunge", "hop")
 _M = np.diag([1.0, 1.0, -1.0])
 
 
@@ -160,13 +164,23 @@ def _profile(profile: str, s: np.ndarray, neutral_proximal_mm: float) -> np.ndar
         add = 3.0 * np.sin(np.pi * s) * w
         prox = neutral_proximal_mm - 1.0 * flex / 95.0
         med = 1.0 * np.sin(2.0 * np.pi * s)
+    elif profile == "hop":
+        # two hops: 0 -> 80 -> 0 deg twice, ~2.3x the flexion profile's peak angular speed
+        w2 = 0.5 * (1.0 - np.cos(4.0 * np.pi * s))
+        flex = 80.0 * w2
+        rot = 1.1 * walker_internal_rotation_deg(flex)
+        ant = 5.0 * flex / 80.0
+        add = 2.0 * np.sin(2.0 * np.pi * s) * w2
+        prox = neutral_proximal_mm - 0.8 * flex / 80.0
+        med = 0.8 * np.sin(4.0 * np.pi * s)
     else:
         raise ValueError(f"motion must be one of {MOTIONS}, got {profile!r}")
     return np.column_stack([flex, add, rot, ant, prox, med])
 
 
 def make_motion(times_s, *, profile: str = "flexion", side: str = "right",
-                neutral_proximal_mm: float = -24.5, seed: int = 0, joint_offset=None) -> Motion:
+                neutral_proximal_mm: float = -24.5, seed: int = 0, joint_offset=None,
+                fraction: float = 1.0) -> Motion:
     """Planted motion at the given instants.
 
     Parameters
@@ -181,6 +195,8 @@ def make_motion(times_s, *, profile: str = "flexion", side: str = "right",
         added to every instant: a start pose other than the neutral one, e.g. a
         real knee's relative pose in its CT (its proximal value is usually 0,
         ``neutral_proximal_mm`` carrying that one).
+    fraction : the instants span this fraction of the profile from its start (1 = all of it;
+        0.25 = a quarter: slower motion per instant, e.g. for small tests with few frames).
 
     Returns
     -------
@@ -189,6 +205,7 @@ def make_motion(times_s, *, profile: str = "flexion", side: str = "right",
     t = np.asarray(times_s, float).reshape(-1)
     span = float(t.max() - t.min()) if len(t) > 1 else 1.0
     s = (t - t.min()) / span if span > 0 else np.zeros_like(t)
+    s = s * float(fraction)
     joint = _profile(profile, s, neutral_proximal_mm)
     if joint_offset is not None:
         joint = joint + np.asarray(joint_offset, float).reshape(1, 6)

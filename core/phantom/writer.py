@@ -218,7 +218,7 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
                   ct_frame: bool = True, contact: str = "prescribed", progress=None,
                   bones_dir=None, bones: dict | None = None, bones_units: str = "auto",
                   ct_options: dict | None = None, realism: float | None = None,
-                  **xray_options) -> PhantomResult:
+                  motion_fraction: float = 1.0, **xray_options) -> PhantomResult:
     """Generate and write a phantom trial (layout: module docstring).
 
     Parameters
@@ -229,7 +229,9 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     seed : seeds texture, world motion, noise and the initial-guess offsets.
     image_size_px : W = H of every camera.
     shape : knee shape (default :class:`KneeShape`).
-    motion : 'flexion' | 'lunge'.
+    motion : 'flexion' | 'lunge' | 'hop'.
+    motion_fraction : the trial spans this fraction of the motion profile (1 = all of it;
+        :func:`core.phantom.motion.make_motion` ``fraction``).
     contact : 'prescribed' (all six joint components as the profile says; the
         condyles may float above or sink into the plateaus) or 'seated'
         (proximal translation and adduction solved per instant so that both
@@ -309,7 +311,8 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
     tl = build_timeline([(c.name, n_frames, setup.frame_rate_hz[i], setup.first_frame_time_s[i])
                          for i, c in enumerate(setup.cameras)])
     mot = make_motion(tl.times_s, profile=motion, side=side,
-                      neutral_proximal_mm=neutral, seed=int(rng.integers(2 ** 31)), joint_offset=offset)
+                      neutral_proximal_mm=neutral, seed=int(rng.integers(2 ** 31)), joint_offset=offset,
+                      fraction=motion_fraction)
     patella = from_meshes and "patella" in knee.volumes
     if contact == "seated":
         say("seating the condyles")

@@ -41,7 +41,7 @@ from typing import Any, Callable
 
 from core.errors import InputError
 
-__all__ = ["HelperProcess", "HelperError", "numba_threads"]
+__all__ = ["HelperProcess", "PoolHelper", "HelperError", "numba_threads"]
 
 _ROOT = Path(__file__).resolve().parent.parent
 
@@ -72,7 +72,16 @@ class numba_threads:
 
 
 class HelperProcess:
-    """A helper process (one numba thread) running tasks sent by this process."""
+    """A helper process (one numba thread) running tasks sent by this process.
+
+    ``KNEETRACK_HELPER=pool`` in the environment makes ``HelperProcess()`` a :class:`PoolHelper`
+    (the same interface on :mod:`concurrent.futures`), for comparing the two.
+    """
+
+    def __new__(cls, threads: int = 1):
+        if cls is HelperProcess and os.environ.get("KNEETRACK_HELPER") == "pool":
+            return PoolHelper(threads)
+        return super().__new__(cls)
 
     def __init__(self, threads: int = 1):
         env = dict(os.environ)
@@ -193,6 +202,140 @@ class HelperProcess:
     def __exit__(self, etype, exc, tb) -> bool:
         self.close(kill=etype is not None)
         return False
+
+
+class PoolHelper:
+    """:class:`HelperProcess`'s interface on a one-process :class:`concurrent.futures.ProcessPoolExecutor`.
+
+    The pool's process is started with multiprocessing's ``spawn`` method, which imports the
+    main script of this process again in the child (as ``__mp_main__``: a script without an
+    ``if __name__ == "__main__"`` guard runs again there); items travel on a multiprocessing
+    queue, results and errors on the futures. Kept for the comparison of the README
+    (*Helper process*): the default is :class:`HelperProcess`.
+    """
+
+    def __init__(self, threads: int = 1):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        ctx = multiprocessing.get_context("spawn")
+        self._items = ctx.Queue()
+        keys = ("NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_pool_init,
+                                         initargs=(self._items, int(threads)))
+        old = {k: os.environ.get(k) for k in keys}
+        os.environ.update({"NUMBA_NUM_THREADS": str(int(threads)), "OPENBLAS_NUM_THREADS": "1",
+                           "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
+        try:
+            self._futures = [self._pool.submit(_pool_noop)]      # starts the process with this environment
+        finally:
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        self._futures = []
+        self._received: dict[int, int] = {}
+
+    def submit(self, task: str, **kwargs) -> int:
+        from concurrent.futures.process import BrokenProcessPool
+        k = len(self._futures)
+        try:
+            self._futures.append(self._pool.submit(_pool_run, k, task, kwargs))
+        except (BrokenProcessPool, RuntimeError) as exc:
+            raise HelperError(f"helper process ended ({exc})") from None
+        self._received[k] = 0
+        return k
+
+    def pump(self, on_item: Callable[[Any], None] | None = None, timeout_s: float = 0.0) -> None:
+        block = timeout_s > 0
+        while True:
+            try:
+                k, item = self._items.get(timeout=timeout_s) if block else self._items.get_nowait()
+            except queue.Empty:
+                return
+            block = False
+            self._received[k] += 1
+            if on_item is not None:
+                on_item(item)
+
+    def _finished(self, task_id: int) -> bool:
+        f = self._futures[task_id]
+        if not f.done():
+            return False
+        if f.exception() is not None:
+            return True
+        return self._received[task_id] >= f.result()[0]
+
+    def done(self, task_id: int) -> bool:
+        return self._finished(task_id)
+
+    def wait(self, task_id: int | None = None, on_item: Callable[[Any], None] | None = None):
+        from concurrent.futures.process import BrokenProcessPool
+        if task_id is None:
+            task_id = len(self._futures) - 1
+        if not 0 <= task_id < len(self._futures):
+            raise HelperError(f"wait: no task {task_id}")
+        while not self._finished(task_id):
+            self.pump(on_item, timeout_s=0.05)
+        f = self._futures[task_id]
+        exc = f.exception()
+        if exc is None:
+            return f.result()[1]
+        if isinstance(exc, InputError):
+            raise InputError(str(exc))
+        if isinstance(exc, BrokenProcessPool):
+            raise HelperError(f"helper process ended unexpectedly ({exc})")
+        raise HelperError(f"helper process: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+
+    def close(self, kill: bool = False) -> None:
+        """Stop the pool (killing its process with ``kill``) without waiting: a thread reaps it."""
+        if kill:
+            for p in list(getattr(self._pool, "_processes", {}).values()):
+                p.kill()
+        pool, items = self._pool, self._items      # the queue lives until the child has gone
+        pool.shutdown(wait=False, cancel_futures=True)   # the child is told to exit now (and joined at exit)
+
+        def reap():
+            pool.shutdown(wait=True)
+            items.close()
+        threading.Thread(target=reap, name="kneetrack-pool-reaper", daemon=True).start()
+
+    def __enter__(self) -> "PoolHelper":
+        return self
+
+    def __exit__(self, etype, exc, tb) -> bool:
+        self.close(kill=etype is not None)
+        return False
+
+
+_pool_state: dict = {}
+_pool_queue = None
+
+
+def _pool_init(items, threads: int) -> None:
+    import signal
+    global _pool_queue
+    _pool_queue = items
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from core.threads import limit_blas_threads
+    limit_blas_threads()
+
+
+def _pool_noop() -> None:
+    return None
+
+
+def _pool_run(task_id: int, task: str, kwargs: dict):
+    n = 0
+
+    def emit(item) -> None:
+        nonlocal n
+        _pool_queue.put((task_id, item))
+        n += 1
+
+    mod, _, fn = task.partition(":")
+    result = getattr(importlib.import_module(mod), fn)(_pool_state, emit, **kwargs)
+    return n, result
 
 
 # --- helper-process side ----------------------------------------------------------

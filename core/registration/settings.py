@@ -17,13 +17,14 @@ import numpy as np
 
 from core.errors import InputError
 
-__all__ = ["REFERENCE_SIZE_PX", "LEVEL_OPTIMIZERS", "LevelConfig", "TrackingConfig", "MbmbtConfig"]
+__all__ = ["REFERENCE_SIZE_PX", "LEVEL_OPTIMIZERS", "LevelConfig", "TrackingConfig", "MbmbtConfig", "AimtConfig"]
 
 #: Image size (px) for which the configured pyramid scales hold.
 REFERENCE_SIZE_PX = 512
 
 #: Optimisers a stage can run (registry: :data:`core.registration.stages.STAGES`).
-LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt", "roll")
+LEVEL_OPTIMIZERS = ("cmaes", "ga", "powell", "nelder-mead", "bobyqa", "lm", "scan", "ray", "tilt", "roll",
+                    "ray_starts")
 
 
 def _f(default, **meta):
@@ -43,7 +44,7 @@ class LevelConfig:
         Gauss-Newton on the gradient-correlation residual, forward-difference
         Jacobian with steps of about half a pixel of this level: few
         evaluations, local; GC only) | 'scan' | 'ray' (see ``scan_mm``) |
-        'tilt' (see ``scan_deg``) | 'roll' (see ``scan_deg``).
+        'tilt' (see ``scan_deg``) | 'roll' (see ``scan_deg``) | 'ray_starts' (see ``scan_mm``).
     max_evals : evaluation budget of this stage (None = optimiser default).
     box_frac : search half-width as a fraction of the configured search box.
     drr_method : 'splat' | 'raymarch'.
@@ -55,7 +56,8 @@ class LevelConfig:
         each candidate by 'lm' (``max_evals`` per candidate) and keeps the best
         similarity; 'ray' scores them as they are (other DOF fixed, no budget)
         and moves the bone to the vertex of a parabola through the best
-        samples.
+        samples; 'ray_starts' runs CMA-ES (``max_evals`` per start, this
+        ``box_frac``) from each and keeps the best similarity.
     scan_deg, scan_step_deg : optimizer 'tilt': rotations every
         ``scan_step_deg`` within +/- ``scan_deg`` about the camera's vertical,
         then horizontal image axis through the bone's centre (the two
@@ -322,3 +324,56 @@ class MbmbtConfig:
         return -half, half
 
 
+@dataclass(frozen=True)
+class AimtConfig:
+    """Parameters of AIMT, interleaved biplane tracking: the ``[aimt]`` table (:mod:`core.registration.aimt`).
+
+    Stage 1 (:mod:`core.registration.template_motion`): ``particles``, ``pf_iterations``,
+    ``pf_sigma_px`` / ``pf_sigma_deg`` / ``pf_sigma_log_scale`` (initial spreads about the
+    constant-velocity 2D motion), ``pf_scale`` (estimate the 2D scale), ``pf_patch_px`` (template
+    resampled to at most this many px), ``pf_min_score`` (a view whose template NCC is below this is
+    left out of the back-projection), ``prior_weight`` (px of residual per mm / deg of departure
+    from the constant-velocity pose, for what the two views' similarities do not fix).
+
+    Stage 2 (:mod:`core.registration.frame_interpolation`): ``flow_method`` ('dis' | 'farneback'),
+    ``dis_preset``, ``fb_sigma_px`` (forward-backward error at which a warp's visibility is 1/e),
+    ``reliability_min`` (the interpolated view is scored only where its reliability is at least this),
+    ``ends`` ('extrapolate': before a camera's first / after its last frame its image is extrapolated
+    from its two nearest frames; 'single': such instants are registered on the real view alone).
+
+    Stage 3: ``levels``, the stages of the biplane registration on the pseudo-synchronous pair at
+    every instant between keyframes (empty = ``tracking.multi_view_levels``). Default: local
+    Gauss-Newton at 1/2 resolution, a 'roll' profile about the bone's long axis (+/- 4 deg, its two
+    best peaks refined by Gauss-Newton; without it the tibia drifted about its axis by up to 1 deg
+    over 10 instants on the phantom), then ray-marched Gauss-Newton at full resolution.
+
+    ``processes``: 2 tracks half of the bones in a helper process (same poses as 1).
+    ``save_interpolated_dir``: a folder to write each synthesised image into (PNG, ``--save-interpolated``;
+    "" = none).
+    """
+
+    particles: int = _f(150, min=8)
+    pf_iterations: int = _f(5, min=1)
+    pf_sigma_px: float = _f(2.0, gt=0.0)
+    pf_sigma_deg: float = _f(2.0, min=0.0)
+    pf_sigma_log_scale: float = _f(0.01, min=0.0)
+    pf_scale: bool = _f(True)
+    pf_patch_px: int = _f(40, min=8)
+    pf_min_score: float = _f(0.5, min=-1.0, max=1.0)
+    prior_weight: float = _f(0.05, gt=0.0)
+    flow_method: str = _f("dis", choices=("dis", "farneback"))
+    dis_preset: str = _f("medium", choices=("ultrafast", "fast", "medium"))
+    fb_sigma_px: float = _f(1.0, gt=0.0)
+    reliability_min: float = _f(0.5, min=0.0, max=1.0)
+    ends: str = _f("extrapolate", choices=("extrapolate", "single"))
+    levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.5, "lm", 22, 0.25, "splat"),
+        LevelConfig(1.0, "roll", 16, 0.1, "splat", scan_deg=4.0, scan_step_deg=1.0),
+        LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
+    )
+    processes: int = _f(2, min=1, max=2)
+    save_interpolated_dir: str = _f("")
+
+    def problems(self) -> list[str]:
+        """Cross-field problems (empty = valid)."""
+        return []

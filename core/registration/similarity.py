@@ -377,7 +377,7 @@ def prepare_fixed(image, *, polarity: str = "auto", fov_mask="auto", level_facto
 
 
 # --------------------------------------------------------------------------- kernels
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ncc_from_sums(n, sa, sb, saa, sbb, sab):
     if n < 2:
         return 0.0
@@ -388,7 +388,7 @@ def _ncc_from_sums(n, sa, sb, saa, sbb, sab):
     return (sab - sa * sb / n) / np.sqrt(va * vb)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _ncc2_kernel(a1, b1, a2, b2, w, use_w, two):
     """NCC of (a1, b1) and, if ``two``, of (a2, b2) over weights ``w`` (0/1); their mean."""
     H, W = a1.shape

@@ -46,12 +46,27 @@ class StageJob:
     roi_pad_px: int
 
 
+class StageCancelled(Exception):
+    """Raised inside a stage's cost when :attr:`StageContext.cancel` is set (caught by :data:`STAGES`' wrapper)."""
+
+
 class StageContext:
-    """What the stages share: the cost factory and the tracking config."""
+    """What the stages share: the cost factory and the tracking config.
+
+    ``cancel``: optional :class:`core.cancel.CancelToken` (set by the tracker for a run); every cost or
+    residual evaluation checks it, so a cancelled stage stops within one evaluation (milliseconds) and
+    returns its start pose; the tracker then stops before the next stage.
+    """
 
     def __init__(self, costs: CostFactory, config: TrackingConfig):
         self.costs = costs
         self.config = config
+        self.cancel = None
+
+    def check_cancel(self) -> None:
+        """Raise :class:`StageCancelled` when the run was cancelled."""
+        if self.cancel is not None and self.cancel.is_set():
+            raise StageCancelled
 
     def job(self, bone: str, index: int, level: LevelConfig, k: int = 0, *,
             roi_pad_px: int | None = None) -> StageJob:
@@ -74,8 +89,15 @@ class StageContext:
     def cost(self, job: StageJob, T_world_from_model: np.ndarray):
         """(cost, increment) of the job's level from a pose (:meth:`CostFactory.cost`)."""
         lv = job.level
-        return self.costs.cost(job.bone, T_world_from_model, job.index, lv.scale, lv.drr_method,
-                               roi_pad_px=job.roi_pad_px, max_block_px=lv.max_block_px)
+        cost, inc = self.costs.cost(job.bone, T_world_from_model, job.index, lv.scale, lv.drr_method,
+                                    roi_pad_px=job.roi_pad_px, max_block_px=lv.max_block_px)
+        if self.cancel is None:
+            return cost, inc
+
+        def checked(*a, **kw):
+            self.check_cancel()
+            return cost(*a, **kw)
+        return checked, inc
 
 
 #: A stage: (context, job, T_world_from_model (4, 4)) -> T_world_from_model (4, 4).
@@ -153,8 +175,12 @@ def optimiser_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.nda
 def lm_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
     """An 'lm' stage: trust-region Gauss-Newton on the GC residual; the best pose seen (never worse than the start)."""
     lv = job.level
-    resid, inc, steps = ctx.costs.residual(job.bone, T_world_from_model, job.index, lv.scale, lv.drr_method,
-                                           roi_pad_px=job.roi_pad_px, max_block_px=lv.max_block_px)
+    resid0, inc, steps = ctx.costs.residual(job.bone, T_world_from_model, job.index, lv.scale, lv.drr_method,
+                                            roi_pad_px=job.roi_pad_px, max_block_px=lv.max_block_px)
+
+    def resid(delta):
+        ctx.check_cancel()
+        return resid0(delta)
     res = least_squares_fd(resid, np.zeros(6), job.lower, job.upper, steps, max_evals=lv.max_evals)
     return inc.pose(res.x) if np.any(res.x != 0.0) else T_world_from_model
 
@@ -175,6 +201,36 @@ def scan_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray)
         score = ctx.costs.similarity(job.bone, T_candidate, job.index, scale=lv.scale, method=lv.drr_method)
         if score > best_score:
             T_best, best_score = T_candidate, score
+    return T_best
+
+
+def ray_starts_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+    """A 'ray_starts' stage: CMA-ES (``max_evals``, ``box_frac``) from starts along the viewing ray; the best wins.
+
+    Starts every ``scan_step_mm`` within +/- ``scan_mm`` along the first
+    view's ray through the bone's centre. One view's similarity has separate
+    basins along that ray, each with the out-of-plane rotations that fit it
+    (real knees, 384 px: a tibia 6 mm from its true depth at a basin 0.01 GC
+    below the one 1.6 mm from it); a local search, or a 'scan' refined by
+    Gauss-Newton, stays in the basin it starts in. The start itself is kept
+    if nothing scores higher.
+    """
+    lv = job.level
+    inc0 = ctx.costs.increment(job.bone, T_world_from_model, job.index)
+    offsets_mm, _ = _ray_offsets_mm(lv)
+
+    def score(T):
+        return ctx.costs.similarity(job.bone, T, job.index, scale=lv.scale, method=lv.drr_method)
+    T_best, best = T_world_from_model, score(T_world_from_model)
+    for offset_mm in offsets_mm:
+        T_start = inc0.pose(inc0.along_ray(float(offset_mm)))
+        cost, inc = ctx.cost(job, T_start)
+        res = minimize(cost, np.zeros(6), job.lower, job.upper, method="cmaes", seed=job.seed,
+                       max_evals=lv.max_evals)
+        T_cand = inc.pose(res.x)
+        s = score(T_cand)
+        if s > best:
+            T_best, best = T_cand, s
     return T_best
 
 
@@ -263,8 +319,19 @@ def roll_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray)
     return T_best
 
 
+def _cancellable(fn: StageFn) -> StageFn:
+    """``fn``, returning its start pose when the context's cancel token is set during it."""
+    def stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
+        try:
+            return fn(ctx, job, T_world_from_model)
+        except StageCancelled:
+            return T_world_from_model
+    stage.__name__, stage.__doc__, stage.__wrapped__ = fn.__name__, fn.__doc__, fn
+    return stage
+
+
 #: Stage function per ``LevelConfig.optimizer`` (keys equal :data:`core.registration.settings.LEVEL_OPTIMIZERS`).
-STAGES: dict[str, StageFn] = {
+STAGES: dict[str, StageFn] = {k: _cancellable(f) for k, f in {
     "cmaes": optimiser_stage,
     "ga": optimiser_stage,
     "powell": optimiser_stage,
@@ -272,7 +339,8 @@ STAGES: dict[str, StageFn] = {
     "bobyqa": optimiser_stage,
     "lm": lm_stage,
     "scan": scan_stage,
+    "ray_starts": ray_starts_stage,
     "ray": ray_stage,
     "tilt": tilt_stage,
     "roll": roll_stage,
-}
+}.items()}

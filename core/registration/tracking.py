@@ -52,15 +52,20 @@ class InstantResult:
     Attributes
     ----------
     index : timeline instant.
-    poses : bone -> (4, 4) T_world_from_model.
-    scores : bone -> similarity (GC, mean over views; 1 = perfect).
+    poses : bone -> (4, 4) T_world_from_model (all NaN for a lost bone).
+    scores : bone -> similarity (GC, mean over views; 1 = perfect; NaN for a lost bone).
     seconds : bone -> wall time spent (s).
+    lost : bone -> why it was lost at this instant (only the lost bones): the
+        registration could not run (e.g. the bone projects outside every image)
+        and re-acquisition (from the bone's last pose, from the other bones'
+        motion, with a wider search) failed too. A tracking outcome, not an input error.
     """
 
     index: int
     poses: dict[str, np.ndarray]
     scores: dict[str, float]
     seconds: dict[str, float] = field(default_factory=dict)
+    lost: dict[str, str] = field(default_factory=dict)
 
 
 def predict_initial_pose(poses: np.ndarray, index: int, step: int, *, mode: str = "velocity",
@@ -234,11 +239,14 @@ class Tracker:
         if not wide or len(self.views_at(index)) < 2:
             last_levels = ()
         schedule = (kf_levels if wide else ()) + per_instant + last_levels
+        self.stages.cancel = cancel          # checked at every cost evaluation: a stage stops within one
         for k, lv in enumerate(schedule):
             if _cancelled(cancel):
                 return None
             job = self.stages.job(bone, index, lv, k)
             T_world_from_model = STAGES[lv.optimizer](self.stages, job, T_world_from_model)
+        if _cancelled(cancel):
+            return None
         T_world_from_model = tf.orthonormalize(T_world_from_model)
         last = per_instant[-1]
         final = self.similarity(bone, T_world_from_model, index, scale=last.scale, method=last.drr_method)
@@ -318,7 +326,8 @@ class Tracker:
 
     def track(self, init_poses: dict[str, np.ndarray], instants: Sequence[int] | None = None, *,
               direction: str = "auto", bones: Sequence[str] | None = None,
-              keyframes: Sequence[int] | None = None, cancel: CancelToken | None = None) -> Iterator[InstantResult]:
+              keyframes: Sequence[int] | None = None, cancel: CancelToken | None = None,
+              resume_from: dict | None = None) -> Iterator[InstantResult]:
         """Track the bones over ``instants`` (default: the whole timeline).
 
         Parameters
@@ -336,6 +345,10 @@ class Tracker:
         cancel : optional :class:`core.cancel.CancelToken`, checked between
             instants and between the stages of an instant: once set, the
             generator ends without yielding the instant it was working on.
+        resume_from : an interrupted run of the same instants to continue:
+            ``{"done": instants finished, "poses": bone -> (N, 4, 4), "scores": bone -> (N,)}``.
+            The finished instants are not tracked again (nor yielded); the
+            chain goes on from their poses exactly as the uninterrupted run would.
 
         Yields
         ------
@@ -373,33 +386,113 @@ class Tracker:
         keyset = set(keyframes)
         est = {b: np.full((n, 4, 4), np.nan) for b in names}
         last_score: dict[str, float] = {}
+        done = set(int(i) for i in (resume_from or {}).get("done", []))
         for k, (index, step) in enumerate(order):
             if _cancelled(cancel):
                 return
             first = k == 0 or order[k - 1][1] != step
-            poses, scores, secs = {}, {}, {}
+            if index in done:              # finished before an interruption: its pose continues the chain
+                for b in names:
+                    T = np.asarray(resume_from["poses"][b][index], float)
+                    if np.all(np.isfinite(T)):
+                        est[b][index] = T
+                        last_score[b] = float(resume_from["scores"][b][index])
+                continue
+            poses, scores, secs, lost = {}, {}, {}, {}
             for b in names:
+                t0_s = time.perf_counter()
                 if index in keyset:
                     T_guess = given[b][index]
                     if not np.all(np.isfinite(T_guess)):
                         raise InputError(f"keyframe {index}: no initial pose for {b}")
+                    # a keyframe that cannot be registered is bad input (the user's pose): raised
+                    got = self._register(b, index, T_guess, wide=True, cancel=cancel)
                 else:
-                    T_guess = self._initial_guess(b, index, step, given[b], est[b])
-                t0_s = time.perf_counter()
-                wide = index in keyset or first
-                got = self._register(b, index, T_guess, wide=wide, cancel=cancel)
+                    got = self._track_one(b, index, step, given[b], est, first, last_score, cancel, lost)
                 if got is None:
                     return
-                if not wide and self._score_dropped(got[1], last_score.get(b)):
-                    got = self._reacquire(b, index, got, [T_guess, predict_initial_pose(est[b], index, step,
-                                                                                       mode="previous")], cancel)
-                    if got is None:
-                        return
-                last_score[b] = got[1]
                 secs[b] = time.perf_counter() - t0_s
+                if b in lost:
+                    poses[b], scores[b] = np.full((4, 4), np.nan), float("nan")
+                    continue
+                last_score[b] = got[1]
                 est[b][index] = got[0]
                 poses[b], scores[b] = got
-            yield InstantResult(index, poses, scores, secs)
+            yield InstantResult(index, poses, scores, secs, lost)
+
+    def _track_one(self, b: str, index: int, step: int, given: np.ndarray, est: dict, first: bool,
+                   last_score: dict, cancel, lost: dict):
+        """One bone at a non-keyframe instant: (T, score), None when cancelled, or (None, nan) with
+        ``lost[b]`` set when the bone is lost (see :class:`InstantResult`)."""
+        try:
+            T_guess = self._initial_guess(b, index, step, given, est[b])
+        except InputError:
+            if not np.any(np.isfinite(est[b])):
+                raise                       # nothing tracked yet: no keyframe to start from (bad input)
+            T_guess = None
+        if T_guess is not None:
+            wide = first
+            try:
+                got = self._register(b, index, T_guess, wide=wide, cancel=cancel)
+            except InputError as exc:       # e.g. the prediction projects outside every image
+                got, why = (None, float("nan")), str(exc)
+            else:
+                if got is None:
+                    return None
+                if not wide and self._score_dropped(got[1], last_score.get(b)):
+                    got = self._reacquire_safe(b, index, got, [T_guess, predict_initial_pose(
+                        est[b], index, step, mode="previous")], cancel)
+                    if got is None:
+                        return None
+                if got[0] is not None and np.all(np.isfinite(got[0])) and np.isfinite(got[1]):
+                    return got
+                why = "registration gave no finite pose"
+        else:
+            why = "no pose to start from"
+        # lost: re-acquire from the last pose this bone had, and from it moved as the other bones moved
+        got = self._reacquire_safe(b, index, (None, -np.inf), self._recovery_starts(b, index, step, est), cancel)
+        if got is None:
+            return None
+        if got[0] is not None and np.all(np.isfinite(got[0])) and np.isfinite(got[1]):
+            return got
+        lost[b] = why
+        return (None, float("nan"))
+
+    def _reacquire_safe(self, b, index, got, starts, cancel):
+        """:meth:`_reacquire`, each start on its own: a start the registration cannot use is skipped."""
+        best = got
+        for T0 in starts:
+            if T0 is None:
+                continue
+            try:
+                cand = self._reacquire(b, index, (None, -np.inf), [T0], cancel)
+            except InputError:
+                continue
+            if cand is None:
+                return None
+            if cand[0] is not None and np.all(np.isfinite(cand[0])) and cand[1] > best[1]:
+                best = cand
+        return best
+
+    def _recovery_starts(self, b: str, index: int, step: int, est: dict) -> list:
+        """Starts for a lost bone at ``index``: its last tracked pose (behind, in tracking order), and that
+        pose moved as each other tracked bone moved since then (``T_o_now @ inv(T_o_then) @ T_b_then``)."""
+        n = len(est[b])
+        j = index - step
+        while 0 <= j < n and not np.all(np.isfinite(est[b][j])):
+            j -= step
+        if not 0 <= j < n:
+            return []
+        T_then = est[b][j]
+        starts = [T_then.copy()]
+        for o, P in est.items():
+            if o == b:
+                continue
+            for i_now in (index, index - step):      # the other bone at this instant (if done) or the last
+                if 0 <= i_now < n and np.all(np.isfinite(P[i_now])) and np.all(np.isfinite(P[j])):
+                    starts.append(tf.orthonormalize(P[i_now] @ tf.invert(P[j]) @ T_then))
+                    break
+        return starts
 
 
 # --- two processes ----------------------------------------------------------------
@@ -408,9 +501,11 @@ def helper_setup(state: dict, emit, *, trial_path, cfg, bones) -> None:
     state["tracker"] = Tracker(load_trial(trial_path), bones, cfg)
 
 
-def helper_track(state: dict, emit, *, init, instants, bones, keyframes, direction="auto") -> None:
+def helper_track(state: dict, emit, *, init, instants, bones, keyframes, direction="auto",
+                 resume_from=None) -> None:
     """Helper-process task: track ``bones``, emitting each :class:`InstantResult`."""
-    gen = state["tracker"].track(init, instants, bones=bones, keyframes=keyframes, direction=direction)
+    gen = state["tracker"].track(init, instants, bones=bones, keyframes=keyframes, direction=direction,
+                                 resume_from=resume_from)
     try:
         for r in gen:
             emit(r)
@@ -419,7 +514,8 @@ def helper_track(state: dict, emit, *, init, instants, bones, keyframes, directi
 
 
 def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: Sequence[int], *,
-                direction: str = "auto", cancel: CancelToken | None = None) -> Iterator[InstantResult]:
+                direction: str = "auto", cancel: CancelToken | None = None,
+                resume_from: dict | None = None) -> Iterator[InstantResult]:
     """:meth:`Tracker.track` of all the tracker's bones, in two processes where that pays.
 
     With ``config.processes >= 2``, two or more bones and at least 4
@@ -433,14 +529,14 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
     per instant, with every bone, in this process's tracking order; closing
     the generator or setting ``cancel`` (a :class:`core.cancel.CancelToken`,
     checked between instants and stages) stops the helper and yields no
-    unfinished instant.
+    unfinished instant. ``resume_from``: :meth:`Tracker.track` (instants it lists as done are not yielded).
     """
     bones = list(tracker.bones)
     instants = [int(i) for i in instants]
     path = getattr(tracker.trial, "path", None)
     if (tracker.config.processes < 2 or len(bones) < 2 or len(instants) < 4 or (os.cpu_count() or 1) < 2
             or path is None or not os.path.isfile(path)):
-        yield from tracker.track(init_poses, instants, direction=direction, cancel=cancel)
+        yield from tracker.track(init_poses, instants, direction=direction, cancel=cancel, resume_from=resume_from)
         return
     n = tracker.timeline.n_instants
     keyframes = common_keyframes({b: init_poses[b] for b in bones}, n)
@@ -452,6 +548,7 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
         g.poses.update(r.poses)
         g.scores.update(r.scores)
         g.seconds.update(r.seconds)
+        g.lost.update(r.lost)
 
     def complete(i: int) -> bool:
         return i in got and all(b in got[i].poses for b in bones)
@@ -461,16 +558,17 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
     try:
         h = HelperProcess()
     except OSError:              # no second interpreter to start here: one process
-        yield from tracker.track(init_poses, instants, direction=direction, cancel=cancel)
+        yield from tracker.track(init_poses, instants, direction=direction, cancel=cancel, resume_from=resume_from)
         return
     try:
         with numba_threads(1):
             h.submit("core.registration.tracking:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),
                      cfg=tracker.config, bones=theirs)
             task = h.submit("core.registration.tracking:helper_track", init={b: init_poses[b] for b in theirs},
-                            instants=instants, bones=theirs, keyframes=keyframes, direction=direction)
+                            instants=instants, bones=theirs, keyframes=keyframes, direction=direction,
+                            resume_from=resume_from)
             gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes, direction=direction,
-                                cancel=cancel)
+                                cancel=cancel, resume_from=resume_from)
             try:
                 for r in gen:
                     merge(r)

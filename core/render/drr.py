@@ -408,7 +408,7 @@ def _intersect(a, b):
 
 
 # --------------------------------------------------------------------------- kernels
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _raymarch_kernel(mu, skip, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, skip_unit_mm, out):
     """Add the line integrals of ``mu`` for pixels [v0:v1, u0:u1] to ``out``.
 
@@ -511,7 +511,7 @@ def _raymarch_kernel(mu, skip, s_vox, A, Kinv, u0, v0, u1, v1, step_mm, skip_uni
             out[v, u] += acc * dt * L
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _splat_kernel(pts, w, P, K, offsets, u0, v0, u1, v1, bufs):
     """Deposit points into per-chunk buffers ``bufs[c]`` covering [v0:v1, u0:u1].
 
@@ -598,7 +598,7 @@ def _splat_kernel(pts, w, P, K, offsets, u0, v0, u1, v1, bufs):
                                 buf[(iv + 1) * width + iu + 1] += wt * au * av
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, nogil=True)
 def _sum_chunks(bufs, out, u0, v0, Kinv):
     """``out[v0+r, u0+c] += |Kinv @ (u, v, 1)| * sum_k bufs[k, r, c]`` in fixed chunk order.
 

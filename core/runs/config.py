@@ -18,6 +18,7 @@ whole schedule; inside a stage, omitted keys take the stage defaults.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -25,7 +26,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from core.errors import InputError
-from core.registration.settings import LevelConfig, MbmbtConfig, TrackingConfig
+from core.registration.settings import AimtConfig, LevelConfig, MbmbtConfig, TrackingConfig
 from resources import resource_path
 
 __all__ = ["RunConfig", "load_run_config", "default_config_path", "preset_path", "PRESETS", "config_from_dict"]
@@ -42,11 +43,13 @@ class RunConfig:
     ----------
     tracking : single-body tracking (``[tracking]``; also MbMBT's step 1).
     mbmbt : multibody tracking (``[mbmbt]``).
+    aimt : interleaved biplane tracking (``[aimt]``).
     sources : the files merged, in order (for messages and provenance).
     """
 
     tracking: TrackingConfig = TrackingConfig()
     mbmbt: MbmbtConfig = MbmbtConfig()
+    aimt: AimtConfig = AimtConfig()
     sources: tuple[str, ...] = ()
 
     def with_optimizer(self, name: str | None) -> "RunConfig":
@@ -56,7 +59,7 @@ class RunConfig:
         return replace(self, tracking=self.tracking.with_optimizer(name))
 
 
-_SECTIONS = {"tracking": TrackingConfig, "mbmbt": MbmbtConfig}
+_SECTIONS = {"tracking": TrackingConfig, "mbmbt": MbmbtConfig, "aimt": AimtConfig}
 
 
 def default_config_path() -> Path:
@@ -82,7 +85,9 @@ def _read(path: Path) -> dict:
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: invalid TOML: {exc}") from None
     except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text (TOML) file") from None
+        raise InputError(f"{path}: not a text (TOML) file (not UTF-8)") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -107,6 +112,8 @@ def _check_scalar(value, tp, where: str, src: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{src}: {where} must be a number, not {value!r}")
+        if not math.isfinite(value):
+            raise InputError(f"{src}: {where} must be a finite number, not {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

@@ -97,7 +97,7 @@ def test_export_tra_roundtrip_and_no_silent_overwrite(make_window, small_trial, 
     w = make_window(small_trial)
     _edit(w, qtbot)
     files = w.export("tra", tmp_path / "out", force=False)
-    assert sorted(f.name for f in files) == ["femur.tra", "tibia.tra"]
+    assert sorted(f.name for f in files) == ["femur.tra", "tibia.tra", "timeline.csv"]
     for b in w.state.bone_names:
         P = read_tra(tmp_path / "out" / f"{b}.tra")
         np.testing.assert_allclose(np.nan_to_num(P), np.nan_to_num(w.state.poses[b]), atol=1e-12)

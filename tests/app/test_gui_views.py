@@ -51,14 +51,19 @@ def test_state_model_events_and_journal_records():
     assert st2.to_dict() == d
 
 
-def test_plots_show_kinematics_with_marker(make_window, small_trial):
+def test_plots_show_kinematics_with_marker(make_window, small_trial, qtbot):
     w = make_window(small_trial)
     p = w.plots
     assert p.kinematics is not None, p.note.text()
     assert p.kinematics.shape == (4, 6)
     assert np.all(np.isfinite(p.kinematics[0])) and np.all(np.isnan(p.kinematics[1]))
+    qtbot.waitUntil(lambda: p.draw_count >= 1, timeout=20000)   # drawn in a worker thread
+    n = p.draw_count
     w.state.set_current(2)
-    assert p._markers[0].get_xdata()[0] == pytest.approx(w.state.times_s[2])
+    assert p.cursor_time_s == pytest.approx(w.state.times_s[2])
+    assert p.draw_count == n                          # the cursor moved without a matplotlib redraw
+    img = p.canvas.grab().toImage()
+    assert img.width() > 100 and p.canvas.qimage is not None
 
 
 def test_screenshot_command(small_trial, tmp_path):

@@ -50,9 +50,10 @@ def test_commands_enable_with_the_session(ws, small_trial):
     r = ws.reasons()
     assert r["cancel"] is None and "running" in r["optimise_instant"] and "running" in r["undo"]
     T = st.pose("femur")
-    ws.nudge_key("tx", +1)  # edits wait for the run
-    np.testing.assert_array_equal(st.pose("femur"), T)
-    assert "registration running" in ws.said[-1]
+    ws.nudge_key("tx", +1)  # edits go on during a run (the runner keeps them); undo waits for it
+    assert not np.allclose(st.pose("femur"), T)
+    ws.undo()
+    assert "registration running" in ws.said[-1] and not np.allclose(st.pose("femur"), T)
     st.set_run_status(RunStatus.IDLE)
 
 
@@ -127,7 +128,7 @@ def test_export_asks_before_replacing(ws, small_trial, tmp_path):
     out = tmp_path / "out"
     assert ws.export_force("tra", out) is False  # nothing there yet
     files = ws.export("tra", out)
-    assert sorted(f.name for f in files) == ["femur.tra", "tibia.tra"]
+    assert sorted(f.name for f in files) == ["femur.tra", "tibia.tra", "timeline.csv"]
     ws.answers.append(False)
     with pytest.raises(OutputExistsError, match="femur.tra"):
         ws.export_force("tra", out)

@@ -95,3 +95,24 @@ def test_reacquisition_recovers_a_jump_beyond_the_search_box(biplane):
     assert err(best[0]) < 1.0 and best[1] > got[1]    # found again, within 1 mm of the planted pose
     off = Tracker(tracker.trial, ["tibia"], replace(tracker.config, reacquire_drop=0.0))
     assert not off._score_dropped(0.1, 0.9)            # 0 turns it off
+
+
+def test_ray_starts_recovers_a_bone_moved_along_the_viewing_ray(tmp_path):
+    """Planted: the single-plane phantom's tibia moved 8 mm along cam1's ray; 'ray_starts' (starts at -8, 0, +8 mm,
+    CMA-ES from each) brings its centre back within 2 mm of the truth along that ray."""
+    d = tmp_path / "ml"
+    write_phantom(d, views="ml", n_frames=1, seed=2, image_size_px=160)
+    trial = load_trial(d / "trial")
+    T_true = read_tra(d / "truth" / "tibia.tra")[0]
+    level = LevelConfig(scale=1.0, optimizer="ray_starts", max_evals=120, box_frac=0.2, drr_method="splat",
+                        scan_mm=8.0, scan_step_mm=8.0)
+    tracker = Tracker(trial, ["tibia"], TrackingConfig(processes=1, confidence=False))
+    inc = tracker.costs.increment("tibia", T_true, 0)
+    T_start = inc.pose(inc.along_ray(8.0))
+    job = tracker.stages.job("tibia", 0, level, 0)
+    T_est = stages.STAGES["ray_starts"](tracker.stages, job, T_start)
+    c = tracker.drr_bones["tibia"].centre_model_mm
+    ray = inc.R_world_from_axes @ inc.ray_cam
+    err_mm = lambda T: abs(float((tf.apply(T, c) - tf.apply(T_true, c)) @ ray))  # noqa: E731
+    assert err_mm(T_start) == pytest.approx(8.0, abs=0.01)
+    assert err_mm(T_est) < 2.0
