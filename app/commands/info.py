@@ -79,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         frames = ", ".join(f"{c} frame {int(tl.camera_frame_numbers[c][i])}" for c in tl.cameras_at(i))
         print(f"  instant {i}: {_fmt_s(tl.times_s[i])} s: {frames}")
-    print(f"bones: {len(trial.bones)}")
+    print(f"bones: {len(trial.bones)}" + ("" if trial.bones else
+          " (no [[bones]]: a camera-only trial, which the GUI can show but nothing can track)"))
     for b in trial.bones:
         vol = trial.load_volume(b.name)
         sp = "x".join(f"{s:.3g}" for s in vol.spacing_mm)

@@ -178,7 +178,8 @@ def test_run_writes_confidence_columns_after_the_spec_columns(tmp_path):
     files = write_run_outputs(trial, res, tmp_path / "out")
     head = (tmp_path / "out" / "timeline.csv").read_text().splitlines()[0].split(",")
     assert head[:4] == ["index", "time_s", "score_femur", "seconds_femur"]
-    assert head[4:] == [f"{c}_femur" for c in COLUMNS]
+    assert head[4] == "lost_femur"                       # the lost-bone status (issue 19), then the confidence
+    assert head[5:] == [f"{c}_femur" for c in COLUMNS]
     _, cols = read_timeline_csv(tmp_path / "out" / "timeline.csv")
     assert np.all(np.isfinite(cols["sigma_rx_deg_femur"])) and set(cols["flagged_femur"]) <= {0.0, 1.0}
     assert np.all(np.isnan(cols["restart_mm_femur"]))            # restarts are off by default
@@ -188,4 +189,4 @@ def test_run_writes_confidence_columns_after_the_spec_columns(tmp_path):
                             bones=["femur"])
     assert res_off.confidence == {}
     write_run_outputs(trial, res_off, tmp_path / "off")
-    assert (tmp_path / "off" / "timeline.csv").read_text().splitlines()[0] == "index,time_s,score_femur,seconds_femur"
+    assert (tmp_path / "off" / "timeline.csv").read_text().splitlines()[0] == "index,time_s,score_femur,seconds_femur,lost_femur"

@@ -372,3 +372,4 @@ def test_real_autoscoper_sample_as_camera_only_trial(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "cam01: 1760x1760 px, 3 frames at 250 Hz" in out and "source 1376.0 mm" in out
     assert "source 1482.0 mm" in out and "bones: 0" in out and "problems: none" in out
+    assert "camera-only trial" in out and "nothing can track" in out
