@@ -55,7 +55,7 @@ from core.registration.images import ImagePyramid
 from core.registration.settings import AimtConfig, TrackingConfig
 from core.registration.similarity import FixedImage, detect_fov_mask, footprint_mask, prepare_fixed
 from core.registration.template_motion import fit_similarity_2d, pose_from_view_increments, register_template
-from core.registration.tracking import InstantResult, Tracker, common_keyframes, predict_initial_pose, tracking_order
+from core.registration.tracking import InstantResult, Tracker, common_keyframes, plan_run, predict_initial_pose
 from core.render.drr import projected_bbox, render_drr
 
 __all__ = ["INTERP_MODES", "AimtInstantResult", "PseudoSyncImages", "AimtTracker", "check_interleaved",
@@ -304,30 +304,8 @@ def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants
     next instant or stage; the instant being worked on is not yielded.
     """
     n = tracker.timeline.n_instants
-    instants = list(range(n)) if instants is None else [int(i) for i in instants]
-    for i in instants:
-        if not 0 <= i < n:
-            raise InputError(f"instant {i} outside the timeline (0..{n - 1})")
-    names = list(tracker.bones) if bones is None else [str(b) for b in bones]
-    given = {}
-    for b in names:
-        if b not in tracker.bones:
-            raise InputError(f"bone {b!r} is not tracked here (tracker bones: {', '.join(tracker.bones)})")
-        if b not in init_poses:
-            raise InputError(f"no initial guess for bone {b}")
-        P = np.array(init_poses[b], dtype=float).reshape(-1, 4, 4)
-        if len(P) < n:
-            P = np.concatenate([P, np.full((n - len(P), 4, 4), np.nan)])
-        given[b] = P
-    keyframes = common_keyframes(given, n) if keyframes is None else sorted(set(int(k) for k in keyframes))
-    if direction == "auto":
-        order = tracking_order(n, keyframes, instants)
-    elif direction == "forward":
-        order = [(i, +1) for i in sorted(instants)]
-    elif direction == "backward":
-        order = [(i, -1) for i in sorted(instants, reverse=True)]
-    else:
-        raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
+    instants, names, given, keyframes, order = plan_run(tracker.bones, init_poses, n, instants=instants, bones=bones,
+                                                        keyframes=keyframes, direction=direction)
     keyset = set(keyframes)
     est = {b: np.full((n, 4, 4), np.nan) for b in names}
     last_score: dict[str, float] = {}

@@ -141,6 +141,44 @@ def common_keyframes(init_poses: dict[str, np.ndarray], n_instants: int) -> list
     return sorted(set.intersection(*sets)) if sets else []
 
 
+def plan_run(tracked_bones: Sequence[str], init_poses: dict[str, np.ndarray], n_instants: int, *,
+             instants: Sequence[int] | None, bones: Sequence[str] | None, keyframes: Sequence[int] | None,
+             direction: str) -> tuple[list[int], list[str], dict[str, np.ndarray], list[int], list[tuple[int, int]]]:
+    """Check a run's arguments and plan it: (instants, bones, given poses, keyframes, order).
+
+    ``given``: bone -> (N, 4, 4) initial poses padded with NaN to ``n_instants``; ``order``: (index, step)
+    pairs in tracking order (:func:`tracking_order` for 'auto'). Raises InputError for an instant outside
+    the timeline, a bone not in ``tracked_bones`` or one without an initial guess.
+    """
+    n = n_instants
+    instants = list(range(n)) if instants is None else [int(i) for i in instants]
+    for i in instants:
+        if not 0 <= i < n:
+            raise InputError(f"instant {i} outside the timeline (0..{n - 1})")
+    names = list(tracked_bones) if bones is None else [str(b) for b in bones]
+    for b in names:
+        if b not in tracked_bones:
+            raise InputError(f"bone {b!r} is not tracked here (tracker bones: {', '.join(tracked_bones)})")
+    given = {}
+    for b in names:
+        if b not in init_poses:
+            raise InputError(f"no initial guess for bone {b}")
+        P = np.array(init_poses[b], dtype=float).reshape(-1, 4, 4)
+        if len(P) < n:
+            P = np.concatenate([P, np.full((n - len(P), 4, 4), np.nan)])
+        given[b] = P
+    keyframes = common_keyframes(given, n) if keyframes is None else sorted(set(int(k) for k in keyframes))
+    if direction == "auto":
+        order = tracking_order(n, keyframes, instants)
+    elif direction == "forward":
+        order = [(i, +1) for i in sorted(instants)]
+    elif direction == "backward":
+        order = [(i, -1) for i in sorted(instants, reverse=True)]
+    else:
+        raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
+    return instants, names, given, keyframes, order
+
+
 def _cancelled(cancel: CancelToken | None) -> bool:
     return cancel is not None and cancel.is_set()
 
@@ -355,34 +393,9 @@ class Tracker:
         InstantResult per instant, in the order tracked.
         """
         n = self.timeline.n_instants
-        instants = list(range(n)) if instants is None else [int(i) for i in instants]
-        for i in instants:
-            if not 0 <= i < n:
-                raise InputError(f"instant {i} outside the timeline (0..{n - 1})")
-        given = {}
-        names = self.bones if bones is None else [str(b) for b in bones]
-        for b in names:
-            if b not in self.bones:
-                raise InputError(f"bone {b!r} is not tracked here (tracker bones: {', '.join(self.bones)})")
-        for b in names:
-            if b not in init_poses:
-                raise InputError(f"no initial guess for bone {b}")
-            P = np.array(init_poses[b], dtype=float).reshape(-1, 4, 4)
-            if len(P) < n:
-                P = np.concatenate([P, np.full((n - len(P), 4, 4), np.nan)])
-            given[b] = P
-        if keyframes is None:
-            keyframes = common_keyframes(given, n)
-        else:
-            keyframes = sorted(set(int(k) for k in keyframes))
-        if direction == "auto":
-            order = tracking_order(n, keyframes, instants)
-        elif direction == "forward":
-            order = [(i, +1) for i in sorted(instants)]
-        elif direction == "backward":
-            order = [(i, -1) for i in sorted(instants, reverse=True)]
-        else:
-            raise ValueError(f"direction must be auto, forward or backward, not {direction!r}")
+        instants, names, given, keyframes, order = plan_run(self.bones, init_poses, n, instants=instants,
+                                                            bones=bones, keyframes=keyframes,
+                                                            direction=direction)
         keyset = set(keyframes)
         est = {b: np.full((n, 4, 4), np.nan) for b in names}
         last_score: dict[str, float] = {}
