@@ -73,6 +73,14 @@ class LevelConfig:
         its level spans more than this at the bone's depth (coarse images: the
         profile is too flat to place the depth, and it wanders); when every
         'ray' stage of a schedule would be skipped, the instant runs ``levels``.
+    depth_frac : at instants seen by one view, the search half-width along
+        its optical axis as a fraction of this stage's box there (1 = the
+        full box; several views fix the depth and keep the box). Below 1 a
+        stage searches in-plane and the rotations at about the predicted
+        depth and leaves the depth to the full-resolution 'ray' stages: one
+        view's coarse levels read depth from a magnification of a fraction of
+        a pixel, so a wide depth box there lets the depth wander instant by
+        instant.
     """
 
     scale: float = field(metadata=dict(gt=0.0, max=1.0))
@@ -86,6 +94,7 @@ class LevelConfig:
     scan_deg: float = _f(4.0, min=0.0)
     scan_step_deg: float = _f(1.0, gt=0.0)
     max_pixel_mm: float = _f(0.8, gt=0.0)
+    depth_frac: float = _f(1.0, gt=0.0, max=1.0)
 
 
 @dataclass(frozen=True)
@@ -169,7 +178,7 @@ class TrackingConfig:
     search_translation_mm: float = _f(6.0, gt=0.0)
     search_rotation_deg: float = _f(6.0, gt=0.0)
     out_of_plane_factor: float = _f(2.0, gt=0.0)
-    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat"),)
+    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat", depth_frac=0.25),)
     keyframe_final_levels: tuple[LevelConfig, ...] = (
         LevelConfig(1.0, "roll", 22, 0.1, "splat", scan_deg=8.0, scan_step_deg=1.0),
         LevelConfig(1.0, "cmaes", 300, 0.15, "splat"),
@@ -187,8 +196,8 @@ class TrackingConfig:
         LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
     )
     single_view_levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
-        LevelConfig(0.5, "cmaes", 150, 0.25, "splat"),
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0, depth_frac=0.2),
+        LevelConfig(0.5, "cmaes", 150, 0.25, "splat", depth_frac=0.2),
         LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
         LevelConfig(1.0, "lm", 22, 0.1, "splat"),
         LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=2.0, scan_step_mm=1.0),

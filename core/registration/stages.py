@@ -72,6 +72,10 @@ class StageContext:
             roi_pad_px: int | None = None) -> StageJob:
         """The job of stage number ``k`` of a schedule (its seed); roi pad from the level's search box by default."""
         lower, upper = self.config.box(level.box_frac)
+        if level.depth_frac != 1.0 and len(self.costs.images.views_at(index)) == 1:
+            lower, upper = lower.copy(), upper.copy()
+            lower[2] *= level.depth_frac
+            upper[2] *= level.depth_frac
         pad = int(np.ceil(self.search_pad_px(level.box_frac))) if roi_pad_px is None else int(roi_pad_px)
         return StageJob(bone, index, level, self.config.seed + 7919 * index + k, lower, upper, pad)
 

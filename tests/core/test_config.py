@@ -191,6 +191,7 @@ LEVEL_VARIANTS = {
     "scan_deg": _sv(s1={"scan_deg": 4.0}),
     "scan_step_deg": _sv(s1={"scan_step_deg": 0.5}),
     "max_pixel_mm": _sv(s2={"max_pixel_mm": 0.01}),   # the ray stage is skipped: the instant runs `levels`
+    "depth_frac": _sv(s0={"depth_frac": 0.1}),
 }
 MBMBT_VARIANTS = {
     "delta_mm": {"delta_mm": 0.05},

@@ -116,3 +116,18 @@ def test_ray_starts_recovers_a_bone_moved_along_the_viewing_ray(tmp_path):
     err_mm = lambda T: abs(float((tf.apply(T, c) - tf.apply(T_true, c)) @ ray))  # noqa: E731
     assert err_mm(T_start) == pytest.approx(8.0, abs=0.01)
     assert err_mm(T_est) < 2.0
+
+
+def test_depth_frac_narrows_the_depth_box_at_single_view_instants_only(biplane, tmp_path):
+    """A stage's depth_frac scales its box along the optical axis where one view sees the instant."""
+    level = LevelConfig(0.25, "cmaes", 10, 0.6, "splat", depth_frac=0.25)
+    d = tmp_path / "ml"
+    write_phantom(d, views="ml", n_frames=1, seed=5, image_size_px=64)
+    single = Tracker(load_trial(d / "trial"), ["tibia"], TrackingConfig(processes=1, confidence=False))
+    lo_full, hi_full = single.config.box(0.6)
+    job = single.stages.job("tibia", 0, level)
+    np.testing.assert_allclose(job.upper, hi_full * np.r_[1, 1, 0.25, 1, 1, 1])
+    np.testing.assert_allclose(job.lower, lo_full * np.r_[1, 1, 0.25, 1, 1, 1])
+    tracker, _ = biplane                                    # two views fix the depth: the whole box
+    job2 = tracker.stages.job("tibia", 0, level)
+    np.testing.assert_allclose(job2.upper, tracker.config.box(0.6)[1])
