@@ -4,7 +4,7 @@ Data: ``../shared/data/staple_knees`` (9 knees of 7 subjects, msk-STAPLE, CC BY-
 here, never copied). For every held-out knee (``--knees``) and bone:
 
 1. the shape model is built without the knee's subject (left knees mirrored; TLEM2's CT and MRI
-   segmentations are one subject);
+   segmentations are one subject; ``--gpa similarity`` (default): size a separate parameter);
 2. its static pairs are synthesised: the subject's real bone (cut to the template's extent, as
    the training shapes) made into a CT-like volume (cortical shell, textured cancellous bone:
    ``core.phantom.mesh_knee.ct_volume_from_mesh``, 0.6 mm), rendered by the ray-marching DRR
@@ -17,9 +17,18 @@ here, never copied). For every held-out knee (``--knees``) and bone:
    after rigid ICP (the paper's measure), and seconds per reconstruction.
 
 Also printed: compactness (variance explained by 1, 5, 10, 20 modes), generalisation (LOSO RMS
-vertex error of each held-out shape's best model fit) and specificity, per bone.
+vertex error, and RMS point-to-surface distance, of each held-out shape's best model fit) and
+specificity, per bone, for rigid and for similarity GPA; and per reconstruction the "model's
+best fit" of the true bone (its projection on the held-out model: the floor any reconstruction
+with that model meets).
 
-    python benchmarks/bench_ssm.py --knees ICL_MRI_r,MC22_r --pairs 1,2,3 --cache /tmp/ssm_cache
+``--track-cli`` (right knees): a 4-frame biplane phantom trial of the held-out knee's real bones
+(``core.phantom.write_phantom``) tracked by ``kneetrack track --method single`` twice, with the
+true bones and with the 2-pair SSM bones (pseudo-CT + mesh written by ``write_reconstruction``);
+prints the mTRE between the two trackings per bone and the tibiofemoral MAD between them.
+
+    python benchmarks/bench_ssm.py --knees ICL_MRI_r,MC22_r,JIA_MRI_r,TLEM2_CT_r --pairs 1,2,3
+    python benchmarks/bench_ssm.py --knees MC22_r --pairs 2 --track-cli
 
 Correspondences (~1 min per mesh on a loaded 2-core machine) are cached in ``--cache``.
 """
@@ -46,10 +55,11 @@ from core.render.drr import DrrBone, render_drr  # noqa: E402
 from core.ssm.beads import co_register, detect_beads, pair_beads  # noqa: E402
 from core.ssm.build import corresponded_shape, subject_of, training_meshes  # noqa: E402
 from core.ssm.correspondence import _kabsch, rigid_icp  # noqa: E402
-from core.ssm.model import (build_model, compactness, generalisation_loso, landmark_weights,  # noqa: E402
+from core.ssm.model import (build_model, compactness, generalisation_loso,  # noqa: E402
                             specificity, template_bone)
 from core.ssm.reconstruct import ReconOptions, StaticPair, reconstruct  # noqa: E402
 
+CORR_VERSION = "cpd3"   # bump when the correspondence (template, CPD settings) changes
 ANGLES = {1: (0.0,), 2: (0.0, 45.0), 3: (0.0, 30.0, 60.0)}
 SIZE_PX = 256
 
@@ -57,6 +67,9 @@ SIZE_PX = 256
 def corresponded(bone: str, cache: Path, data_dir: Path, tb):
     """name -> (vertices (V, 3), cut mesh) for every staple mesh of the bone (cached)."""
     files = sorted(data_dir.glob(f"*_{bone}_*.stl"))
+    # a cache per template and correspondence version: stale correspondences are never reused
+    cache = cache / f"{bone}_{len(tb.mesh.vertices)}v_{CORR_VERSION}"
+    cache.mkdir(parents=True, exist_ok=True)
     out = {}
     for tm in training_meshes(files, mirror_left=True, bone=bone):
         f = cache / f"{tm.name}.npz"
@@ -66,6 +79,20 @@ def corresponded(bone: str, cache: Path, data_dir: Path, tb):
             write_mesh(cache / f"{tm.name}_cut.stl", res.cut_target, overwrite=True)
         z = np.load(f)
         out[tm.name] = (np.asarray(z["vertices_mm"]), read_mesh(cache / f"{tm.name}_cut.stl"), float(z["rms_cpd_mm"]))
+    return out
+
+
+def loso_surface(bone, shapes, subjects, names, corr, tb, scale):
+    """LOSO: RMS point-to-surface distance (mm) of each held-out shape's best model fit to its true (cut) surface."""
+    from core.ssm.model import fit_shape
+    V0 = np.asarray(tb.mesh.vertices)
+    out = []
+    for s in sorted(set(subjects)):
+        keep = [i for i, t in enumerate(subjects) if t != s]
+        m = build_model(bone, [shapes[i] for i in keep], tb.mesh.faces, [], np.zeros((0, len(V0))), V0, scale=scale)
+        for i in (i for i, t in enumerate(subjects) if t == s):
+            approx, _ = fit_shape(m, shapes[i])
+            out.append(surface_rms_after_icp(approx, m.faces, corr[names[i]][1], np.eye(4), icp=False))
     return out
 
 
@@ -119,10 +146,10 @@ def synth_pairs(cut_mesh, bone: str, n_pairs: int, rng, T_world_from_subject):
     return pairs, motions, tri, max(fit)
 
 
-def surface_rms_after_icp(verts, faces, true_mesh, T_init):
+def surface_rms_after_icp(verts, faces, true_mesh, T_init, icp=True):
     """Symmetric RMS point-to-surface distance (mm) after rigid ICP from ``T_init`` (true frame <- verts)."""
     import trimesh
-    T, _ = rigid_icp(verts, true_mesh, T_init, max_iterations=30)
+    T = rigid_icp(verts, true_mesh, T_init, max_iterations=30)[0] if icp else np.asarray(T_init, float)
     P = verts @ T[:3, :3].T + T[:3, 3]
     _, d, _ = trimesh.proximity.closest_point(true_mesh, P)
     rec = trimesh.Trimesh(P, faces, process=False)
@@ -140,7 +167,6 @@ def track_compare(res, model_faces, cut, bone, T_world_from_subject, rng, *, n_f
     Returns per-frame mTRE (mm) between the two results over the true bone's vertices, and the
     rotation (deg) / translation (mm, at the bone's centroid) differences.
     """
-    import trimesh
     from core.knee.anatomy import femur_acs, tibia_acs
     from core.ssm.model import ShapeModel
 
@@ -184,6 +210,111 @@ def track_compare(res, model_faces, cut, bone, T_world_from_subject, rng, *, n_f
     return out
 
 
+def track_cli_compare(knee: str, recons: dict, work: Path, data_dir: Path, *, n_frames: int = 4, size_px: int = 256,
+                      preset: str | None = None, motion_fraction: float = 0.2) -> dict:
+    """Track a phantom trial of ``knee``'s real bones through ``kneetrack track``: once with the true
+    bones (the phantom's CT-like volumes and meshes), once with the SSM bones (their pseudo-CT and
+    mesh written by :func:`core.ssm.static_trial.write_reconstruction`, ``[[bones]]`` pointing at
+    them); same images, same initial guesses (the SSM bone's guess = the true guess composed with
+    the SSM bone's surface-ICP placement on the true bone).
+
+    ``recons``: bone -> (ShapeModel, ReconResult, pairs, T_subject_from_model (4, 4) the SSM
+    bone's placement on the true bone (surface ICP), cut true mesh (subject frame)). Right knees
+    only (the phantom's model frame is then the staple mesh frame = the subject frame).
+    Returns per-bone mTRE (SSM vs true tracking, and each vs the truth) and the tibiofemoral
+    agreement tables (MAD ...) of the SSM tracking vs the true-bone tracking, in one pair of
+    anatomical frames (the true bones', truth/shape.toml), and as each run's kinematics.csv gives
+    them (each bone's own automatic frames).
+    """
+    import shutil
+    import subprocess
+    from benchmarks.realknees import anatomical_frames
+    from core.analysis.evaluation import agreement_table, kinematics_same_frames
+    from core.io.kinematics_csv import read_kinematics_csv
+    from core.io.tra import read_tra, write_tra
+    from core.knee.kinematics import JC_NAMES
+    from core.ssm.static_trial import write_reconstruction
+
+    if KNEES[knee][1] != "right":
+        raise SystemExit(f"--track-cli: right knees only ({knee})")
+    from benchmarks.realknees import _generator_digest
+    from core.phantom import write_phantom
+    # a short stretch of the flexion profile, so consecutive instants are a few degrees apart
+    # (the whole profile over 4 frames is ~30 deg per instant: tracking then loses even the true bone)
+    label = f"{knee}_biplane_flexion_f{n_frames}_{size_px}px_frac{motion_fraction:g}_{_generator_digest()}"
+    d = work / "phantoms" / label
+    if not (d / "complete").is_file():
+        write_phantom(d, bones_dir=data_dir / KNEES[knee][0], side="right", views="biplane", motion="flexion",
+                      realism=1.0, n_frames=n_frames, image_size_px=size_px, seed=0, voxel_size_mm=0.8,
+                      motion_fraction=motion_fraction, overwrite=True)
+        (d / "complete").write_text("")
+    trial_dir = d / "trial"
+    n = len(read_tra(d / "truth" / "femur.tra"))
+    ssm_trial = work / f"{label}_ssm_trial"
+    if ssm_trial.exists():
+        shutil.rmtree(ssm_trial)
+    shutil.copytree(trial_dir, ssm_trial, ignore=shutil.ignore_patterns("volumes", "models"))
+    init_true, init_ssm = d / "init", work / f"{label}_ssm_init"
+    init_ssm.mkdir(parents=True, exist_ok=True)
+    T_true_from_ssm = {}
+    entries = []
+    for b in BONES_TF:
+        model, res, pairs, T_sub_from_model, _cut = recons[b]
+        P = write_reconstruction(ssm_trial / "ssm", b, model, res, pairs, n_instants=len(pairs), overwrite=True)
+        entries.append(f'[[bones]]\nname = "{b}"\nvolume = "ssm/{P["volume"].name}"\nmesh = "ssm/{P["mesh"].name}"\n')
+        T_true_from_ssm[b] = T_sub_from_model
+        Ti = read_tra(init_true / f"{b}.tra", n_instants=n)
+        write_tra(init_ssm / f"{b}.tra", Ti @ T_sub_from_model, overwrite=True)
+    text = (trial_dir / "trial.toml").read_text()
+    text = text[:text.index("[[bones]]")] if "[[bones]]" in text else text
+    (ssm_trial / "trial.toml").write_text(text.rstrip() + "\n\n" + "\n".join(entries))
+    runs = {}
+    for kind, trial, init in (("true", trial_dir, init_true), ("ssm", ssm_trial, init_ssm)):
+        out = work / f"{label}_track_{kind}"
+        cmd = [sys.executable, "-m", "app.cli", "track", str(trial / "trial.toml"), "--method", "single",
+               "--init", str(init), "--out", str(out), "--force", "--quiet"] + (["--preset", preset] if preset else [])
+        t0 = time.perf_counter()
+        r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise SystemExit(f"kneetrack track ({kind}) failed: {r.stderr.strip()[-400:]}")
+        runs[kind] = (out, time.perf_counter() - t0)
+    truth = {b: read_tra(d / "truth" / f"{b}.tra", n_instants=n) for b in BONES_TF}
+    est_true = {b: read_tra(runs["true"][0] / f"{b}.tra", n_instants=n) for b in BONES_TF}
+    # the SSM-tracked poses expressed for the true bone's frame (through the SSM bone's placement on it)
+    est_ssm = {b: read_tra(runs["ssm"][0] / f"{b}.tra", n_instants=n) @ np.linalg.inv(T_true_from_ssm[b])
+               for b in BONES_TF}
+    out = {"phantom": str(d), "instants": n, "track_s": {k: v[1] for k, v in runs.items()}}
+    for b in BONES_TF:
+        pts = np.asarray(recons[b][4].vertices)        # the true bone's region the SSM covers (subject frame)
+
+        def mtre(Ta, Tb):
+            return np.array([np.linalg.norm((pts @ A[:3, :3].T + A[:3, 3]) - (pts @ B[:3, :3].T + B[:3, 3]),
+                                            axis=1).mean() for A, B in zip(Ta, Tb)])
+        out[b] = {"mtre_ssm_vs_true_mm": mtre(est_ssm[b], est_true[b]),
+                  "mtre_true_vs_truth_mm": mtre(est_true[b], truth[b]),
+                  "mtre_ssm_vs_truth_mm": mtre(est_ssm[b], truth[b])}
+    acs = anatomical_frames(d)
+    out["kin_same_frames"] = kinematics_same_frames(est_ssm, est_true, acs["femur"], acs["tibia"], "right")
+    out["kin_true_vs_truth"] = kinematics_same_frames(est_true, truth, acs["femur"], acs["tibia"], "right")
+    ka = read_kinematics_csv(runs["ssm"][0] / "kinematics.csv").values
+    kb = read_kinematics_csv(runs["true"][0] / "kinematics.csv").values
+    out["kin_own_frames"] = agreement_table({k: ka[:, i] for i, k in enumerate(JC_NAMES)},
+                                            {k: kb[:, i] for i, k in enumerate(JC_NAMES)})
+    return out
+
+
+def _kin_line(tab: dict) -> str:
+    rot = [k for k in tab if k.endswith("_deg")]
+    tr = [k for k in tab if k.endswith("_mm")]
+    return (f"MAD rotations max {max(tab[k]['MAD'] for k in rot):.2f} deg ("
+            + ", ".join(f"{k.split('_')[0]} {tab[k]['MAD']:.2f}" for k in rot)
+            + f"), translations max {max(tab[k]['MAD'] for k in tr):.2f} mm ("
+            + ", ".join(f"{k.split('_')[0]} {tab[k]['MAD']:.2f}" for k in tr) + ")")
+
+
+BONES_TF = ("femur", "tibia")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--knees", default="ICL_MRI_r", help="held-out knees (comma list or all)")
@@ -194,10 +325,21 @@ def main(argv=None) -> int:
     ap.add_argument("--evals", type=int, default=1200, help="phase-1 evaluations")
     ap.add_argument("--image-px", type=int, default=128, help="image width the cost is computed at")
     ap.add_argument("--optimizer", default="cmaes", choices=["cmaes", "ga"])
+    ap.add_argument("--gpa", default="similarity", choices=["rigid", "similarity"],
+                    help="GPA of the held-out models: similarity (size a separate fitted parameter) or rigid")
+    ap.add_argument("--shape-prior", type=float, default=0.0,
+                    help="ReconOptions.shape_prior (Gaussian prior on the coefficients; 0 = none)")
     ap.add_argument("--stats-only", action="store_true")
+    ap.add_argument("--no-stats", action="store_true", help="skip the model statistics")
     ap.add_argument("--track", action="store_true",
                     help="after each 2-pair reconstruction, register the SSM bone and the true bone to 4 new "
                          "biplane frames and report the mTRE between the two")
+    ap.add_argument("--track-cli", action="store_true",
+                    help="after the 2-pair reconstructions of both bones of a (right) knee, track a 4-frame biplane "
+                         "phantom trial of its real bones with `kneetrack track` twice: SSM bones vs true bones")
+    ap.add_argument("--track-frames", type=int, default=4)
+    ap.add_argument("--track-preset", default=None, choices=[None, "quick", "normal", "thorough"])
+    ap.add_argument("--work", default="/tmp/ssm_bench_work", help="phantom / tracking work folder")
     a = ap.parse_args(argv)
     data = Path(a.data)
     if not data.is_dir():
@@ -213,6 +355,7 @@ def main(argv=None) -> int:
     for ln in machine_lines():
         print(ln)
     rows, tracks = [], []
+    recons = {}
     for bone in bones:
         tb = template_bone(bone)
         corr = corresponded(bone, cache, data, tb)
@@ -220,17 +363,23 @@ def main(argv=None) -> int:
         shapes = [corr[n][0] for n in names]
         subjects = [subject_of(n) for n in names]
         V0 = np.asarray(tb.mesh.vertices)
-        full = build_model(bone, shapes, tb.mesh.faces, [], np.zeros((0, len(V0))), V0)
-        c = compactness(full)
-        gen = generalisation_loso(bone, shapes, subjects, tb.mesh.faces, V0)
-        g = [e for v in gen.values() for e in v]
-        print(f"\n## {bone}: {len(shapes)} shapes, {full.n_vertices} vertices, {full.n_modes} modes; "
+        print(f"\n## {bone}: {len(shapes)} shapes, {len(V0)} vertices; "
               f"CPD residual median {np.median([corr[n][2] for n in names]):.2f} mm")
-        print("compactness (variance explained by 1 / 5 / 10 / 20 modes): "
-              + " / ".join(f"{100 * c[k]:.1f}%" for k in (1, 5, 10, 20)) + f" (at most {full.n_modes} modes exist)")
-        print(f"generalisation (LOSO, all modes of the reduced model): RMS vertex error median {np.median(g):.2f} mm, "
-              f"range {min(g):.2f}-{max(g):.2f} mm over {len(g)} held-out shapes")
-        print(f"specificity (200 random instances): {specificity(full, shapes):.2f} mm")
+        for gpa_kind in (() if a.no_stats else ("rigid", "similarity")):
+            sc = gpa_kind == "similarity"
+            full = build_model(bone, shapes, tb.mesh.faces, [], np.zeros((0, len(V0))), V0, scale=sc)
+            c = compactness(full)
+            gen = generalisation_loso(bone, shapes, subjects, tb.mesh.faces, V0, scale=sc)
+            g = [e for v in gen.values() for e in v]
+            gs = loso_surface(bone, shapes, subjects, names, corr, tb, sc)
+            print(f"### GPA {gpa_kind}{' (size a separate parameter, SD %.1f %%)' % (100 * full.size_sd) if sc else ''}: "
+                  f"{full.n_modes} modes")
+            print("compactness (variance explained by 1 / 5 / 10 / 20 modes): "
+                  + " / ".join(f"{100 * c[k]:.1f}%" for k in (1, 5, 10, 20)) + f" (at most {full.n_modes} modes exist)")
+            print(f"generalisation (LOSO, all modes of the reduced model): RMS vertex error median {np.median(g):.2f} mm, "
+                  f"range {min(g):.2f}-{max(g):.2f} mm; RMS point-to-surface median {np.median(gs):.2f} mm, "
+                  f"range {min(gs):.2f}-{max(gs):.2f} mm over {len(g)} held-out shapes")
+            print(f"specificity (200 random instances): {specificity(full, shapes):.2f} mm")
         if a.stats_only:
             continue
         for knee in knees:
@@ -239,7 +388,7 @@ def main(argv=None) -> int:
             subj = subject_of(name)
             keep = [i for i, s in enumerate(subjects) if s != subj]
             model = build_model(bone, [shapes[i] for i in keep], tb.mesh.faces, [], np.zeros((0, len(V0))), V0,
-                                names=[names[i] for i in keep])
+                                names=[names[i] for i in keep], scale=a.gpa == "similarity")
             v_true, cut, _ = corr[name]
             from core.ssm.model import fit_shape
             approx, _ = fit_shape(model, v_true)        # the model's best approximation of the true bone
@@ -255,12 +404,17 @@ def main(argv=None) -> int:
                 T_init = perturb_about(T_true, [3.0, -3.0, 2.0, 3.0, -2.0, 3.0], T_true[:3, 3])
                 res = reconstruct(model, pairs, T_init, options=ReconOptions(optimizer=a.optimizer,
                                                                              phase1_evals=a.evals,
-                                                                             image_px=a.image_px))
+                                                                             image_px=a.image_px,
+                                                                             shape_prior=a.shape_prior))
                 T_subject_from_world = np.linalg.inv(T_world_from_subject)
                 rms = surface_rms_after_icp(res.vertices_model_mm, res.faces, cut,
                                             T_subject_from_world @ res.T_world_from_model)
                 rms_mean = surface_rms_after_icp(model.mean_mm, model.faces, cut, T_subject_from_model)
                 rows.append((bone, knee, n, rms, rms_mean, res.time_s, res.n_evals, tri, fit, floor))
+                if a.track_cli and n == 2:
+                    T_sub_from_model, _ = rigid_icp(res.vertices_model_mm, cut,
+                                                    T_subject_from_world @ res.T_world_from_model, max_iterations=30)
+                    recons[(knee, bone)] = (model, res, pairs, T_sub_from_model, cut)
                 print(f"{bone} {knee} pairs={n}: RMS after ICP {rms:.2f} mm (mean shape {rms_mean:.2f} mm, "
                       f"model's best fit of the true bone {floor:.2f} mm); "
                       f"{res.time_s:.1f} s, {res.n_evals} evals; beads: triangulation {tri:.3f} mm, "
@@ -282,6 +436,26 @@ def main(argv=None) -> int:
                 if r:
                     print(f"| {bone} | {n} | {np.median([x[3] for x in r]):.2f} | {np.median([x[4] for x in r]):.2f} | {np.median([x[9] for x in r]):.2f} | "
                           f"{np.median([x[5] for x in r]):.1f} | {', '.join(x[1] for x in r)} |")
+    if a.track_cli:
+        print("\n## tracking through `kneetrack track` (method single, biplane phantom of the held-out knee's "
+              f"real bones, {a.track_frames} frames over 20 % of the flexion profile, 256 px, realism 1): "
+              "SSM bones (2 pairs) vs true bones")
+        for knee in knees:
+            if not all((knee, b) in recons for b in BONES_TF):
+                continue
+            r = track_cli_compare(knee, {b: recons[(knee, b)] for b in BONES_TF}, Path(a.work), data,
+                                  n_frames=a.track_frames, preset=a.track_preset)
+            for b in BONES_TF:
+                x = r[b]
+                print(f"{knee} {b}: mTRE SSM-bone vs true-bone tracking median {np.median(x['mtre_ssm_vs_true_mm']):.2f} mm "
+                      f"(max {np.max(x['mtre_ssm_vs_true_mm']):.2f}); vs the truth: true bone "
+                      f"{np.median(x['mtre_true_vs_truth_mm']):.2f} mm, SSM bone {np.median(x['mtre_ssm_vs_truth_mm']):.2f} mm")
+            print(f"{knee} tibiofemoral, SSM vs true-bone tracking, same (true) anatomical frames: {_kin_line(r['kin_same_frames'])}")
+            print(f"{knee} tibiofemoral, SSM vs true-bone tracking, each run's kinematics.csv (own automatic frames): "
+                  f"{_kin_line(r['kin_own_frames'])}")
+            print(f"{knee} tibiofemoral, true-bone tracking vs the truth: {_kin_line(r['kin_true_vs_truth'])}")
+            print(f"{knee}: {r['instants']} instants; tracking took {r['track_s']['true']:.0f} s (true) / "
+                  f"{r['track_s']['ssm']:.0f} s (SSM); phantom {r['phantom']}", flush=True)
     la = __import__("os").getloadavg()
     print(f"\nload average at the end: {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f}")
     return 0

@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
     ss = p.add_subparsers(dest="ssm_command", metavar="SUBCOMMAND")
     b = ss.add_parser("build", help="build a shape model (.npz) from bone meshes",
                       description="Correspond every mesh to the packaged template (rigid ICP, then non-rigid CPD), "
-                                  "align (rigid GPA) and PCA. Sides come from _l/_r in the file names. The tibia "
+                                  "align (similarity GPA: size is a separate parameter; --gpa rigid keeps it in the modes) and PCA. Sides come from _l/_r in the file names. The tibia "
                                   "model is the tibia alone (fibula and fragments dropped).")
     b.add_argument("meshes", nargs="+", help="bone meshes (STL/PLY/OBJ, mm), one bone type")
     b.add_argument("--bone", required=True, choices=["femur", "tibia"], help="which bone the meshes are")
@@ -25,6 +25,9 @@ def add_parser(sub) -> None:
     b.add_argument("--side", choices=["right", "left"], default=None,
                    help="side of meshes whose names carry no _l/_r token")
     b.add_argument("--max-modes", type=int, default=20, help="modes kept (at most meshes - 1; default 20)")
+    b.add_argument("--gpa", choices=["similarity", "rigid"], default="similarity",
+                   help="similarity (default): sizes normalised, the reconstruction fits a separate isotropic "
+                        "size; rigid: size is part of the modes")
     b.add_argument("--force", action="store_true", help="replace an existing MODEL")
     b.set_defaults(func=run_build)
     r = ss.add_parser("reconstruct", help="reconstruct a bone from static biplane pairs",
@@ -65,7 +68,7 @@ def run_build(args) -> int:
             raise InputError(f"{m}: not a mesh file (expected .stl, .ply or .obj)")
     meshes = training_meshes(args.meshes, mirror_left=args.mirror_left, side=args.side, bone=args.bone)
     t0 = time.perf_counter()
-    gen = build_from_meshes(meshes, args.bone, max_modes=args.max_modes)
+    gen = build_from_meshes(meshes, args.bone, max_modes=args.max_modes, scale=args.gpa == "similarity")
     while True:
         try:
             i, n, name, rms = next(gen)
@@ -115,5 +118,6 @@ def run_reconstruct(args) -> int:
                                  bead_report=beads, overwrite=args.force)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     print(json.dumps({"bone": args.bone, "pairs": len(pairs), "cost": round(res.cost, 4),
-                      "n_evals": res.n_evals, "time_s": round(res.time_s, 1)}))
+                      "size_factor": round(res.size_factor, 4), "n_evals": res.n_evals,
+                      "time_s": round(res.time_s, 1)}))
     return 0

@@ -92,8 +92,11 @@ def corresponded_shape(tm: TrainingMesh, bone: str, template=None, *, seed: int 
     return res.vertices_mm, res
 
 
-def build_from_meshes(meshes: list, bone: str, *, max_modes: int = 20, template=None, shapes_cache: dict | None = None):
+def build_from_meshes(meshes: list, bone: str, *, max_modes: int = 20, template=None, shapes_cache: dict | None = None,
+                      scale: bool = True):
     """Generator: yields ``(i, n, name, rms_cpd_mm)`` per corresponded mesh; returns the ShapeModel.
+
+    ``scale``: similarity GPA (size a separate parameter, :func:`core.ssm.model.build_model`).
 
     ``shapes_cache`` (optional dict name -> (V, 3)) is read and filled, so repeated builds
     (leave-one-out) correspond each mesh once.
@@ -113,11 +116,12 @@ def build_from_meshes(meshes: list, bone: str, *, max_modes: int = 20, template=
         yield i + 1, len(meshes), tm.name, r
     names = list(tb.landmarks_mm)
     W = landmark_weights(tb.mesh.vertices, np.array([tb.landmarks_mm[n] for n in names]))
-    info = {"template": "resources/knee_template (decimated)", "fibula": "excluded (largest component only)",
-            "gpa": "rigid, no scaling", "correspondence": "ACS init, rigid ICP (trimesh), non-rigid CPD (pycpd)"}
+    info = {"template": "resources/knee_template (isotropic remesh)", "fibula": "excluded (largest component only)",
+            "correspondence": "isotropic template (gpytoolbox remesh_botsch), ACS init, rigid ICP, "
+                              "non-rigid CPD (hand-written, sigma0 from the ICP residual)"}
     return build_model(bone, shapes, tb.mesh.faces, names, W, np.asarray(tb.mesh.vertices), max_modes=max_modes,
                        names=[t.name for t in meshes], subjects=[t.subject for t in meshes],
-                       correspondence_rms_mm=rms, info=info)
+                       correspondence_rms_mm=rms, info=info, scale=scale)
 
 
 def run_build(meshes: list, bone: str, **kw) -> ShapeModel:

@@ -10,10 +10,15 @@ Steps (:func:`correspond`):
 3. the training bone is **cut** at the template's extent along the template's long
    (ACS y) axis and capped (``trimesh.Trimesh.slice_plane``), so both surfaces cover
    the same part of the bone (the template's cut end is a flat cap as well);
-4. **non-rigid coherent point drift** (Myronenko & Song 2010; ``pycpd``), the
-   template vertices being the moving GMM centroids, points sampled evenly on the
-   cut training surface the data, in coordinates normalised by the template's RMS
-   radius (CPD's ``beta``, ``alpha`` are for unit-scale data);
+4. **non-rigid coherent point drift** (Myronenko & Song 2010), the template vertices
+   (isotropically remeshed, so of even density) being the moving GMM centroids, 3,000
+   points sampled evenly on the cut training surface the data, in coordinates normalised
+   by the template's RMS radius (CPD's ``beta``, ``alpha`` are for unit-scale data). The
+   GMM width starts at 1.5 x the rigid ICP residual (at least 2 mm), not at CPD's default
+   (the shape's size), and is floored at 2 mm: from the default width the narrow-kernel field
+   first collapses and then unfolds with vertices slid along the surface (two
+   segmentations of one femur, TLEM2 CT and MRI: corresponded vertices 12.5 mm RMS apart
+   before, 0.9 mm after; leave-one-subject-out error of the femur model 11.0 -> 1.4 mm);
 5. every deformed template vertex is **snapped** to the closest point of the training
    surface (CPD leaves it within a fraction of a mm of it).
 
@@ -117,7 +122,8 @@ def _gaussian_kernel(Y: np.ndarray, beta: float) -> np.ndarray:
 
 def cpd_nonrigid(moving_mm: np.ndarray, fixed_mm: np.ndarray, *, beta_frac: float = 0.2, alpha: float = 2.0,
                  w: float = 0.02, max_iterations: int = 50, tolerance: float = 1e-6,
-                 n_control: int | None = 400, seed: int = 0) -> np.ndarray:
+                 n_control: int | None = 400, seed: int = 0, sigma_init_mm: float | None = None,
+                 sigma_min_mm: float = 0.0) -> np.ndarray:
     """Non-rigid coherent point drift (Myronenko & Song 2010) -> moved ``moving_mm`` (M, 3), mm.
 
     EM on a Gaussian mixture whose centroids are the moving points ``Y + G W``;
@@ -128,6 +134,12 @@ def cpd_nonrigid(moving_mm: np.ndarray, fixed_mm: np.ndarray, *, beta_frac: floa
     ``tr(W' G(C, C) W)``: the M-step is an ``n_control`` square system instead of M x M
     (for a smooth field, ``beta`` of ~10 mm, 400 kernels on a bone span the same space);
     None = every moving point is a control point (the paper's exact CPD, as ``pycpd``).
+    ``sigma_min_mm``: floor of the width (0: none).
+    ``sigma_init_mm``: initial GMM width; None = CPD's default (the mean squared distance of
+    all pairs, i.e. the size of the shape). After a rigid ICP to a few mm, start at a few mm:
+    from CPD's default width every centroid first sees the whole target, the narrow-kernel
+    field collapses towards its centroid and unfolds again with vertices slid tens of mm along
+    the surface (measured: 17 mm RMS on the template matched to itself).
     """
     moving = np.asarray(moving_mm, float)
     fixed = np.asarray(fixed_mm, float)
@@ -148,7 +160,10 @@ def cpd_nonrigid(moving_mm: np.ndarray, fixed_mm: np.ndarray, *, beta_frac: floa
     K = len(Cidx)
     TY = Y.copy()
     xx = (X * X).sum(1)
-    sigma2 = float((M * xx.sum() + N * (Y * Y).sum() - 2.0 * X.sum(0) @ Y.sum(0)) / (M * N * D))
+    if sigma_init_mm is None:
+        sigma2 = float((M * xx.sum() + N * (Y * Y).sum() - 2.0 * X.sum(0) @ Y.sum(0)) / (M * N * D))
+    else:
+        sigma2 = float((sigma_init_mm / s) ** 2)
     for _ in range(max_iterations):
         d2 = np.maximum((TY * TY).sum(1)[:, None] + xx[None, :] - 2.0 * TY @ X.T, 0.0)
         P = np.exp(-d2 / (2.0 * sigma2))
@@ -166,6 +181,8 @@ def cpd_nonrigid(moving_mm: np.ndarray, fixed_mm: np.ndarray, *, beta_frac: floa
         sigma2 = float((Pt1 @ xx - 2.0 * (PX * TY).sum() + P1 @ (TY * TY).sum(1)) / (Np * D))
         if sigma2 <= 0:
             sigma2 = tolerance / 10.0
+        if sigma_min_mm > 0 and sigma2 < (sigma_min_mm / s) ** 2:
+            sigma2 = (sigma_min_mm / s) ** 2     # floor: no fitting of the samples' random spacing
         if abs(sigma2 - prev) < tolerance:
             break
     return TY * s + c
@@ -191,8 +208,9 @@ def cut_to_template(target: trimesh.Trimesh, T_target_from_template: np.ndarray,
 
 
 def correspond(template: trimesh.Trimesh, target: trimesh.Trimesh, T_init_target_from_template: np.ndarray,
-               axis_template: np.ndarray, *, n_fixed: int = 2000, seed: int = 0, beta_frac: float = 0.2,
-               alpha: float = 2.0, max_iterations: int = 50, snap: bool = True) -> CorrespondenceResult:
+               axis_template: np.ndarray, *, n_fixed: int = 3000, seed: int = 0, beta_frac: float = 0.2,
+               alpha: float = 30.0, max_iterations: int = 50, snap: bool = True,
+               sigma_init_mm: float | None = None, sigma_min_mm: float = 2.0) -> CorrespondenceResult:
     """Move the template's vertices onto ``target`` (module docstring).
 
     Parameters
@@ -202,6 +220,12 @@ def correspond(template: trimesh.Trimesh, target: trimesh.Trimesh, T_init_target
     T_init_target_from_template : (4, 4) initial pose, e.g. from both bones' ACS.
     axis_template : (3,) template frame: from the articular end towards the cut shaft end.
     n_fixed : points sampled on the cut target for CPD.
+    sigma_init_mm : CPD's initial width; None = max(2 mm, 1.5 x the rigid ICP's RMS).
+    alpha : CPD smoothness (30: measured on TLEM2's CT and MRI segmentations of one femur, the
+        corresponded vertices agree to 1.9 mm RMS at 30-50, 2.1 mm at 10; 12.5 mm with CPD's
+        default initial width).
+    sigma_min_mm : floor of CPD's width (2 mm: the same two femurs then agree to 0.88 mm RMS,
+        residual 0.31 mm; without a floor the centroids chase the random spacing of the samples).
     """
     T, rms_rigid = rigid_icp(template.vertices, target, T_init_target_from_template)
     cut = cut_to_template(target, T, template, axis_template)
@@ -213,7 +237,9 @@ def correspond(template: trimesh.Trimesh, target: trimesh.Trimesh, T_init_target
     c0, c1 = moved0.mean(0), pts.mean(0)
     scale = np.sqrt(((pts - c1) ** 2).sum(1).mean() / ((moved0 - c0) ** 2).sum(1).mean())
     moved0 = c1 + scale * (moved0 - c0)
-    moved = cpd_nonrigid(moved0, pts, beta_frac=beta_frac, alpha=alpha, max_iterations=max_iterations)
+    sig0 = float(sigma_init_mm) if sigma_init_mm is not None else max(2.0, 1.5 * rms_rigid)
+    moved = cpd_nonrigid(moved0, pts, beta_frac=beta_frac, alpha=alpha, max_iterations=max_iterations,
+                         sigma_init_mm=sig0, sigma_min_mm=sigma_min_mm)
     closest, dist, _ = trimesh.proximity.closest_point(cut, moved)
     rms_cpd = float(np.sqrt(np.mean(dist ** 2)))
     return CorrespondenceResult(np.asarray(closest if snap else moved, float), T, cut, rms_cpd, rms_rigid)

@@ -11,8 +11,15 @@ deviations of each mode.
 
 Fibula policy: the tibia model is the **tibia alone** (the largest connected component of the
 template and of every training mesh); the fibula, a separate component in most data sets, is
-dropped. Stray fragments are dropped from both bones too. GPA is rigid (no scaling): the
-bone's size is a shape mode, as the reconstruction needs absolute size.
+dropped. Stray fragments are dropped from both bones too.
+
+GPA: similarity by default in ``ssm build`` (each shape scaled to the mean size; the mean keeps
+the training set's mean size in mm; ``size_sd`` in ``info`` is the SD of the training shapes'
+log size), so the modes carry shape only and the fit and the reconstruction have a separate
+isotropic size parameter; rigid GPA (``scale=False``) keeps the size in the modes.
+Crop policy: every training bone is cut where the template ends along its long axis (femur
+~165 mm above, tibia ~95 mm below the knee's anatomical origin), so all shapes cover the same
+region whatever the length of the scanned bone (all nine staple knees are full-length bones).
 
 Model file (``.npz``, :func:`save_model` / :func:`load_model`): ``format`` =
 ``kneetrack-ssm/1``, ``bone``, ``side`` ('right'), ``mean_mm`` (V, 3), ``modes`` (n, 3V)
@@ -95,6 +102,11 @@ class ShapeModel:
             if n:
                 x += (b[:n] * np.sqrt(self.variances_mm2[:n])) @ self.modes[:n]
         return x.reshape(-1, 3)
+
+    @property
+    def size_sd(self) -> float:
+        """SD of log size of the training shapes (similarity GPA); 0: size is in the modes (rigid GPA)."""
+        return float(self.info.get("size_sd", 0.0))
 
     def landmarks_mm(self, vertices_mm: np.ndarray) -> dict:
         """Carried landmarks of an instance -> ``{name: (3,)}`` (same frame as the vertices)."""
@@ -234,7 +246,7 @@ def landmark_weights(vertices_mm: np.ndarray, pts_mm: np.ndarray, *, min_neighbo
 
 @dataclass
 class TemplateBone:
-    """The decimated template bone and its landmarks (model frame, mm)."""
+    """The remeshed template bone and its landmarks (model frame, mm)."""
 
     mesh: trimesh.Trimesh
     landmarks_mm: dict
@@ -242,10 +254,37 @@ class TemplateBone:
     long_axis: np.ndarray     # (3,) unit, from the articular end towards the cut shaft end
 
 
-def template_bone(bone: str, *, face_count: int | None = None) -> TemplateBone:
-    """The packaged knee template's bone (right), largest component, decimated to ``face_count``.
+def _isotropic_remesh(V: np.ndarray, F: np.ndarray, face_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remesh (Botsch & Kobbelt 2004, ``gpytoolbox.remesh_botsch``) to ~``face_count`` faces.
 
-    Landmarks: the ACS landmarks of :data:`core.knee.anatomy.LANDMARKS` placed on the
+    Edge length ``h`` from the area: an equilateral mesh of ``F`` faces of area ``A`` has
+    ``h = sqrt(4 A / (sqrt(3) F))``. Uniform vertex density matters for CPD: its Gaussian mixture
+    gives every template vertex the same share of the target surface, so a template dense at the
+    condyles and sparse on the shaft (as a quadric decimation leaves it: 2-13 mm edges) pulls
+    vertices along the surface towards the sparse parts. (The large slide measured before,
+    12 mm RMS between two segmentations of one femur, came mostly from CPD's initial width:
+    :func:`core.ssm.correspondence.correspond`.)
+    """
+    import warnings
+
+    with warnings.catch_warnings():       # gpytoolbox 0.3 imports numpy.core (a DeprecationWarning under numpy 2)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        import gpytoolbox
+
+    area = float(trimesh.Trimesh(V, F, process=False).area)
+    h = float(np.sqrt(4.0 * area / (np.sqrt(3.0) * face_count)))
+    V2, F2 = gpytoolbox.remesh_botsch(np.asarray(V, np.float64), np.asarray(F, np.int32), i=20, h=h, project=True)
+    return np.asarray(V2, float), np.asarray(F2, np.int64)
+
+
+_TEMPLATE_CACHE: dict = {}
+
+
+def template_bone(bone: str, *, face_count: int | None = None) -> TemplateBone:
+    """The packaged knee template's bone (right), largest component, isotropically remeshed to ~``face_count`` faces.
+
+    Default ``face_count``: femur 2,900 (~1,450 vertices, ~4.8 mm edges), tibia 2,200 (~1,100
+    vertices, ~4.5 mm edges). Landmarks: the ACS landmarks of :data:`core.knee.anatomy.LANDMARKS` placed on the
     template's own ACS (condyle / plateau points 20 mm either side of the origin along z, the
     ``proximal`` / ``distal`` point 80 mm along +y / -y) and the ligament endpoints of
     ``resources/knee_template/ligament_endpoints.csv`` on this bone.
@@ -255,11 +294,14 @@ def template_bone(bone: str, *, face_count: int | None = None) -> TemplateBone:
     if bone not in BONES:
         raise InputError(f"unknown bone {bone!r} (femur or tibia)")
     t = load_template("right")
-    mesh = prepare_bone_mesh(t.femur_mesh if bone == "femur" else t.tibia_mesh, f"template {bone}")
-    fc = face_count or (2400 if bone == "femur" else 1800)
-    if len(mesh.faces) > fc:
-        mesh = mesh.simplify_quadric_decimation(face_count=fc)
-        mesh = prepare_bone_mesh(mesh, f"template {bone} (decimated)")
+    fc = int(face_count or (2900 if bone == "femur" else 2200))
+    key = (bone, fc)
+    if key not in _TEMPLATE_CACHE:
+        mesh = prepare_bone_mesh(t.femur_mesh if bone == "femur" else t.tibia_mesh, f"template {bone}")
+        V, F = _isotropic_remesh(mesh.vertices, mesh.faces, fc)
+        _TEMPLATE_CACHE[key] = (V, F)
+    V, F = _TEMPLATE_CACHE[key]
+    mesh = prepare_bone_mesh(trimesh.Trimesh(V.copy(), F.copy(), process=False), f"template {bone} (remeshed)")
     T = t.T_femur_from_facs if bone == "femur" else t.T_tibia_from_tacs
     o, R = T[:3, 3], T[:3, :3]
     if bone == "femur":
@@ -294,69 +336,127 @@ def _apply(T, P):
     return P @ T[:3, :3].T + T[:3, 3]
 
 
-def gpa(shapes_mm: list, reference_mm: np.ndarray, *, max_iterations: int = 50, tol_mm: float = 1e-6):
-    """Rigid generalised Procrustes alignment.
+def _similarity(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, float]:
+    """Similarity (Umeyama 1991) minimising ||s R A + t - B||: ``(T (4, 4) with s R in its block, s)``."""
+    ca, cb = A.mean(0), B.mean(0)
+    A0, B0 = A - ca, B - cb
+    H = A0.T @ B0
+    U, S, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    s = float(np.trace(np.diag(S) @ D) / (A0 ** 2).sum())
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = cb - s * R @ ca
+    return T, s
+
+
+def _centroid_size(X: np.ndarray) -> float:
+    return float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean()))
+
+
+def gpa(shapes_mm: list, reference_mm: np.ndarray, *, scale: bool = False, max_iterations: int = 50,
+        tol_mm: float = 1e-6, return_scales: bool = False):
+    """Generalised Procrustes alignment, rigid or (``scale``) with an isotropic scale per shape.
 
     Parameters
     ----------
     shapes_mm : list of (V, 3) corresponded shapes (any frames).
     reference_mm : (V, 3) shape fixing the frame of the result (e.g. the template).
+    scale : similarity GPA: every shape is scaled to the mean's size, and the mean keeps the
+        training set's mean centroid size (so the model's mean is in real mm).
+    return_scales : also return the (n,) factor applied to each shape (1 for rigid GPA).
 
     Returns
     -------
     aligned : (n, V, 3) shapes in the reference's frame; their mean is rigidly aligned to the reference.
+    scales : (n,) only with ``return_scales``.
     """
     X = [np.asarray(s, float) for s in shapes_mm]
-    mean = np.asarray(reference_mm, float)
-    aligned = np.stack([_apply(_kabsch(x, mean), x) for x in X])
+    ref = np.asarray(reference_mm, float)
+    size0 = float(np.mean([_centroid_size(x) for x in X]))
+    mean = ref if not scale else ref.mean(0) + (ref - ref.mean(0)) * (size0 / _centroid_size(ref))
+
+    def align(x, target):
+        if scale:
+            T, _ = _similarity(x, target)
+        else:
+            T = _kabsch(x, target)
+        return _apply(T, x)
+
+    aligned = np.stack([align(x, mean) for x in X])
     for _ in range(max_iterations):
         new_mean = aligned.mean(0)
-        new_mean = _apply(_kabsch(new_mean, reference_mm), new_mean)
-        aligned = np.stack([_apply(_kabsch(x, new_mean), x) for x in aligned])
+        new_mean = _apply(_kabsch(new_mean, ref), new_mean)
+        if scale:   # fix the size of the mean (otherwise similarity GPA shrinks it)
+            c = new_mean.mean(0)
+            new_mean = c + (new_mean - c) * (size0 / _centroid_size(new_mean))
+        aligned = np.stack([align(x, new_mean) for x in aligned])
         if np.sqrt(((new_mean - mean) ** 2).sum(1).mean()) < tol_mm:
             mean = new_mean
             break
         mean = new_mean
+    if return_scales:
+        scales = np.array([_centroid_size(a) / _centroid_size(x) for a, x in zip(aligned, X)])
+        return aligned, scales
     return aligned
 
 
 def build_model(bone: str, shapes_mm: list, faces: np.ndarray, landmark_names: list, landmark_w: np.ndarray,
                 reference_mm: np.ndarray, *, names=None, subjects=None, max_modes: int = 20,
-                correspondence_rms_mm=None, info: dict | None = None) -> ShapeModel:
-    """GPA + PCA (scikit-learn) of corresponded shapes -> :class:`ShapeModel` (at most n - 1 modes)."""
+                correspondence_rms_mm=None, info: dict | None = None, scale: bool = False) -> ShapeModel:
+    """GPA + PCA (scikit-learn) of corresponded shapes -> :class:`ShapeModel` (at most n - 1 modes).
+
+    ``scale``: similarity GPA; the modes then carry shape only and the model's ``size_sd`` (the
+    SD of the training shapes' log size relative to the mean) lets the fit and the
+    reconstruction use a separate isotropic size parameter.
+    """
     from sklearn.decomposition import PCA
 
     n = len(shapes_mm)
     if n < 2:
         raise InputError(f"a shape model needs at least 2 training shapes, got {n}")
-    aligned = gpa(shapes_mm, reference_mm)
+    aligned, scales = gpa(shapes_mm, reference_mm, scale=scale, return_scales=True)
     X = aligned.reshape(n, -1)
     k = int(min(max_modes, n - 1))
     pca = PCA(n_components=k, svd_solver="full").fit(X)
     var = np.asarray(pca.explained_variance_, float)
     keep = var > 1e-9 * max(var.max(), 1e-30)
+    info = dict(info or {}, total_variance_mm2=float(np.var(X, axis=0, ddof=1).sum()))
+    if scale:
+        rel = 1.0 / np.asarray(scales)      # each training shape's size relative to the mean
+        info.update(gpa="similarity (size separate: size_sd)", size_sd=float(np.std(np.log(rel), ddof=1)),
+                    training_size_rel=[float(r) for r in rel])
+    else:
+        info.setdefault("gpa", "rigid, no scaling")
     return ShapeModel(bone=bone, mean_mm=pca.mean_.reshape(-1, 3), modes=np.asarray(pca.components_)[keep],
                       variances_mm2=var[keep], faces=np.asarray(faces, np.int64), landmark_names=list(landmark_names),
                       landmark_weights=np.asarray(landmark_w, float), training_names=list(names or []),
                       training_subjects=list(subjects or []),
                       correspondence_rms_mm=np.asarray(correspondence_rms_mm if correspondence_rms_mm is not None
                                                        else np.zeros(n), float),
-                      info=dict(info or {}, total_variance_mm2=float(np.var(X, axis=0, ddof=1).sum())))
+                      info=info)
 
 
 def fit_shape(model: ShapeModel, shape_mm: np.ndarray, n_modes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Best model approximation of a corresponded shape: rigid alignment + projection.
+    """Best model approximation of a corresponded shape: alignment + projection.
 
-    Returns ``(approximation (V, 3) in the shape's frame, coefficients_sd)``. Iterates the
-    rigid alignment to the current approximation (a few rounds).
+    Rigid alignment, or similarity if the model has a separate size (``model.size_sd > 0``:
+    the size is then a free parameter of the fit, as in the reconstruction). Returns
+    ``(approximation (V, 3) in the shape's frame and size, coefficients_sd)``. Iterates the
+    alignment to the current approximation (a few rounds).
     """
     S = np.asarray(shape_mm, float)
     approx = model.mean_mm
+
+    def align(A, B):
+        return _similarity(A, B)[0] if model.size_sd > 0 else _kabsch(A, B)
+
     for _ in range(5):
-        T = _kabsch(S, approx)
+        T = align(S, approx)
         b = model.coefficients_of(_apply(T, S), n_modes)
         approx = model.instance_mm(b)
-    T = _kabsch(S, approx)
+    T = align(S, approx)
     return _apply(np.linalg.inv(T), approx), b
 
 
@@ -368,8 +468,9 @@ def compactness(model: ShapeModel, ks=(1, 5, 10, 20)) -> dict:
 
 
 def generalisation_loso(bone: str, shapes_mm: list, subjects: list, faces, reference_mm, *, max_modes: int = 20,
-                        n_modes: int | None = None) -> dict:
-    """Leave-one-subject-out: RMS vertex error (mm) of each held-out shape's best model fit."""
+                        n_modes: int | None = None, scale: bool = False) -> dict:
+    """Leave-one-subject-out: RMS vertex error (mm, in the held-out shape's own size) of each
+    held-out shape's best model fit (:func:`fit_shape`) -> ``{subject: [rms_mm per shape]}``."""
     out = {}
     subjects = list(subjects)
     for s in sorted(set(subjects)):
@@ -377,7 +478,8 @@ def generalisation_loso(bone: str, shapes_mm: list, subjects: list, faces, refer
         test = [x for x, t in zip(shapes_mm, subjects) if t == s]
         if len(train) < 2:
             continue
-        m = build_model(bone, train, faces, [], np.zeros((0, len(reference_mm))), reference_mm, max_modes=max_modes)
+        m = build_model(bone, train, faces, [], np.zeros((0, len(reference_mm))), reference_mm, max_modes=max_modes,
+                        scale=scale)
         errs = []
         for x in test:
             a, _ = fit_shape(m, x, n_modes)
@@ -387,12 +489,16 @@ def generalisation_loso(bone: str, shapes_mm: list, subjects: list, faces, refer
 
 
 def specificity(model: ShapeModel, shapes_mm: list, *, n_samples: int = 200, seed: int = 0) -> float:
-    """Mean over random model instances (coefficients ~ N(0, 1)) of the RMS distance (mm) to the nearest training shape."""
+    """Mean over random model instances (coefficients ~ N(0, 1); size ~ exp(N(0, size_sd)) for a
+    model with a separate size) of the RMS vertex distance (mm) to the nearest training shape (rigidly aligned)."""
     rng = np.random.default_rng(seed)
     train = [np.asarray(s, float) for s in shapes_mm]
     d = []
     for _ in range(n_samples):
         x = model.instance_mm(rng.standard_normal(model.n_modes))
+        if model.size_sd > 0:
+            c = x.mean(0)
+            x = c + (x - c) * float(np.exp(model.size_sd * rng.standard_normal()))
         best = np.inf
         for s in train:
             T = _kabsch(s, x)

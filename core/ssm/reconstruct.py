@@ -8,6 +8,10 @@ limb between pairs found from the lead beads (:mod:`core.ssm.beads`).
 * **phase 1**: pose (6) + coefficients 1-10 (16 unknowns);
 * **phase 2**: coefficients 11-20 with the pose and coefficients 1-10 fixed.
 
+A model built with a separate size (similarity GPA, ``model.size_sd > 0``) adds one unknown
+to phase 1: the log size factor in SDs of the training sizes (``size = exp(size_sd * z)``,
+about the mean shape's centroid), within the same box as the coefficients.
+
 Cost: minus the gradient correlation (:func:`core.registration.similarity.gradient_correlation`)
 of the shape's DRR with every image of every pair, summed. The DRR is that of the homogeneous
 pseudo-CT (700 HU inside, air outside; :mod:`core.ssm.pseudo_ct`) computed exactly from the
@@ -82,6 +86,10 @@ class ReconOptions:
     polarity : radiograph polarity ('auto', 'dark_bone', 'bright_bone').
     roi_margin : scored region = the initial shape's projected box grown by this fraction.
     seed : random seed.
+    fit_size : fit the isotropic size in phase 1 when the model has a separate size (``size_sd > 0``).
+    shape_prior : weight of the Gaussian shape prior: the cost gets ``shape_prior x n_images x
+        sum(z^2) / 2`` over the fitted coefficients and size (in SDs), i.e. a shape far from the
+        mean must buy its distance with image evidence (0: none, the box only).
     """
 
     optimizer: str = "cmaes"
@@ -98,6 +106,8 @@ class ReconOptions:
     polarity: str = "auto"
     roi_margin: float = 0.25
     seed: int = 0
+    fit_size: bool = True
+    shape_prior: float = 0.0
 
 
 @dataclass
@@ -126,6 +136,7 @@ class ReconResult:
     phase_costs : cost after phase 1 and after phase 2.
     per_image_gc : GC of every image (pair-major) at the result.
     side : 'right' | 'left'.
+    size_factor : isotropic size of the result relative to the model's instance (1 without a size fit).
     """
 
     coefficients_sd: np.ndarray
@@ -139,6 +150,7 @@ class ReconResult:
     per_image_gc: list
     side: str = "right"
     cancelled: bool = False
+    size_factor: float = 1.0
 
 
 def shape_vertices(model: ShapeModel, coefficients_sd, side: str = "right") -> np.ndarray:
@@ -218,11 +230,19 @@ def reconstruct(model: ShapeModel, pairs: list, T_init_world_from_model: np.ndar
     base = model.mean_mm.reshape(-1)
     B = model.modes * np.sqrt(model.variances_mm2)[:, None]     # (n, 3V): one SD per row
     mirror = side == "left"
+    size_sd = model.size_sd if opts.fit_size else 0.0
+    ns = 1 if size_sd > 0 else 0          # the size unknown (phase 1)
+    c_model = model.mean_mm.mean(0)
+    size = [1.0]
 
-    def verts(b_full):
+    def verts(b_full, size_factor=None):
         v = (base + b_full @ B).reshape(-1, 3)
+        f = size[0] if size_factor is None else size_factor
+        if f != 1.0:
+            v = c_model + f * (v - c_model)
         return v * [1.0, 1.0, -1.0] if mirror else v
 
+    prior = 0.5 * float(opts.shape_prior) * len(sc.views)
     n_evals = [0]
     phase = [1]
     b_fixed = np.zeros(model.n_modes)
@@ -245,12 +265,15 @@ def reconstruct(model: ShapeModel, pairs: list, T_init_world_from_model: np.ndar
         n_evals[0] += 1
         b = b_fixed.copy()
         b[:n1] = x[6:6 + n1]
-        return sc.cost(verts(b), perturb_about(T0, x[:6], centre))
+        f = float(np.exp(size_sd * x[6 + n1])) if ns else 1.0
+        return sc.cost(verts(b, f), perturb_about(T0, x[:6], centre)) + prior * float(np.sum(x[6:] ** 2))
 
-    w = np.r_[[opts.search_mm] * 3, [opts.search_deg] * 3, [opts.coefficient_sd] * n1]
-    res1 = run(f1, np.zeros(6 + n1), -w, w, opts.phase1_evals, opts.seed)
+    w = np.r_[[opts.search_mm] * 3, [opts.search_deg] * 3, [opts.coefficient_sd] * (n1 + ns)]
+    res1 = run(f1, np.zeros(6 + n1 + ns), -w, w, opts.phase1_evals, opts.seed)
     T = perturb_about(T0, res1.x[:6], centre)
     b_fixed[:n1] = res1.x[6:6 + n1]
+    if ns:
+        size[0] = float(np.exp(size_sd * res1.x[6 + n1]))
     phase_costs = [float(res1.fun)]
     cancelled = bool(cancel is not None and cancel.is_set())
     if n2 > n1 and not cancelled:
@@ -260,7 +283,7 @@ def reconstruct(model: ShapeModel, pairs: list, T_init_world_from_model: np.ndar
             n_evals[0] += 1
             b = b_fixed.copy()
             b[n1:n2] = x
-            return sc.cost(verts(b), T)
+            return sc.cost(verts(b), T) + prior * float(np.sum(x ** 2))
 
         w2 = np.full(n2 - n1, opts.coefficient_sd)
         res2 = run(f2, np.zeros(n2 - n1), -w2, w2, opts.phase2_evals, opts.seed + 1)
@@ -272,4 +295,4 @@ def reconstruct(model: ShapeModel, pairs: list, T_init_world_from_model: np.ndar
     return ReconResult(coefficients_sd=b_fixed.copy(), T_world_from_model=T, vertices_model_mm=v,
                        faces=sc.faces, cost=-float(np.sum(per)), n_evals=n_evals[0],
                        time_s=time.perf_counter() - t0, phase_costs=phase_costs, per_image_gc=per, side=side,
-                       cancelled=cancelled)
+                       cancelled=cancelled, size_factor=size[0])

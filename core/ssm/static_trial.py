@@ -147,6 +147,7 @@ def write_reconstruction(out_dir, bone: str, model, result: ReconResult, pairs: 
     rep = {"bone": bone, "side": result.side, "pairs": len(pairs), "cost": result.cost,
            "phase_costs": result.phase_costs, "gc_per_image": result.per_image_gc, "n_evals": result.n_evals,
            "time_s": result.time_s, "cancelled": result.cancelled,
+           "size_factor": float(getattr(result, "size_factor", 1.0)),
            "T_world_from_model_pair0": np.asarray(result.T_world_from_model).tolist(),
            "model": {"bone": model.bone, "n_modes": model.n_modes, "training": model.training_names}}
     if bead_report is not None:

@@ -17,8 +17,12 @@ def _rot(rv):
     return Rotation.from_rotvec(rv).as_matrix()
 
 
-def _population(n=30, seed=0):
-    """Shapes = base + 3 planted orthogonal modes (SD 4, 2, 1 mm), each in a random rigid pose."""
+def _population(n=30, seed=0, size_sd=0.0):
+    """Shapes = base + 3 planted orthogonal modes (SD 4, 2, 1 mm), each in a random rigid pose.
+
+    ``size_sd`` > 0: each shape also scaled by ``exp(N(0, size_sd))`` about its centroid (the
+    planted modes are then also orthogonal to a change of size, which similarity GPA removes).
+    """
     rng = np.random.default_rng(seed)
     base = trimesh.creation.icosphere(2, 30.0)
     V = base.vertices * [1.0, 1.6, 0.8]
@@ -27,6 +31,8 @@ def _population(n=30, seed=0):
     c0 = V - V.mean(0)
     rigid = [np.tile(e, (len(V), 1)).reshape(-1) for e in np.eye(3)]
     rigid += [np.cross(e, c0).reshape(-1) for e in np.eye(3)]
+    if size_sd > 0:
+        rigid.append(c0.reshape(-1))
     Rq, _ = np.linalg.qr(np.array(rigid).T)
     G = rng.standard_normal((V.size, 3))
     G -= Rq @ (Rq.T @ G)
@@ -36,11 +42,15 @@ def _population(n=30, seed=0):
     coef = rng.standard_normal((n, 3))
     coef -= coef.mean(0)
     shapes, aligned = [], []
-    for c in coef:
+    sizes = np.exp(rng.normal(0.0, size_sd, n)) if size_sd > 0 else np.ones(n)
+    for c, f in zip(coef, sizes):
         x = (V.reshape(-1) + (c * sds) @ modes).reshape(-1, 3)
         aligned.append(x)
         R = _rot(rng.normal(0, 0.3, 3))
-        shapes.append(x @ R.T + rng.normal(0, 20, 3))
+        xc = x.mean(0)
+        shapes.append((xc + f * (x - xc)) @ R.T + rng.normal(0, 20, 3))
+    if size_sd > 0:
+        return base, V, modes, sds, coef, shapes, np.array(aligned), sizes
     return base, V, modes, sds, coef, shapes, np.array(aligned)
 
 
@@ -72,6 +82,54 @@ def test_gpa_removes_rigid_poses_and_fit_shape_projects():
     approx, b = fit_shape(m, shapes[0])
     assert np.sqrt(((approx - shapes[0]) ** 2).sum(1).mean()) < 1e-3
     assert specificity(m, shapes, n_samples=20) > 0
+
+
+def test_similarity_gpa_separates_size():
+    """Planted sizes (SD 6 %) on top of 3 planted modes: similarity GPA puts the size in ``size_sd``
+    and leaves the modes (and their variances) as planted; rigid GPA needs an extra mode for it."""
+    base, V, modes, sds, coef, shapes, aligned, sizes = _population(n=30, seed=2, size_sd=0.06)
+    m = build_model("femur", shapes, base.faces, [], np.zeros((0, len(V))), V, max_modes=10, scale=True)
+    planted_sd = float(np.std(np.log(sizes / np.exp(np.log(sizes).mean())), ddof=1))
+    assert m.size_sd == pytest.approx(planted_sd, rel=0.03)
+    proj = m.modes[:3] @ modes.T
+    assert np.allclose(np.linalg.svd(proj, compute_uv=False), 1.0, atol=5e-3)
+    assert m.variances_mm2[3:].sum() < 1e-3 * m.variances_mm2[:3].sum()
+    # the mean keeps real mm: its centroid size is the training set's mean centroid size
+    cs = [np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()) for x in shapes]
+    mc = np.sqrt(((m.mean_mm - m.mean_mm.mean(0)) ** 2).sum(1).mean())
+    assert mc == pytest.approx(np.mean(cs), rel=1e-3)
+    # the fit has the size free: a held-out-like scaled shape is represented exactly
+    approx, _ = fit_shape(m, shapes[0])
+    assert np.sqrt(((approx - shapes[0]) ** 2).sum(1).mean()) < 1e-3
+    # rigid GPA: the size is variance of its own (a 4th mode carries it)
+    r = build_model("femur", shapes, base.faces, [], np.zeros((0, len(V))), V, max_modes=10, scale=False)
+    assert r.size_sd == 0.0 and r.variances_mm2[3] > 0.05 * r.variances_mm2[2]
+
+
+def test_correspondence_keeps_vertices_on_their_anatomical_points():
+    """The template corresponded onto a copy of its own (full-resolution, differently triangulated)
+    bone, rigidly moved: every vertex lands near its planted image (CPD does not slide the
+    vertices along the surface; with CPD's default initial width they slid 17 mm RMS)."""
+    from core.knee.template import load_template
+    from core.ssm.correspondence import correspond
+    from core.ssm.model import template_bone
+
+    tb = template_bone("tibia", face_count=1000)
+    full = prepare_bone_mesh(load_template("right").tibia_mesh, "tibia")
+    T = np.eye(4)
+    T[:3, :3] = _rot([0.1, -0.2, 0.15])
+    T[:3, 3] = [12.0, -30.0, 7.0]
+    target = full.copy()
+    target.apply_transform(T)
+    T_init = np.eye(4)
+    T_init[:3, :3] = _rot([0.1, -0.2, 0.15]) @ _rot([0.03, 0.0, -0.03])
+    T_init[:3, 3] = T[:3, 3] + [2.0, -1.0, 1.5]
+    res = correspond(tb.mesh, target, T_init, tb.long_axis)
+    planted = np.asarray(tb.mesh.vertices) @ T[:3, :3].T + T[:3, 3]
+    err = np.linalg.norm(res.vertices_mm - planted, axis=1)
+    assert res.rms_cpd_mm < 0.4
+    assert np.sqrt((err ** 2).mean()) < 1.0, np.sqrt((err ** 2).mean())
+    assert np.percentile(err, 95) < 2.0
 
 
 def test_landmark_weights_follow_rigid_motion():

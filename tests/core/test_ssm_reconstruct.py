@@ -21,9 +21,10 @@ from core.ssm.pseudo_ct import pseudo_ct_from_mesh
 from core.ssm.reconstruct import ReconOptions, StaticPair, reconstruct
 
 
-def _synthetic_model(bone="femur", n=12, seed=0):
-    """A model of the template bone with 4 known smooth deformation modes (mm)."""
-    tb = template_bone(bone, face_count=1200)
+def _synthetic_model(bone="femur", n=12, seed=0, scale=False, face_count=1200):
+    """A model of the template bone with 4 known smooth deformation modes (mm); ``scale``:
+    similarity GPA (the model has a separate size; the training shapes get sizes of SD 3 %)."""
+    tb = template_bone(bone, face_count=face_count)
     V = np.asarray(tb.mesh.vertices)
     c = V.mean(0)
     q = (V - c) / 40.0
@@ -32,7 +33,9 @@ def _synthetic_model(bone="femur", n=12, seed=0):
     amps = np.array([4.0, 3.0, 2.5, 2.0])
     rng = np.random.default_rng(seed)
     shapes = [V + sum(a * z * f for a, z, f in zip(amps, rng.standard_normal(4), fields)) for _ in range(n)]
-    return build_model(bone, shapes, tb.mesh.faces, [], np.zeros((0, len(V))), V, max_modes=6), tb
+    if scale:
+        shapes = [s.mean(0) + np.exp(rng.normal(0, 0.03)) * (s - s.mean(0)) for s in shapes]
+    return build_model(bone, shapes, tb.mesh.faces, [], np.zeros((0, len(V))), V, max_modes=6, scale=scale), tb
 
 
 def _cameras(size_px=128):
@@ -77,12 +80,18 @@ def test_pseudo_ct_drr_matches_surface_drr():
 
 
 @pytest.mark.slow
-def test_planted_coefficients_recovered_from_two_pairs():
-    model, _ = _synthetic_model()
+def test_planted_coefficients_and_size_recovered_from_two_pairs():
+    """A model with a separate size (similarity GPA); the truth is an instance with planted
+    coefficients, 5 % larger than the model's mean size."""
+    model, _ = _synthetic_model(scale=True, face_count=1600)
+    assert 0.01 < model.size_sd < 0.06
     rng = np.random.default_rng(3)
     b_true = np.zeros(model.n_modes)
-    b_true[:4] = [1.5, -1.0, 1.0, -0.8]
-    v_true = model.instance_mm(b_true)
+    b_true[:2] = [1.5, -1.0]
+    size_true = 1.05
+    v0 = model.instance_mm(b_true)
+    c = model.mean_mm.mean(0)
+    v_true = c + size_true * (v0 - c)
     cams = _cameras()
     T_true = np.eye(4)
     pairs = []
@@ -97,12 +106,19 @@ def test_planted_coefficients_recovered_from_two_pairs():
     P = res.vertices_model_mm @ res.T_world_from_model[:3, :3].T + res.T_world_from_model[:3, 3]
     rms = float(np.sqrt(((P - v_true) ** 2).sum(1).mean()))
     rms0 = float(np.sqrt(((model.mean_mm - v_true) ** 2).sum(1).mean()))
-    # the mean shape is ~3.5 mm off; the reconstruction (pose + shape) within 0.8 mm RMS per vertex
-    assert rms0 > 2.5
-    assert rms < 0.8, (rms, res.coefficients_sd[:4], dt)
-    # the two largest modes individually (smaller ones trade off against pose and each other)
-    assert np.allclose(res.coefficients_sd[:2], b_true[:2], atol=0.35), res.coefficients_sd[:4]
-    print(f'rms {rms:.3f} mm, {res.n_evals} evals, {dt:.1f} s')
+    # the mean shape is > 3 mm off; the reconstruction (pose + size + shape) within 0.8 mm RMS per vertex
+    assert rms0 > 3.0
+    assert rms < 0.8, (rms, res.size_factor, res.coefficients_sd[:4], dt)
+    # the size: the reconstruction's centroid size is the truth's within 0.5 % (the planted stretch
+    # modes change the size too, so the size factor alone is not the planted 1.05), and the size
+    # parameter was used
+    def cs(X):
+        return float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean()))
+    assert cs(P) == pytest.approx(cs(v_true), rel=0.005), (cs(P), cs(v_true))
+    assert res.size_factor > 1.02, res.size_factor
+    # the largest mode individually (smaller ones trade off against pose, size and each other)
+    assert res.coefficients_sd[0] == pytest.approx(b_true[0], abs=0.35), res.coefficients_sd[:4]
+    print(f'rms {rms:.3f} mm (mean shape {rms0:.2f}), size {res.size_factor:.4f}, {res.n_evals} evals, {dt:.1f} s')
 
 
 def test_ga_and_cancel_paths():
