@@ -316,8 +316,8 @@ class MbmbtConfig:
     depth_max_pixel_mm: float = _f(0.8, gt=0.0)
     processes: int = _f(2, min=1, max=2)
     step1_levels: tuple[LevelConfig, ...] = (
-        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0),
-        LevelConfig(0.5, "lm", 22, 0.25, "splat"),
+        LevelConfig(0.25, "cmaes", 150, 0.6, "splat", max_block_px=1.0, depth_frac=0.2),
+        LevelConfig(0.5, "lm", 22, 0.25, "splat", depth_frac=0.2),
         LevelConfig(0.5, "tilt", box_frac=0.25, drr_method="splat", scan_deg=4.0, scan_step_deg=1.0),
         LevelConfig(1.0, "ray", box_frac=0.1, drr_method="splat", scan_mm=4.0, scan_step_mm=1.0),
     )
