@@ -9,7 +9,8 @@ adduction for which each compartment's bone-to-bone gap equals its gap at
 the first instant (the cartilage keeps its thickness).
 
 The gap of a compartment is the smallest signed distance of the tibia's SDF
-(:meth:`core.phantom.shapes.Knee.sdf`, the phantom's own geometry, not the
+(:meth:`core.phantom.shapes.Knee.sdf`, or :meth:`core.phantom.mesh_knee.MeshKnee.sdf`
+for a knee of real meshes: the phantom's own geometry, not the
 fitted knee model of :mod:`core.knee.model`) over femoral surface points on
 that condyle's load-bearing (distal and posterior) part.
 """
@@ -31,11 +32,30 @@ def condyle_points_mm(knee) -> dict[str, np.ndarray]:
     mirrored in z).
     """
     v = np.asarray(knee.meshes["femur"].vertices, float)
+    if knee.shape is None:          # a knee of real meshes (core.phantom.mesh_knee): its femoral ACS
+        return _mesh_condyle_points_mm(v, knee.side)
     sep, w = knee.shape.mm("condyle_separation_mm"), knee.shape.mm("condyle_width_mm")
     sgn = 1.0 if knee.side == "right" else -1.0
     out = {}
     for name, zc in (("medial", -0.5 * sep * sgn), ("lateral", 0.5 * sep * sgn)):
         keep = (v[:, 1] < 0.0) & (np.abs(v[:, 2] - zc) < 0.35 * w)
+        out[name] = v[keep]
+    return out
+
+
+def _mesh_condyle_points_mm(v: np.ndarray, side: str) -> dict[str, np.ndarray]:
+    """Condyle points of a real femur in its ACS (+x anterior, +y proximal, +z right, origin at the knee).
+
+    The distal and posterior condylar surfaces (below the origin, or behind it up
+    to 15 mm above), 5-45 mm from the mid-sagittal plane (the notch excluded),
+    within 60 mm of the origin; medial is -z for a right knee, +z for a left one.
+    """
+    near = np.linalg.norm(v, axis=1) < 60.0
+    load = (v[:, 1] < 0.0) | ((v[:, 0] < -10.0) & (v[:, 1] < 15.0))
+    z = v[:, 2] * (1.0 if side == "right" else -1.0)
+    out = {}
+    for name, sgn in (("medial", -1.0), ("lateral", 1.0)):
+        keep = near & load & (sgn * z > 5.0) & (sgn * z < 45.0)
         out[name] = v[keep]
     return out
 

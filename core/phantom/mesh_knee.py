@@ -461,7 +461,33 @@ class MeshKnee:
     anatomy_volumes: dict = field(default_factory=dict, repr=False)
     anatomy_sdf_grids: dict = field(default_factory=dict, repr=False)
     anatomy_occupancy: dict = field(default_factory=dict, repr=False)
+    _sdf: dict = field(default_factory=dict, repr=False)
     shape = None
+    #: :meth:`sdf` is exact to this distance from the bone's CT grid (beyond it, a lower bound).
+    SDF_MARGIN_MM = 25.0
+
+    def sdf(self, bone: str, pts_mm: np.ndarray) -> np.ndarray:
+        """Signed distance (mm; < 0 inside) of points (..., 3) in ``bone``'s ACS to its surface.
+
+        From the bone's occupancy on its CT grid (the 0.5 level; exact distance
+        transform, trilinear between voxel centres: about a quarter voxel off
+        the mesh; on a grid grown by :attr:`SDF_MARGIN_MM`).
+        Used by :func:`core.phantom.contact.seat_condyles`.
+        """
+        from scipy.ndimage import map_coordinates
+        vol = self.volumes[bone]
+        sp = vol.spacing_mm
+        pad = np.ceil(self.SDF_MARGIN_MM / sp).astype(int)     # the CT grid hugs the bone: grow it
+        if bone not in self._sdf:
+            inside = np.pad(np.asarray(self.occupancy[bone]) >= 0.5, [(int(k), int(k)) for k in pad])
+            d_out = distance_transform_edt(~inside, sampling=sp)
+            d_in = distance_transform_edt(inside, sampling=sp)
+            half = 0.5 * float(np.mean(sp))    # distances between voxel centres -> to the boundary between them
+            self._sdf[bone] = np.where(inside, -(d_in - half), d_out - half).astype(np.float32)
+        pts = np.asarray(pts_mm, float)
+        ijk = vol.model_to_voxel(pts.reshape(-1, 3)) + pad
+        d = map_coordinates(self._sdf[bone], ijk.T, order=1, mode="nearest")
+        return d.reshape(pts.shape[:-1])
 
     def anatomical_frames(self) -> dict:
         """bone -> (4, 4) ``T_model_from_anatomical`` of the in-memory bones (identity)."""

@@ -288,8 +288,6 @@ def write_phantom(out_dir, *, views: str = "ml", n_frames: int = 30, seed: int =
         from core.phantom.mesh_knee import find_bone_files, make_mesh_knee
         if shape is not None:
             raise InputError("give either a shape (procedural knee) or bone meshes, not both")
-        if contact != "prescribed":
-            raise InputError("contact 'seated' needs the procedural knee (its analytic surfaces)")
         mapping = dict(find_bone_files(bones_dir, side)) if bones_dir is not None else {}
         mapping.update(bones or {})
         say("building the knee from meshes")

@@ -324,3 +324,39 @@ def test_phantom_cli_ct_soft_writes_an_unmasked_ct_crop(tmp_path, capsys):
     assert shape["ct"]["ct_background_hu"] == 40.0 and shape["ct"]["anatomy_voxel_mm"] == 0.4
     assert main(["phantom", str(tmp_path / "p2"), "--ct", "soft", "--frames", "2", "--size", "96"]) == 2
     assert "--ct" in capsys.readouterr().err
+
+
+def test_seated_contact_keeps_a_real_knees_compartment_gaps():
+    """'seated' on real meshes: the planted lunge lifts a condyle by mm; seated keeps both gaps (trimesh check)."""
+    from pathlib import Path
+
+    from core.phantom.contact import compartment_gaps_mm, condyle_points_mm, seat_condyles
+    from core.phantom.mesh_knee import find_bone_files
+    from core.phantom.motion import make_motion, relative_pose
+
+    root = Path(__file__).resolve().parents[2] / "resources" / "real_knee"
+    bones = {b: p for b, p in find_bone_files(root).items() if b in ("femur", "tibia")}
+    knee = make_mesh_knee(bones, 1.0)
+    offset = np.array(knee.joint_ct, float)
+    offset[4] = 0.0
+    mot = make_motion(np.linspace(0.0, 1.0, 8), profile="lunge", side=knee.side,
+                      neutral_proximal_mm=float(knee.joint_ct[4]), seed=0, joint_offset=offset)
+    pts = condyle_points_mm(knee)
+    assert min(len(pts["medial"]), len(pts["lateral"])) > 200
+
+    def gaps(joint):
+        return np.array([compartment_gaps_mm(knee, relative_pose(*row, side=knee.side), pts) for row in joint])
+
+    prescribed = gaps(mot.joint)
+    assert np.ptp(prescribed, axis=0).max() > 2.0           # the planted lunge floats a condyle by > 2 mm
+    seated = seat_condyles(mot, knee)
+    np.testing.assert_allclose(gaps(seated.joint), prescribed[:1].repeat(8, 0), atol=0.05)
+    np.testing.assert_allclose(seated.joint[:, [0, 2, 3, 5]], mot.joint[:, [0, 2, 3, 5]])
+    # independent of the grid: trimesh's exact distances to the tibia mesh, at extension and deep flexion
+    pq = trimesh.proximity.ProximityQuery(knee.meshes["tibia"])
+    exact = []
+    for i in (0, 4):
+        T_tibia_from_femur = np.linalg.inv(relative_pose(*seated.joint[i], side=knee.side))
+        exact.append([-pq.signed_distance(pts[c] @ T_tibia_from_femur[:3, :3].T + T_tibia_from_femur[:3, 3]).max()
+                      for c in ("medial", "lateral")])
+    assert np.abs(np.subtract(*exact)).max() < 0.4           # mm: the gaps at 0 and at peak flexion agree
