@@ -40,7 +40,6 @@ downhill-simplex start steps).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import tomllib
@@ -54,6 +53,7 @@ import numpy as np
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_write_text
 from core.io.meshes import write_mesh
+from core.io.toml_file import read_toml, toml_value
 from core.io.tra import T_model_from_autoscoper, autoscoper_T_volume_from_voxel, write_tra
 from core.io.volumes import tiff_shape, tiff_T_model_from_voxel
 
@@ -440,12 +440,7 @@ def read_cfg_options(path) -> dict:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: cfg options file not found")
-    try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{p}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{p}: not a UTF-8 text file") from None
+    doc = read_toml(p, "cfg options file")
     return check_cfg_options(doc, str(p), Path(os.path.abspath(p)).parent)
 
 
@@ -463,16 +458,7 @@ def merge_cfg_options(base: dict, over: dict) -> dict:
     return out
 
 
-def _toml(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        return repr(float(v))
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    return json.dumps(str(v))
+_toml = toml_value            # one TOML writer (core.io.toml_file)
 
 
 def write_cfg_options(path, options: dict, *, overwrite: bool = False) -> Path:

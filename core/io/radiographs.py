@@ -14,8 +14,10 @@ each frame at its own time (``core.io.timeline``).
 """
 from __future__ import annotations
 
+import os
 import re
 import struct
+from concurrent.futures import ThreadPoolExecutor
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -26,6 +28,7 @@ import tifffile
 
 from core.errors import InputError, OutputExistsError
 from core.io.atomic import atomic_write_bytes
+from core.io.library_noise import captured_stderr, reason
 
 __all__ = ["FrameSequence", "open_frames", "write_frames_png", "frame_number_from_name", "IMAGE_SUFFIXES",
            "VIDEO_SUFFIXES"]
@@ -103,13 +106,15 @@ def _read_image(path: Path) -> np.ndarray:
                 return _to_unit_gray(a, path)  # tifffile gives RGB order
             except (ValueError, NotImplementedError, KeyError):
                 pass  # e.g. LZW without imagecodecs: OpenCV's libtiff reads it
-        a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        with captured_stderr() as noise:          # libpng / libtiff warnings
+            a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     except InputError:
         raise
     except Exception as exc:  # corrupt file: one line naming it
         raise InputError(f"{path}: unreadable image ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
     if a is None:
-        raise InputError(f"{path}: unreadable image")
+        why = reason(noise.text, limit=100)
+        raise InputError(f"{path}: unreadable image ({why or 'corrupt, truncated or not an image'})")
     if a.ndim == 3:
         a = a[:, :, 2::-1] if a.shape[2] >= 3 else a  # BGR(A) -> RGB
     return _to_unit_gray(a, path)
@@ -133,6 +138,38 @@ def _image_shape_hw(path: Path) -> tuple[int, int]:
         raise
     except Exception as exc:
         raise InputError(f"{path}: unreadable image header ({type(exc).__name__})") from None
+
+
+def _raw_frame_stats(path: Path) -> tuple[tuple[int, int], float, float, int]:
+    """((H, W), min, max, number of non-finite pixels) of a frame file's raw pixels; InputError naming it."""
+    try:
+        a = None
+        if path.suffix.lower() in (".tif", ".tiff"):
+            try:
+                with tifffile.TiffFile(path) as tf:
+                    a = tf.pages[0].asarray()
+            except (ValueError, NotImplementedError, KeyError):
+                a = None                       # e.g. LZW without imagecodecs: OpenCV's libtiff reads it
+        if a is None:
+            a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{path}: unreadable image ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if a is None or a.size == 0:
+        raise InputError(f"{path}: unreadable image (corrupt, truncated or not an image)")
+    if a.ndim == 3 and a.shape[0] in (3, 4) and a.shape[2] not in (3, 4):
+        a = np.moveaxis(a, 0, -1)             # planar TIFF (C, H, W)
+    if a.ndim not in (2, 3):
+        raise InputError(f"{path}: expected a 2-D image, got shape {a.shape}")
+    bad = 0
+    if a.dtype.kind == "f":
+        fin = np.isfinite(a)
+        bad = int(a.size - np.count_nonzero(fin))
+        if bad:
+            return (int(a.shape[0]), int(a.shape[1])), 0.0, 0.0, bad
+    return (int(a.shape[0]), int(a.shape[1])), float(a.min()), float(a.max()), bad
 
 
 class FrameSequence(Sequence):
@@ -248,6 +285,51 @@ class FrameSequence(Sequence):
                 raise InputError(f"{p}: frame size {hw[1]}x{hw[0]} differs from the first frame's "
                                  f"{self._shape_hw[1]}x{self._shape_hw[0]} (W x H)")
 
+    def check_frames(self, indices: Iterable[int] | None = None, *, threads: int | None = None) -> int:
+        """Read every frame (or ``indices``) once and raise InputError naming the first bad one.
+
+        Bad: unreadable, of another size, a NaN or infinite pixel, or blank (every pixel the
+        same value: an all-black, all-white or constant frame, on which nothing can be
+        registered). Files are decoded to their raw pixels only (no conversion), by
+        ``threads`` threads (default: up to 4; the decoders release the GIL); a video is
+        decoded once, sequentially. Returns the number of frames checked.
+        """
+        idx = list(range(self._n)) if indices is None else sorted({int(i) % max(self._n, 1) for i in indices})
+        if self.is_video:
+            for i in idx:
+                img = self._read_video(i)
+                lo, hi = float(img.min()), float(img.max())
+                if hi == lo:
+                    raise InputError(f"{self.source}: frame {i} is a blank radiograph (every pixel {lo:g})")
+            self.close()
+            return len(idx)
+        paths = [self.files[i] for i in idx]
+        n_threads = max(1, min(4, os.cpu_count() or 1) if threads is None else int(threads))
+        failed = None
+        with captured_stderr(), ThreadPoolExecutor(n_threads) as pool:     # libpng / libtiff warnings
+            results = pool.map(_raw_frame_stats, paths)
+            p = paths[0] if paths else None
+            try:
+                for i, p in zip(idx, paths):
+                    self._check_stats(i, p, *next(results))
+            except InputError as exc:
+                failed = (p, exc)
+        if failed is not None:
+            if "unreadable" in str(failed[1]):
+                _read_image(failed[0])    # again, outside the capture: its message has the library's reason
+            raise failed[1]
+        return len(idx)
+
+    def _check_stats(self, i: int, p: Path, hw, lo: float, hi: float, bad: int) -> None:
+        """InputError naming frame file ``p`` (index ``i``) when its raw statistics show a bad frame."""
+        if hw != self._shape_hw:
+            raise InputError(f"{p}: frame size {hw[1]}x{hw[0]} differs from the first frame's "
+                             f"{self._shape_hw[1]}x{self._shape_hw[0]} (W x H)")
+        if bad:
+            raise InputError(f"{p}: image has {bad} NaN or infinite pixel(s)")
+        if hi == lo:
+            raise InputError(f"{p}: blank radiograph (every pixel {lo:g}), frame {i} of {self.source.name}")
+
     # --- readers -----------------------------------------------------------
     def _read_file(self, i: int) -> np.ndarray:
         p = self.files[i]
@@ -258,21 +340,26 @@ class FrameSequence(Sequence):
         return img
 
     def _open_capture(self):
-        cap = cv2.VideoCapture(str(self.source))
-        if not cap.isOpened():
-            raise InputError(f"{self.source}: not a readable video file")
+        with captured_stderr() as noise:          # FFmpeg / OpenCV's own AVI parser print to stderr
+            cap = cv2.VideoCapture(str(self.source))
+            ok = cap.isOpened()
+        if not ok:
+            why = reason(noise.text, limit=100)
+            raise InputError(f"{self.source}: not a readable video file" + (f" ({why})" if why else ""))
         self._cap = cap
         self._next_pos = 0
         return cap
 
     def _read_video(self, i: int) -> np.ndarray:
         cap = self._cap if self._cap is not None else self._open_capture()
-        if self._next_pos != i:
-            cap.set(cv2.CAP_PROP_POS_FRAMES, i)
-        ok, frame = cap.read()
+        with captured_stderr() as noise:
+            if self._next_pos != i:
+                cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+            ok, frame = cap.read()
         if not ok or frame is None:
             self._next_pos = None
-            raise InputError(f"{self.source}: cannot read video frame {i}")
+            why = reason(noise.text, limit=100)
+            raise InputError(f"{self.source}: cannot read video frame {i}" + (f" ({why})" if why else ""))
         self._next_pos = i + 1
         if frame.ndim == 3:
             frame = frame[:, :, 2::-1]  # BGR -> RGB

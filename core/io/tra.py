@@ -58,10 +58,9 @@ def read_tra(path, *, column_major: bool = False, n_instants: int | None = None,
     instant, so a file cut short is an error).
     """
     p = Path(path)
-    if p.is_dir():
-        raise InputError(f"{p}: is a folder, not a pose file")
-    if not p.is_file():
-        raise InputError(f"{p}: pose file not found" if not p.is_symlink() else f"{p}: broken symbolic link")
+    if not p.is_file():                   # a folder, a link loop, a broken link or nothing: said as such
+        from core.io.toml_file import missing_file_message
+        raise InputError(missing_file_message(p, "pose file"))
     rows = []
     try:
         text_lines = p.read_text(encoding="utf-8-sig").splitlines()

@@ -25,7 +25,6 @@ and every reader and writer of a trial's pose files goes through them.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -44,6 +43,7 @@ from core.io.calibration import read_calibration
 from core.io.meshes import DEFAULT_MESH_THRESHOLD_HU, mesh_from_volume, read_mesh
 from core.io.radiographs import FrameSequence, open_frames
 from core.io.timeline import Timeline, build_timeline
+from core.io.toml_file import missing_file_message, read_toml, toml_value
 from core.io.tra import T_model_from_autoscoper, apply_frame, read_tra, write_tra
 from core.io.volumes import read_volume, tiff_shape
 
@@ -285,11 +285,11 @@ def _read_camera(d: dict, i: int, root: Path, p: Path, seen: set) -> tuple[Camer
         raise InputError(f"{p}: {where}: first_frame_time_s must be a finite number, got {t0!r}")
     cal = _resolve(root, _str(d, "calibration", where, p))
     if not cal.is_file():
-        raise InputError(f"{cal}: calibration file not found (camera {name!r} in {p})")
+        raise InputError(f"{_missing(cal, 'calibration file')} (camera {name!r} in {p})")
     cam = read_calibration(cal, name)
     fr = _resolve(root, _str(d, "frames", where, p))
     if not fr.exists():
-        raise InputError(f"{fr}: radiograph folder or video not found (camera {name!r} in {p})")
+        raise InputError(f"{_missing(fr, 'radiograph folder or video')} (camera {name!r} in {p})")
     fn = d.get("frame_numbers", "order")
     if fn not in _FRAME_NUMBERS:
         raise InputError(f"{p}: {where}: frame_numbers must be 'order' or 'names', got {fn!r}")
@@ -312,17 +312,17 @@ def _read_bone(d: dict, i: int, root: Path, p: Path, seen: set) -> BoneSpec:
     where = f"bone {name!r}"
     vol = _resolve(root, _str(d, "volume", where, p))
     if not vol.exists():
-        raise InputError(f"{vol}: volume file not found (bone {name!r} in {p})")
+        raise InputError(f"{_missing(vol, 'volume file')} (bone {name!r} in {p})")
     mesh = None
     if "mesh" in d:
         mesh = _resolve(root, _str(d, "mesh", where, p))
         if not mesh.is_file():
-            raise InputError(f"{mesh}: mesh file not found (bone {name!r} in {p})")
+            raise InputError(f"{_missing(mesh, 'mesh file')} (bone {name!r} in {p})")
     mask = None
     if "mask" in d:
         mask = _resolve(root, _str(d, "mask", where, p))
         if not mask.exists():
-            raise InputError(f"{mask}: mask file not found (bone {name!r} in {p})")
+            raise InputError(f"{_missing(mask, 'mask file')} (bone {name!r} in {p})")
     vs = None
     if "voxel_size_mm" in d:
         v = d["voxel_size_mm"]
@@ -367,16 +367,7 @@ def _read_bone(d: dict, i: int, root: Path, p: Path, seen: set) -> BoneSpec:
 
 def _missing(p: Path, what: str) -> str:
     """Why ``p`` is not a readable file: a folder, a broken link, a link loop, or absent."""
-    if p.is_dir():
-        return f"{p}: is a folder, not a {what}"
-    if p.is_symlink():
-        try:
-            p.resolve(strict=True)
-        except RuntimeError:
-            return f"{p}: symbolic link loop"
-        except OSError:
-            return f"{p}: broken symbolic link"
-    return f"{p}: {what} not found"
+    return missing_file_message(p, what)
 
 
 def is_cfg_path(path) -> bool:
@@ -426,14 +417,7 @@ def load_trial(path, *, cfg_options: dict | None = None) -> Trial:
     except (OSError, RuntimeError):
         raise InputError(f"{p}: symbolic link loop") from None
     root = p.parent
-    try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8-sig"))   # a UTF-8 BOM is harmless, as elsewhere
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{p}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{p}: not a UTF-8 text file") from None
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read the trial file ({exc.strerror or exc})") from None
+    doc = read_toml(p, "trial file")                # a UTF-8 BOM is harmless, as elsewhere
     return _trial_from_doc(doc, root, p)
 
 
@@ -467,21 +451,7 @@ def _trial_from_doc(doc: dict, root: Path, p: Path) -> Trial:
 
 # --- writing -----------------------------------------------------------------
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        if not math.isfinite(f):
-            raise ValueError(f"non-finite number {f} cannot be written")
-        return repr(f)
-    if isinstance(v, (str, os.PathLike)):
-        return json.dumps(str(v) if isinstance(v, str) else Path(v).as_posix())
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ValueError(f"cannot write {type(v).__name__} to TOML")
+_toml_value = toml_value      # one TOML writer (core.io.toml_file)
 
 
 def _rel(root: Path, v) -> str:
@@ -641,19 +611,32 @@ def _frame_name(seq, i: int) -> str:
         return str(getattr(seq, "path", "radiographs"))
 
 
-def check_for_run(trial: Trial, bones: Sequence[str] | None = None) -> None:
+def check_for_run(trial: Trial, bones: Sequence[str] | None = None, *, frames: str = "ends",
+                  init: dict | None = None, init_dir=None) -> None:
     """What a tracking run needs, checked before any work; InputError (one line) naming the file.
 
     For each bone (default: all): the volume loads and holds bone-like values
     (some voxel of 300 HU or more), the mesh loads (or can be made) and lies
     inside its volume's box (at most 10 % of its vertices more than 5 mm
     outside: a mesh in another frame, or another bone's mesh, gives
-    kinematics that mean nothing); for each camera the first and last frames
-    read as images with some contrast.
+    kinematics that mean nothing). For each camera, ``frames``: 'ends' the
+    first and last frames, 'all' every frame (:meth:`FrameSequence.check_frames`),
+    read as finite images with some contrast (not blank). With ``init``
+    (bone -> (N, 4, 4) initial guesses, ``INIT_DIR/<bone>.tra``): every pose
+    given projects the bone into the image of each camera that saw its instant
+    (:func:`check_init_in_view`).
     """
+    if frames not in ("ends", "all"):
+        raise ValueError(f"frames must be 'ends' or 'all', not {frames!r}")
     names = list(bones) if bones else trial.bone_names
     for c in trial.cameras:
         seq = trial.frames(c.name)
+        if frames == "all":
+            try:
+                seq.check_frames()
+            except InputError as exc:
+                raise InputError(f"{exc} (camera {c.name})") from None
+            continue
         for i in sorted({0, len(seq) - 1}):
             img = seq[i]                 # raises InputError naming the frame file when unreadable
             if float(img.max()) == float(img.min()):
@@ -680,6 +663,48 @@ def check_for_run(trial: Trial, bones: Sequence[str] | None = None) -> None:
             raise InputError(f"{what}: {100 * outside.mean():.0f} % of the mesh lies outside its volume "
                              f"{b.volume_path.name} (centres {dist:.0f} mm apart): another bone's mesh, or a "
                              f"mesh in another frame")
+    if init is not None:
+        check_init_in_view(trial, {b: init[b] for b in names if b in init}, init_dir)
+
+
+def _bone_box_model_mm(trial: Trial, name: str) -> np.ndarray:
+    """(8, 3) corners of the bone's mesh bounding box, model frame, mm."""
+    pts = np.asarray(trial.load_mesh(name).vertices, float)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def check_init_in_view(trial: Trial, init: dict, init_dir=None) -> None:
+    """Every initial pose projects its bone into the image of each camera that saw that instant.
+
+    ``init``: bone -> (N, 4, 4) ``T_world_from_model`` (NaN lines = none), as read from
+    ``INIT_DIR/<bone>.tra``. The bone's box (its mesh's bounding box) at each given pose is
+    projected through each camera of the instant: it must lie in front of the X-ray source
+    and overlap the image. Raises InputError naming the init file, the line, the bone, the
+    instant and the camera (a pose in another frame or unit, another bone's pose, a
+    keyframe typed on the wrong line) before any work.
+    """
+    tl = trial.timeline()
+    for b, P in init.items():
+        P = np.asarray(P, float).reshape(-1, 4, 4)
+        where = Path(init_dir) / f"{b}.tra" if init_dir is not None else f"initial guess of {b}"
+        corners = np.c_[_bone_box_model_mm(trial, b), np.ones(8)]
+        given = np.flatnonzero(np.all(np.isfinite(P.reshape(len(P), 16)), axis=1))
+        for i in given[given < tl.n_instants]:
+            pts_world = (corners @ P[i].T)[:, :3]
+            for cname in tl.cameras_at(int(i)):
+                cam = trial.camera(cname)
+                z = cam.to_cam(pts_world)[:, 2]
+                if np.any(z <= 0):
+                    raise InputError(f"{where}: line {i + 1} (instant {i}): bone {b} is "
+                                     f"{'behind' if np.all(z <= 0) else 'around'} camera {cname}'s X-ray source "
+                                     f"at this pose (not between source and image)")
+                uv = cam.project(pts_world)
+                (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
+                if u1 < 0 or v1 < 0 or u0 > cam.width_px or v0 > cam.height_px:
+                    raise InputError(f"{where}: line {i + 1} (instant {i}): bone {b} projects outside camera "
+                                     f"{cname}'s {cam.width_px}x{cam.height_px} px image at this pose (its box "
+                                     f"spans u {u0:.0f}..{u1:.0f}, v {v0:.0f}..{v1:.0f} px)")
 
 
 # --- pose files of a trial's bones ------------------------------------------------

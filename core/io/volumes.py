@@ -34,6 +34,7 @@ import numpy as np
 
 from core.errors import InputError
 from core.io.atomic import atomic_path
+from core.io.library_noise import captured_stderr, reason
 from core.geometry.volume import Volume
 
 __all__ = ["read_volume", "write_volume_nifti", "volume_kind", "VOLUME_SUFFIXES", "tiff_shape",
@@ -174,10 +175,11 @@ def _sitk_to_array_affine(img, p: Path):
 def _read_itk(p: Path):
     import SimpleITK as sitk
     try:
-        with _keep_locale():
+        with _keep_locale(), captured_stderr() as noise:      # MetaImage & co. print to stderr themselves
             img = sitk.ReadImage(str(p))
     except Exception as exc:
-        raise InputError(f"{p}: unreadable volume ({_one_line(exc)})") from None
+        why = reason(noise.text) or reason(str(exc)) or type(exc).__name__
+        raise InputError(f"{p}: unreadable volume ({why})") from None
     return _sitk_to_array_affine(img, p)
 
 
@@ -185,7 +187,12 @@ def _read_dicom(p: Path):
     import SimpleITK as sitk
     folder = p if p.is_dir() else p.parent
     with _keep_locale():
-        return _read_dicom_series(sitk, folder)
+        with captured_stderr() as noise:                      # GDCM prints warnings of its own
+            try:
+                return _read_dicom_series(sitk, folder)
+            except InputError as exc:
+                err = str(exc)
+        raise InputError(err if not noise.text.strip() else f"{err} [{reason(noise.text, limit=100)}]")
 
 
 def _read_dicom_series(sitk, folder: Path):

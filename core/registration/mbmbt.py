@@ -388,12 +388,16 @@ def step1_tracking_config(cfg, params: MbmbtConfig):
 
 
 # --- per-step work, run in this process or the helper process -------------------------
-def _track(tracker, *, bones, init, instants, keyframes):
-    """Step 1 of ``bones``: yields ('step 1', index, {bone: T}, {bone: seconds}) per instant."""
-    gen = tracker.track({b: init[b] for b in bones}, instants, bones=bones, keyframes=keyframes)
+def _track(tracker, *, bones, init, instants, keyframes, resume_from=None):
+    """Step 1 of ``bones``: yields ('step 1', index, {bone: T}, {bone: seconds}, {bone: score}) per instant.
+
+    ``resume_from``: :meth:`core.registration.tracking.Tracker.track` (finished instants are not yielded).
+    """
+    gen = tracker.track({b: init[b] for b in bones}, instants, bones=bones, keyframes=keyframes,
+                        resume_from=resume_from)
     try:
         for r in gen:
-            yield ("step 1", r.index, r.poses, r.seconds)
+            yield ("step 1", r.index, r.poses, r.seconds, r.scores)
     finally:
         gen.close()
 
@@ -482,6 +486,8 @@ class MbmbtResult:
     seconds : bone -> (N,) wall time, s (steps 2-3's time split evenly between the bones).
     steps : {'step1': {bone: (N, 4, 4)}, 'step2': {bone: (N, 4, 4)}}.
     interrupted : the run was cancelled (or Ctrl-C): only finished instants hold poses.
+    step1_scores : bone -> (N,) the step-1 (single-body) similarity (NaN = not reached); with the
+        steps' poses, what a resumed run needs (:func:`run_mbmbt` ``resume_from``).
     """
 
     poses: dict
@@ -489,10 +495,11 @@ class MbmbtResult:
     seconds: dict
     steps: dict
     interrupted: bool = False
+    step1_scores: dict = None
 
 
 def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: MbmbtConfig, *,
-              cancel=None, model=None, ratio_model="default"):
+              cancel=None, model=None, ratio_model="default", resume_from: dict | None = None):
     """Run the three MbMBT steps over ``instants`` of a single-plane trial (a generator).
 
     Parameters
@@ -507,6 +514,12 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
         finished piece: the run stops and its result holds what was finished.
     model, ratio_model : knee model (default: :func:`core.knee.model.knee_model_for_trial`)
         and ligament-ratio model (default: the packaged one; None = constant phi).
+    resume_from : an interrupted run of the same instants to continue (:class:`MbmbtResult` fields as
+        a dict: ``steps``, ``poses``, ``scores``, ``seconds``, ``step1_scores``, each bone -> (N, ...)).
+        What it finished is kept and not run again: step 1 goes on from its chain (an instant is
+        finished when both bones have a step-1 pose and score), steps 2 and 3 run only where both
+        bones lack that step's pose; the step-3 polynomials are fitted over every instant's step-2
+        poses, so the result is the uninterrupted run's.
 
     Yields
     ------
@@ -536,16 +549,28 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
     step2 = {b: np.full((n, 4, 4), np.nan) for b in ("femur", "tibia")}
     scores = {b: np.full(n, np.nan) for b in ("femur", "tibia")}
     secs = {b: np.full(n, 0.0) for b in ("femur", "tibia")}
+    score1 = {b: np.full(n, np.nan) for b in ("femur", "tibia")}
+    resume1 = None
+    if resume_from is not None:
+        _resume_arrays(resume_from, n, poses, step1, step2, scores, secs, score1)
+        both = lambda P, i: all(np.all(np.isfinite(P[b][i])) for b in ("femur", "tibia"))  # noqa: E731
+        resume1 = {"done": [i for i in inst if both(step1, i) and all(np.isfinite(score1[b][i]) for b in score1)],
+                   "poses": step1, "scores": score1}
     total = 4 * len(inst)
     pending: list[MbmbtProgress] = []
     count = [0]
+    if resume1 is not None:                           # pieces finished before the interruption
+        count[0] = (2 * len(resume1["done"]) + sum(all(np.all(np.isfinite(step2[b][i])) for b in step2) for i in inst)
+                    + sum(all(np.all(np.isfinite(poses[b][i])) for b in poses) for i in inst))
 
     def record(item) -> None:
-        step, i, res, dt = item
+        step, i, res, dt = item[:4]
         if step == "step 1":
             for b in res:
                 step1[b][i] = res[b]
                 secs[b][i] += dt[b]
+                if len(item) > 4:
+                    score1[b][i] = item[4][b]
                 pending.append(MbmbtProgress(step, i, b))
             return
         if step == "step 2":
@@ -591,9 +616,10 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
             task = None
             if helper:
                 task = helper.submit("core.registration.mbmbt:helper_track", bones=["tibia"],
-                                     init={"tibia": init["tibia"]}, instants=inst, keyframes=keyframes)
+                                     init={"tibia": init["tibia"]}, instants=inst, keyframes=keyframes,
+                                     resume_from=resume1)
             yield from run_local(_track(tracker, bones=["femur"] if helper else ["femur", "tibia"], init=init,
-                                        instants=inst, keyframes=keyframes))
+                                        instants=inst, keyframes=keyframes, resume_from=resume1))
             if model is None:  # built while the helper (started later) finishes the tibia
                 model = knee_model_for_trial(trial)
             if helper:
@@ -607,7 +633,8 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
             Tf1, Tt1 = step1["femur"][inst], step1["tibia"][inst]
             T_femur_from_tibia_1 = np.array([tf.invert(a) @ b for a, b in zip(Tf1, Tt1)])
             L_target = predict_target_lengths(terms, ratio_model, T_femur_from_tibia_1)
-            items = [(i, Tf1[k], Tt1[k], L_target[k]) for k, i in enumerate(inst)]
+            items = [(i, Tf1[k], Tt1[k], L_target[k]) for k, i in enumerate(inst)
+                     if not (np.all(np.isfinite(step2["femur"][i])) and np.all(np.isfinite(step2["tibia"][i])))]
             task = helper.submit("core.registration.mbmbt:helper_step2", items=items[1::2]) if helper else None
             yield from run_local(_step2(reg, items=items[0::2] if helper else items), task)
 
@@ -622,7 +649,9 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
             order = 3 if len(inst) >= 6 else max(0, len(inst) - 2)
             F_lig = [fit_flexion_polynomial(flex2, L2s[:, j], order=order) for j in range(L2s.shape[1])]
             F_sv = [fit_flexion_polynomial(flex2, SV2[:, j], order=order) for j in range(SV2.shape[1])]
-            items = [(i, step2["femur"][i], step2["tibia"][i]) for i in inst]
+            items = [(i, step2["femur"][i], step2["tibia"][i]) for i in inst
+                     if not (np.all(np.isfinite(poses["femur"][i])) and np.all(np.isfinite(poses["tibia"][i]))
+                             and np.isfinite(scores["femur"][i]) and np.isfinite(scores["tibia"][i]))]
             task = (helper.submit("core.registration.mbmbt:helper_step3", items=items[1::2], F_lig=F_lig, F_sv=F_sv)
                     if helper else None)
             yield from run_local(_step3(reg, items=items[0::2] if helper else items, F_lig=F_lig, F_sv=F_sv), task)
@@ -632,4 +661,22 @@ def run_mbmbt(trial, init: dict, instants: Sequence[int], tracking, params: Mbmb
     finally:
         if helper:
             helper.close(kill=not finished)
-    yield MbmbtResult(poses, scores, secs, {"step1": step1, "step2": step2}, interrupted)
+    yield MbmbtResult(poses, scores, secs, {"step1": step1, "step2": step2}, interrupted, step1_scores=score1)
+
+
+def _resume_arrays(resume_from: dict, n: int, poses, step1, step2, scores, secs, score1) -> None:
+    """Copy an interrupted run's arrays (:func:`run_mbmbt` ``resume_from``) into this run's, in place."""
+    steps = resume_from.get("steps") or {}
+    for dst, src, shape in ((poses, resume_from.get("poses"), (n, 4, 4)), (step1, steps.get("step1"), (n, 4, 4)),
+                            (step2, steps.get("step2"), (n, 4, 4)), (scores, resume_from.get("scores"), (n,)),
+                            (score1, resume_from.get("step1_scores"), (n,))):
+        for b in dst:
+            if src is not None and b in src:
+                a = np.asarray(src[b], float)
+                if a.shape != shape:
+                    raise InputError(f"resumed run: {b} has {len(a)} instants, the trial {n}")
+                dst[b][...] = a
+    sec = resume_from.get("seconds") or {}
+    for b in secs:
+        if b in sec:
+            secs[b][...] = np.nan_to_num(np.asarray(sec[b], float), nan=0.0)

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from core.errors import InputError
+from core.io.toml_file import read_toml
 from core.registration.settings import AimtConfig, LevelConfig, MbmbtConfig, TrackingConfig
 from resources import resource_path
 
@@ -75,19 +75,7 @@ def preset_path(name: str) -> Path:
 
 
 def _read(path: Path) -> dict:
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"{path}: config file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, not a config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: invalid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text (TOML) file (not UTF-8)") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
+    return read_toml(path, "config file")          # one-line errors naming the file
 
 
 def _merge(base: dict, over: dict) -> dict:

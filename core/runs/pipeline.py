@@ -191,8 +191,9 @@ def read_init_poses(init_dir: Path, bones: Sequence[str], n_instants: int, *, tr
     out = {}
     for b in bones:
         p = init_dir / f"{b}.tra"
-        if not p.is_file():
+        if not p.exists() and not p.is_symlink():
             raise InputError(f"{p}: no initial guess for bone {b}")
+        # a folder, a link loop or a broken link there: read_tra says which
         P = read_tra(p, n_instants=n_instants) if trial is None else read_trial_tra(trial, b, p,
                                                                                       n_instants=n_instants)
         if not np.any(np.all(np.isfinite(P.reshape(len(P), 16)), axis=1)):
@@ -231,7 +232,7 @@ def write_timeline_csv(path: Path, times_s: np.ndarray, scores: dict[str, np.nda
                     digits[f"{c}_{b}"] = 0 if c in ("views", "ambiguous", "flagged") else 4
     for name, values in (extra or {}).items():        # e.g. aimt's real_camera, interp_mode, interp_reliability_<bone>
         cols[name] = values
-        digits[name] = 0 if name in ("real_camera", "interp_mode") else 4
+        digits[name] = 0 if name in ("real_camera", "interp_mode") else 6 if name.startswith("step1_score_") else 4
     atomic_write_text(path, format_timeline_csv(times_s, cols, digits=digits), overwrite=overwrite)
 
 
@@ -289,8 +290,9 @@ def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: 
     direction : single only: 'auto' | 'forward' | 'backward' (:meth:`Tracker.track`).
     cancel : :class:`core.cancel.CancelToken` checked between instants / pieces.
     trackers : a :class:`TrackerCache` to reuse loaded volumes (the GUI).
-    resume_from : single only: an interrupted run's finished instants, not tracked again
-        (:meth:`core.registration.tracking.Tracker.track`; :func:`track_trial` ``resume``).
+    resume_from : an interrupted run's finished instants, not tracked again (:func:`track_trial` ``resume``):
+        single: :meth:`core.registration.tracking.Tracker.track`; mbmbt: its steps' poses and scores
+        (:func:`core.registration.mbmbt.run_mbmbt`); aimt does not resume.
 
     Yields
     ------
@@ -346,12 +348,23 @@ def run_trial(trial, init: dict[str, np.ndarray], config: RunConfig, *, method: 
             tracker = None            # the confidence pass (below) scores the real images only
     else:
         res = None
-        for item in run_mbmbt(trial, init, instants, config.tracking, config.mbmbt, cancel=cancel):
-            if isinstance(item, MbmbtResult):
-                res = item
-            else:
-                yield item
-        result = RunResult(method, bones, instants, res.poses, res.scores, res.seconds, res.steps, res.interrupted)
+        mb = run_mbmbt(trial, init, instants, config.tracking, config.mbmbt, cancel=cancel, resume_from=resume_from)
+        try:
+            for item in mb:
+                if isinstance(item, MbmbtResult):
+                    res = item
+                    continue
+                try:
+                    yield item
+                except KeyboardInterrupt:          # Ctrl-C while the caller had the item: run_mbmbt
+                    res = mb.throw(KeyboardInterrupt)   # stops there and returns what it finished
+                    break
+        finally:
+            mb.close()
+        done = [i for i in instants if all(np.isfinite(res.scores[b][i]) for b in bones)]
+        extra = {f"step1_score_{b}": res.step1_scores[b] for b in bones} if res.step1_scores else {}
+        result = RunResult(method, bones, instants, res.poses, res.scores, res.seconds, res.steps, res.interrupted,
+                           extra_columns=extra, done=done)
         tracker = None
     result.wall_s = time.perf_counter() - t0
     # aimt: no confidence pass yet (its figures score the real views only: on an interleaved trial they
@@ -453,6 +466,8 @@ class _Previous:
     seconds: dict
     lost: dict
     done: list
+    steps: dict = field(default_factory=dict)
+    step1_scores: dict = field(default_factory=dict)
 
 
 def _read_previous(trial, folder: Path, method: str, bones: Sequence[str], n: int) -> _Previous | None:
@@ -471,10 +486,15 @@ def _read_previous(trial, folder: Path, method: str, bones: Sequence[str], n: in
     if len(times_s) != n:
         raise InputError(f"{folder / 'timeline.csv'}: {len(times_s)} instants, the trial has {n}")
     nan = np.full(n, np.nan)
+    steps, step1_scores = {}, {}
+    if method == "mbmbt":             # its steps' poses and the step-1 scores: what run_mbmbt resumes from
+        steps = {s: {b: read_trial_tra(trial, b, folder / s / f"{b}.tra", n_instants=n, exact=True) for b in bones}
+                 for s in ("step1", "step2")}
+        step1_scores = {b: cols.get(f"step1_score_{b}", nan).copy() for b in bones}
     return _Previous(folder, doc, poses, {b: cols.get(f"score_{b}", nan).copy() for b in bones},
                      {b: cols.get(f"seconds_{b}", nan).copy() for b in bones},
                      {b: cols.get(f"lost_{b}", nan).copy() for b in bones},
-                     [int(i) for i in doc.get("done", [])])
+                     [int(i) for i in doc.get("done", [])], steps, step1_scores)
 
 
 def _merge_previous(result: RunResult, prev: _Previous, rows: Sequence[int]) -> None:
@@ -582,8 +602,8 @@ def track_trial(trial, init_dir: Path, out_dir: Path, config: RunConfig, *, meth
     previous = None
     if resume:
         part = partial_dir(out_dir)
-        if method != "single":
-            raise InputError(f"--resume: only --method single resumes ({method} runs as a whole: run it again)")
+        if method == "aimt":
+            raise InputError("--resume: --method aimt does not resume (run it again; single and mbmbt resume)")
         if not part.is_dir():
             raise InputError(f"{part}: no interrupted run to resume")
         previous = _read_previous(trial, part, method, bones, n)
@@ -596,7 +616,8 @@ def track_trial(trial, init_dir: Path, out_dir: Path, config: RunConfig, *, meth
             raise OutputExistsError(f"{out_dir}: would overwrite {', '.join(clash)} (use --force)")
     old_doc = read_manifest(out_dir) if out_dir.is_dir() else None
     init = read_init_poses(init_dir, bones, n, trial=trial)
-    check_for_run(trial, bones)                          # volumes, meshes, first/last frames: before any work
+    # volumes, meshes, every frame, initial poses in view: before any work
+    check_for_run(trial, bones, frames="all", init=init, init_dir=init_dir)
     earlier = None
     if force and previous is None and old_doc is not None and old_doc.get("status") == "complete" \
             and len(set(instants)) < n:
@@ -609,10 +630,17 @@ def track_trial(trial, init_dir: Path, out_dir: Path, config: RunConfig, *, meth
         if previous is not None:            # the chain goes on from the finished instants' poses
             todo = [i for i in instants if i not in set(previous.done)]
             resume_from = {"done": previous.done, "poses": previous.poses, "scores": previous.scores}
+            if method == "mbmbt":           # run_mbmbt skips what each step finished
+                resume_from.update(steps=previous.steps, step1_scores=previous.step1_scores,
+                                   seconds=previous.seconds)
             run_config = replace(config, tracking=replace(config.tracking, confidence=False))
         result = None
         if todo:
             total = len(todo) * (4 if method == "mbmbt" else 1) + (len(todo) if run_config.tracking.confidence else 0)
+            if method == "mbmbt" and previous is not None:     # the pieces each step has still to do
+                fin = lambda P, i: all(np.all(np.isfinite(P[b][i])) for b in bones)  # noqa: E731
+                total = sum(2 * (not fin(previous.steps["step1"], i)) + (not fin(previous.steps["step2"], i))
+                            + (not fin(previous.poses, i)) for i in instants)
             bar = progress(total, method) if progress else None
             gen = run_trial(trial, init, run_config, method=method, bones=bones, instants=instants,
                             cancel=cancel, resume_from=resume_from)

@@ -49,7 +49,6 @@ import platform
 import re
 import socket
 import time
-import tomllib
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -58,6 +57,7 @@ import numpy as np
 
 from core.errors import InputError
 from core.io.atomic import atomic_path, atomic_write_text
+from core.io.toml_file import read_toml
 
 __all__ = ["STUDY_FORMAT", "StudyMethod", "StudyTrial", "StudyTask", "Study", "load_study", "resolve_method_config",
            "check_task_inputs", "input_files", "hash_file", "task_hash", "task_complete", "run_task",
@@ -215,17 +215,7 @@ def load_study(path, *, check_trials: bool = True) -> Study:
     p = Path(path)
     if p.is_dir():
         p = p / "study.toml"
-    try:
-        with open(p, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"{p}: study file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: is a folder, not a study file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{p}: invalid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{p}: not a text (TOML) file") from None
+    doc = read_toml(p, "study file")              # one-line errors naming the file
     src, root = str(p), p.resolve().parent
     for k in doc:
         if k not in _TOP_KEYS:

@@ -73,7 +73,7 @@ def test_tra_folder_and_symlink_loop_named_as_such(tmp_path):
         read_tra(tmp_path / "d.tra")
     loop = tmp_path / "loop.tra"
     loop.symlink_to(loop)
-    with pytest.raises(InputError, match="symbolic link|not found"):
+    with pytest.raises(InputError, match="symbolic link loop"):
         read_tra(loop)
 
 
