@@ -294,6 +294,7 @@ class MainWindow(QMainWindow):
         rp.dialog_btn.clicked.connect(lambda: self._guard(self.track_dialog))
         self.runner = RegistrationRunner(st, self)
         self.runner.progress.connect(rp.set_progress)
+        self.runner.stage.connect(lambda msg: self.statusBar().showMessage(msg, 5000))   # AIMT's stages
         self.runner.finished.connect(self._run_finished)
         st.run_status_changed.connect(self._update_enabled)
         st.undo_changed.connect(self._update_enabled)
@@ -369,21 +370,28 @@ class MainWindow(QMainWindow):
     def _prepare_run(self, method: str) -> bool:
         """Check the run can start (InputError if not) and hand the runner its configuration."""
         self.logic.check_run(method)
+        if method == "aimt" and self.reg_panel.aimt_reason:
+            raise InputError(f"cannot register with AIMT: {self.reg_panel.aimt_reason}")
         if self.runner.running:
             return False
         self.runner.config = self.run_config()
+        if method == "aimt":       # the views interpolate as the run does
+            for v in self.views:
+                v.aimt_config = self.runner.config.aimt
         return True
 
     def optimise_instant(self):
-        if self._prepare_run("single"):
-            self.runner.optimise_instant()
+        """Optimise this instant (method 'aimt' in the panel: on the real + interpolated pair)."""
+        method = "aimt" if self.reg_panel.method.currentData() == "aimt" else "single"
+        if self._prepare_run(method):
+            self.runner.optimise_instant(method="aimt") if method == "aimt" else self.runner.optimise_instant()
 
     def track(self, direction: str):
         """Track forward/backward from the current instant with the panel's method
         (MbMBT runs over the whole trial, whatever the direction)."""
         method = self.reg_panel.method.currentData()
         if self._prepare_run(method):
-            self.runner.track_mbmbt() if method == "mbmbt" else self.runner.track(direction)
+            self.runner.track_mbmbt() if method == "mbmbt" else self.runner.track(direction, method=method)
 
     def cancel_run(self):
         if getattr(self, "_place", None) is not None:
@@ -396,19 +404,21 @@ class MainWindow(QMainWindow):
         """Register > Track…: range, direction, passes, suspects only (``options``: skip the dialog)."""
         if options is None:
             from app.widgets.track_dialog import TrackDialog
-            dlg = TrackDialog(self.state, self)
+            dlg = TrackDialog(self.state, self, method=self.reg_panel.method.currentData(),
+                              aimt_reason=self.reg_panel.aimt_reason)
             hook = getattr(self, "track_dialog_hook", None)
             ok = (dlg.exec() == QDialog.Accepted) if self.interactive else bool(hook(dlg) if hook else False)
             options = dlg.options() if ok else None
             dlg.deleteLater()
             if options is None:
                 return
-        if not self._prepare_run("single"):
+        method = options.get("method", "single")
+        if not self._prepare_run(method):
             return
         self.state.update_view(follow_tracker=bool(options.get("follow", self.state.view.follow_tracker)))
         self.runner.track_range(options["start"], options["stop"], options.get("direction", "forward"),
                                 passes=int(options.get("passes", 1)),
-                                suspects_only=bool(options.get("suspects_only", False)))
+                                suspects_only=bool(options.get("suspects_only", False)), method=method)
 
     def _run_finished(self, cancelled: bool, error: str):
         self._guard(self.logic.update_suspects)

@@ -106,6 +106,9 @@ class ViewSettings:
     follow_tracker: bool = False
     #: show the image the similarity scores as an inset in each view's corner, beside the radiograph
     scored_inset: bool = False
+    #: interleaved biplane (AIMT): a view whose camera did not image the instant shows that camera's image
+    #: interpolated from its neighbouring frames, labelled (set by the Registration panel's method 'aimt')
+    interpolated_views: bool = False
 
 
 @dataclass

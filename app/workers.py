@@ -12,7 +12,9 @@ instant either fully updated or untouched.
 :class:`RegistrationRunner` adapts the one run path
 (:func:`core.runs.pipeline.run_trial`, as ``kneetrack track`` runs it) to a
 :class:`app.state.SessionState`: it only builds the run's inputs from the
-session, forwards progress and cancel, and applies the results.
+session, forwards progress and cancel, and applies the results. Method ``aimt``
+(interleaved biplane) runs the same path; its stages (interpolation, template
+motion, registration) are reported as they start (``stage``, ``progress``).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from app.state import InstantStatus, RunStatus, SessionState
 from core.cancel import CancelToken
 from core.errors import InputError
 from core.io.trial import load_trial
+from core.registration.aimt import AimtInstantResult
 from core.registration.mbmbt import MbmbtProgress
 from core.registration.tracking import InstantResult
 from core.runs.config import RunConfig, load_run_config
@@ -177,10 +180,27 @@ class GeneratorWorker(QObject):
         return self._thread.wait(ms)
 
 
+def _method_kw(method: str) -> dict:
+    """``method=`` only when it is not the default 'single' (callers and stand-ins written before AIMT)."""
+    return {} if method == "single" else {"method": method}
+
+
+def _aimt_summary(r: AimtInstantResult) -> str:
+    """'; cam1 real, the other view interpolated (reliability 0.93); interpolation 0.04 s, ...' of an AIMT instant."""
+    rel = [v for v in r.reliability.values() if np.isfinite(v)]
+    how = {"interpolated": "interpolated", "extrapolated": "extrapolated", "single": "none (real view only)",
+           "frame": "real"}.get(r.interp_mode, r.interp_mode)
+    out = f"; {r.real_camera} real, other view {how}" + (f" (reliability {np.mean(rel):.2f})" if rel else "")
+    if r.stage_seconds:
+        out += "; " + ", ".join(f"{k} {v:.2f} s" for k, v in r.stage_seconds.items())
+    return out
+
+
 class RegistrationRunner(QObject):
     """Background registration on a :class:`SessionState` through :func:`core.runs.pipeline.run_trial`.
 
-    Signals: ``progress(done, total, message)``, ``finished(cancelled, error)``.
+    Signals: ``progress(done, total, message)``, ``finished(cancelled, error)``, ``stage(message)`` (an AIMT
+    stage starting: 'AIMT instant 5: interpolation' / 'template motion (femur)' / 'registration (femur)').
     ``config`` is the :class:`core.runs.config.RunConfig` of the next run
     (default: the packaged defaults). Each instant's result is one undo step
     group ('registration'); the user's hand-set keyframes are never
@@ -189,6 +209,8 @@ class RegistrationRunner(QObject):
 
     progress = Signal(int, int, str)
     finished = Signal(bool, str)
+    stage = Signal(str)
+    _stage_in = Signal(object)          # AimtStage from the worker thread (queued to the GUI thread)
 
     def __init__(self, state: SessionState, parent: QObject | None = None):
         super().__init__(parent)
@@ -207,6 +229,16 @@ class RegistrationRunner(QObject):
         self._passes_left = 0
         self._next_pass = None
         state.poses_changed.connect(self._on_pose_changed)
+        self._stage_in.connect(self._on_stage)
+        self.stages: list[str] = []        # the stage messages of the last run (tests, the status bar)
+
+    def _on_stage(self, item) -> None:
+        if self.worker is None:
+            return
+        msg = item.message()
+        self.stages.append(msg)
+        self.stage.emit(msg)
+        self.progress.emit(self._done, self._total, msg)
 
     def _on_pose_changed(self, bone: str, i: int) -> None:
         if self.worker is not None and self.state.run_status != RunStatus.IDLE and not self._writing:
@@ -238,8 +270,9 @@ class RegistrationRunner(QObject):
         return init
 
     # ---------------------------------------------------------------- runs
-    def optimise_instant(self, index: int | None = None) -> None:
-        """Register every bone at ``index`` (default current) from its current pose (wide search)."""
+    def optimise_instant(self, index: int | None = None, *, method: str = "single") -> None:
+        """Register every bone at ``index`` (default current) from its current pose (wide search);
+        ``method`` 'aimt': on the pair of the real image and the other camera's interpolated one."""
         st = self.state
         i = st.current_index if index is None else int(index)
         init = {}
@@ -247,10 +280,13 @@ class RegistrationRunner(QObject):
             P = np.full((st.n_instants, 4, 4), np.nan)
             P[i] = st.display_pose(b, i)
             init[b] = P
-        self._start(dict(method="single", init=init, instants=[i]), 1, f"optimising instant {i}", keep=set())
+        self._start(dict(method=method, init=init, instants=[i]), 1, f"optimising instant {i}"
+                    + (" (AIMT)" if method == "aimt" else ""), keep=set())
 
-    def track(self, direction: str, start: int | None = None, stop: int | None = None) -> None:
-        """Track forward (to the end or ``stop``) or backward (to 0) from ``start``.
+    def track(self, direction: str, start: int | None = None, stop: int | None = None, *,
+              method: str = "single") -> None:
+        """Track forward (to the end or ``stop``) or backward (to 0) from ``start``, with ``method``
+        'single' or 'aimt' (interleaved biplane).
 
         The start instant's current pose (shown in the views) is the initial
         guess; instants that are keyframes keep their hand-set pose.
@@ -265,15 +301,16 @@ class RegistrationRunner(QObject):
             instants = list(range(s, e - 1, -1))
         else:
             raise ValueError(direction)
-        self._start(dict(method="single", init=self._init(st.bone_names, s), instants=instants, direction=direction),
-                    len(instants), f"tracking {direction} from instant {s}", keep=set(st.keyframes))
+        self._start(dict(method=method, init=self._init(st.bone_names, s), instants=instants, direction=direction),
+                    len(instants), f"tracking {direction} from instant {s}" + (" (AIMT)" if method == "aimt" else ""),
+                    keep=set(st.keyframes))
 
     def track_range(self, start: int, stop: int, direction: str = "forward", *, passes: int = 1,
-                    suspects_only: bool = False) -> None:
+                    suspects_only: bool = False, method: str = "single") -> None:
         """The tracking dialog's run: instants ``start`` .. ``stop`` (inclusive, either order; tracked in
         ``direction``), ``passes`` times (each pass after the first re-registers every instant of the
         range from its pose of the pass before), or only the suspect instants of the range (each from
-        its current pose, wide search)."""
+        its current pose, wide search). ``method``: 'single' | 'aimt'."""
         st = self.state
         lo, hi = sorted((int(np.clip(start, 0, st.n_instants - 1)), int(np.clip(stop, 0, st.n_instants - 1))))
         rng = list(range(lo, hi + 1)) if direction == "forward" else list(range(hi, lo - 1, -1))
@@ -282,14 +319,17 @@ class RegistrationRunner(QObject):
             rng = [i for i in rng if i in sus]
             if not rng:
                 raise InputError(f"no suspect instant between {lo} and {hi}")
-            self._start_instants(rng, direction, f"re-tracking {len(rng)} suspect instant(s)", all_from_pose=True)
+            self._start_instants(rng, direction, f"re-tracking {len(rng)} suspect instant(s)", all_from_pose=True,
+                                 **_method_kw(method))
             return
         self._passes_left = max(int(passes), 1) - 1
-        self._next_pass = (rng, direction)
+        self._next_pass = (rng, direction, method)
         self._start_instants(rng, direction, f"tracking {direction}, instants {lo}-{hi}"
-                             + (f", pass 1 of {passes}" if passes > 1 else ""), all_from_pose=False)
+                             + (f", pass 1 of {passes}" if passes > 1 else ""), all_from_pose=False,
+                             **_method_kw(method))
 
-    def _start_instants(self, instants: list, direction: str, message: str, *, all_from_pose: bool) -> None:
+    def _start_instants(self, instants: list, direction: str, message: str, *, all_from_pose: bool,
+                        method: str = "single") -> None:
         st = self.state
         first = instants[0]
         init = self._init(st.bone_names, first)
@@ -297,8 +337,8 @@ class RegistrationRunner(QObject):
             for b in st.bone_names:
                 for i in instants:
                     init[b][i] = st.display_pose(b, i)
-        self._start(dict(method="single", init=init, instants=instants, direction=direction),
-                    len(instants), message, keep=set(st.keyframes))
+        self._start(dict(method=method, init=init, instants=instants, direction=direction),
+                    len(instants), message + (" (AIMT)" if method == "aimt" else ""), keep=set(st.keyframes))
 
     def track_mbmbt(self) -> None:
         """Multibody MbMBT over the whole timeline (its step 3 needs every instant).
@@ -318,7 +358,10 @@ class RegistrationRunner(QObject):
         config = self._run_config()
         self._total, self._done, self._error, self._keep = total, 0, "", keep
         self._user_edits = set()
+        self.stages = []
         token = CancelToken()
+        if request["method"] == "aimt":
+            token.on_stage = self._stage_in.emit      # core.registration.aimt reports each stage (worker thread)
 
         def gen():
             trial = self._worker_trial()
@@ -366,7 +409,8 @@ class RegistrationRunner(QObject):
             if st.run_status == RunStatus.RUNNING and st.view.follow_tracker:
                 st.set_current(item.index)         # only when asked: the user may be reviewing elsewhere
             self.progress.emit(self._done, self._total, f"instant {item.index}: score " +
-                               ", ".join(f"{b} {s:.3f}" for b, s in item.scores.items()))
+                               ", ".join(f"{b} {s:.3f}" for b, s in item.scores.items())
+                               + (_aimt_summary(item) if isinstance(item, AimtInstantResult) else ""))
         elif isinstance(item, MbmbtProgress):
             self.progress.emit(item.done, item.total, f"{item.step}, instant {item.index}")
         elif isinstance(item, ConfidenceProgress):
@@ -391,9 +435,9 @@ class RegistrationRunner(QObject):
         self.worker = None
         if not cancelled and not self._error and self._passes_left > 0 and self._next_pass is not None:
             self._passes_left -= 1                 # the next pass: every instant from the last pass's pose
-            rng, direction = self._next_pass
+            rng, direction, method = self._next_pass
             self._start_instants(rng, direction, f"tracking {direction}, another pass "
-                                 f"({self._passes_left} more after it)", all_from_pose=True)
+                                 f"({self._passes_left} more after it)", all_from_pose=True, **_method_kw(method))
             return
         self._passes_left, self._next_pass = 0, None
         self.state.set_run_status(RunStatus.IDLE, "cancelled" if cancelled else (self._error or "done"))

@@ -215,8 +215,6 @@ def lm_improvement_pct(sb: dict, mb: dict) -> float:
 
 def real_main(a, cfg) -> int:
     """The real-knee benchmark (``--knees``): SbMBT vs MbMBT per knee, mean and worst over knees."""
-    if a.contact != "prescribed":
-        raise SystemExit("--contact seated needs the procedural knee (its analytic surfaces); not with --knees")
     data = Path(a.data)
     knees = rk.available_knees(rk.parse_knees(a.knees), data)
     if not knees:
@@ -241,7 +239,7 @@ def real_main(a, cfg) -> int:
         for level, ct, lab in rk.realism_ct_cases(levels, a.ct):
             res = {}
             for k in knees:
-                spec = rk.PhantomSpec(k, "ml", motion, level, a.frames, a.size, a.seed, ct=ct)
+                spec = rk.PhantomSpec(k, "ml", motion, level, a.frames, a.size, a.seed, ct=ct, contact=a.contact)
                 d, gen_s = rk.ensure_phantom(root, spec, data)
                 t0 = time.perf_counter()
                 r = res[k] = evaluate_case(d, cfg, a.reuse_sbmbt)

@@ -152,10 +152,12 @@ class PhantomSpec:
     init_offset_mm: float = 3.0
     init_offset_deg: float = 3.0
     ct: str = "same"
+    contact: str = "prescribed"
 
     def label(self) -> str:
         return (f"{self.knee}_{self.views}_{self.motion}_r{self.realism:g}_f{self.n_frames}_"
-                f"{self.image_size_px}px_s{self.seed}" + ("" if self.ct == "same" else f"_ct-{self.ct}"))
+                f"{self.image_size_px}px_s{self.seed}" + ("" if self.ct == "same" else f"_ct-{self.ct}")
+                + ("" if self.contact == "prescribed" else f"_{self.contact}"))
 
 
 def _generator_digest() -> str:
@@ -192,7 +194,8 @@ def ensure_phantom(root: Path, spec: PhantomSpec, data_dir: Path) -> tuple[Path,
     write_phantom(d, bones_dir=data_dir / prefix, side=side, views=spec.views, motion=spec.motion,
                   realism=spec.realism, n_frames=spec.n_frames, image_size_px=spec.image_size_px,
                   seed=spec.seed, voxel_size_mm=spec.voxel_size_mm, init_offset_mm=spec.init_offset_mm,
-                  init_offset_deg=spec.init_offset_deg, overwrite=True, ct_options=CT_MODES[spec.ct])
+                  init_offset_deg=spec.init_offset_deg, overwrite=True, ct_options=CT_MODES[spec.ct],
+                  contact=spec.contact)
     dt = time.perf_counter() - t0
     marker.write_text(json.dumps(key, indent=2, sort_keys=True) + "\n")
     return d, dt

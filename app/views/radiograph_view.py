@@ -15,23 +15,45 @@ instant than the one shown (a run tracking elsewhere) redraws nothing.
 
 Click-to-place: while :attr:`RadiographView.on_place` is set, a left click calls
 ``on_place(camera, u_px, v_px)`` instead of starting a drag.
+
+Interleaved biplane (AIMT): with ``view.interpolated_views`` on (the Registration
+panel's method ``aimt``), an instant this camera did not image shows the camera's
+image interpolated at that instant from its neighbouring frames
+(:func:`core.registration.aimt.synthesise_view`, the image AIMT registers on),
+computed in a worker and cached, labelled "INTERPOLATED" (or "EXTRAPOLATED" at the
+ends of the camera's sequence) in the header and a badge, with the overlay drawn on it.
 """
 from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 
 import numpy as np
 from qtpy.QtCore import QPointF, QRectF, Qt, QTimer, Signal
 from qtpy.QtGui import QColor, QFont, QImage, QPainter, QPixmap
 from qtpy.QtWidgets import QGraphicsPixmapItem, QGraphicsScene, QGraphicsView
 
-from app.overlay import OverlayRenderer
+from app.overlay import OverlayRenderer, composite, grey_rgb
 from app.state import InstantStatus, SessionState
 from app.workers import GeneratorWorker
 from core.geometry.transforms import perturb_about
 
-__all__ = ["RadiographView"]
+__all__ = ["RadiographView", "ShownInterpolation"]
+
+
+class ShownInterpolation:
+    """What a view keeps of a synthesised image (:class:`core.registration.frame_interpolation.Synthesised`):
+    the (H, W) float32 image, its mode ('interpolated' | 'extrapolated'), the frames used and the mean
+    reliability (the reliability map itself is not kept: memory, at 1760² ~12 MB per instant)."""
+
+    __slots__ = ("image", "mode", "frames", "reliability_mean")
+
+    def __init__(self, synth):
+        self.image = np.asarray(synth.image, np.float32)
+        self.mode = str(synth.mode)
+        self.frames = tuple(int(k) for k in synth.frames)
+        self.reliability_mean = float(np.mean(synth.reliability))
 
 
 class RadiographView(QGraphicsView):
@@ -79,6 +101,13 @@ class RadiographView(QGraphicsView):
         self.on_place = None            # click-to-place: callable(camera, u_px, v_px) while placing
         self._inset: tuple | None = None   # (frame, QImage) of the scored image shown in the corner
         self._inset_worker: GeneratorWorker | None = None
+        #: AIMT configuration of the interpolated images (None: the defaults; the window sets the run's)
+        self.aimt_config = None
+        self._interp: OrderedDict = OrderedDict()      # (instant, config) -> ShownInterpolation | None (none made)
+        self._interp_worker: GeneratorWorker | None = None
+        self._interp_trial = None                      # the worker's own Trial (frame caches are per thread)
+        self._interp_shown = None                      # the Synthesised shown now (None: a real frame or none)
+        self.interp_count = 0                          # interpolated images computed (tests)
         for sig in self._signals():
             sig.connect(self._on_state)
         state.poses_changed.connect(self._on_pose)
@@ -103,6 +132,9 @@ class RadiographView(QGraphicsView):
         if self._inset_worker is not None:
             self._inset_worker.wait(30000)
             self._inset_worker = None
+        if self._interp_worker is not None:
+            self._interp_worker.wait(30000)
+            self._interp_worker = None
 
     def _on_state(self, *args) -> None:
         self.schedule()
@@ -160,6 +192,9 @@ class RadiographView(QGraphicsView):
         i = st.current_index
         base = self.renderer.display_base(self.camera_name, i, self.display_scale())
         if base is None:
+            synth = self._cached_interp(i)
+            base = None if synth is None else self._interp_base(synth, self.display_scale())
+        if base is None:
             return
         key = self._refine_key()
         poses = st.display_poses(i)
@@ -193,6 +228,16 @@ class RadiographView(QGraphicsView):
         img = self.renderer.render(self.camera_name, st.current_index,
                                    method="raymarch" if method == "raymarch" else "splat", edge_px=self.edge_px(),
                                    scale=scale)
+        self._interp_shown = None
+        native = None
+        if img is None and self.interpolation_wanted(st.current_index):
+            synth = self._cached_interp(st.current_index)
+            if synth is None and self._interp_key(st.current_index) not in self._interp:
+                self._want_interp(st.current_index)
+            elif synth is not None:
+                img = self._render_interp(synth, method, scale)
+                self._interp_shown = synth
+                native = synth.image.shape[:2]
         if img is None:
             cam = st.cameras.get(self.camera_name)
             H, W = (cam.height_px, cam.width_px) if cam is not None else (256, 256)
@@ -203,7 +248,7 @@ class RadiographView(QGraphicsView):
         self.last_image = img
         H, W = img.shape[:2]
         base = self.renderer.base_image(self.camera_name, st.current_index)
-        Hn, Wn = base.shape[:2] if base is not None else (H, W)   # scene units: the radiograph's pixels
+        Hn, Wn = base.shape[:2] if base is not None else (native or (H, W))   # scene units: the radiograph's pixels
         self._native_shape = (Hn, Wn)
         self._shown_scale = W / float(Wn)
         self._qimage = QImage(img.data, W, H, 3 * W, QImage.Format_RGB888)
@@ -234,12 +279,112 @@ class RadiographView(QGraphicsView):
             lines[0] += "  (nudge axes)"
         if self.on_place is not None:
             lines.append("click the centre of the active bone (Esc: stop placing)")
-        if not_imaged:
+        synth = self._interp_shown
+        if synth is not None:
+            a, b = synth.frames
+            src = (f"frames {a}-{b}" if synth.mode == "interpolated" else f"frames {a}, {b}")
+            lines[0] = lines[0].replace("frame -", f"{synth.mode.upper()} ({src})", 1)
+            lines.append(f"not a radiograph; reliability {synth.reliability_mean:.2f}")
+        elif not_imaged and self._interp_pending():
+            lines.append("this camera did not image this instant: interpolating…")
+        elif not_imaged:
             lines.append("this camera did not image this instant")
         if self.renderer.fallback_label:
             lines.append(self.renderer.fallback_label)
         self._label_lines = lines
-        self._label_warn = bool(self.renderer.fallback_label) or not_imaged
+        self._label_warn = bool(self.renderer.fallback_label) or not_imaged or synth is not None
+
+    # ---------------------------------------------------------------- interleaved: interpolated images
+    @property
+    def badge(self) -> str:
+        """The badge drawn on the view: 'INTERPOLATED' / 'EXTRAPOLATED' while a synthesised image is shown, else ''."""
+        return "" if self._interp_shown is None else self._interp_shown.mode.upper()
+
+    def interpolation_wanted(self, i: int) -> bool:
+        """Show an interpolated image at instant ``i``: the AIMT view is on, this camera did not image ``i``,
+        and the trial is biplane (the other camera did)."""
+        st = self.state
+        return (bool(getattr(st.view, "interpolated_views", False)) and st.trial is not None
+                and len(st.camera_names) == 2 and int(st.camera_frames[self.camera_name][i]) < 0)
+
+    def _interp_key(self, i: int):
+        return (int(i), repr(self.aimt_config))
+
+    def _cached_interp(self, i: int):
+        key = self._interp_key(i)
+        synth = self._interp.get(key)
+        if synth is not None:
+            self._interp.move_to_end(key)
+        return synth
+
+    def _interp_pending(self) -> bool:
+        return self._interp_worker is not None and self._interp_worker.running
+
+    def _interp_base(self, synth, scale: float) -> np.ndarray:
+        """(H, W) float32 [0, 1] of a synthesised image at ``scale`` of its resolution."""
+        import cv2
+        base = np.clip(np.asarray(synth.image, np.float32), 0.0, 1.0)
+        if scale < 1.0:
+            H, W = base.shape
+            base = cv2.resize(base, (max(1, int(round(W * scale))), max(1, int(round(H * scale)))),
+                              interpolation=cv2.INTER_AREA)
+        return base
+
+    def _render_interp(self, synth, method: str, scale: float) -> np.ndarray:
+        """(H, W, 3) uint8: the synthesised image with the bones' overlay, as :meth:`OverlayRenderer.render`."""
+        st = self.state
+        v = st.view
+        base = self._interp_base(synth, scale)
+        layers = []
+        if v.overlay_mode != "off":
+            poses = st.display_poses(st.current_index)
+            m = "raymarch" if method == "raymarch" else "splat"
+            layers = [(self.renderer.bone_weight(self.camera_name, b, poses[b], base.shape, method=m),
+                       st.colours_rgb[b]) for b in st.bone_names]
+        disp = st.camera_display(self.camera_name) if hasattr(st, "camera_display") else None
+        rgb = grey_rgb(base, contrast=v.contrast, brightness=v.brightness, display=disp)
+        return composite(base, layers, mode=v.overlay_mode, opacity=v.overlay_opacity, contrast=v.contrast,
+                         brightness=v.brightness, base_rgb=rgb, edge_px=self.edge_px())
+
+    def _want_interp(self, i: int) -> None:
+        """Compute the interpolated image of instant ``i`` in a worker (one at a time; the view redraws when done)."""
+        if self._interp_pending():
+            return
+        st = self.state
+        key = self._interp_key(i)
+        cam, cfg, path = self.camera_name, self.aimt_config, st.trial_path
+
+        def job():
+            from core.io.trial import load_trial
+            from core.registration.aimt import synthesise_view
+            if self._interp_trial is None:
+                self._interp_trial = load_trial(path) if path else st.trial
+            synth = synthesise_view(self._interp_trial, cam, i, cfg)
+            yield None if synth is None or synth.mode == "frame" else ShownInterpolation(synth)
+
+        got = {}
+        w = GeneratorWorker(job, self)
+        w.yielded.connect(lambda res: got.setdefault("synth", res))
+        w.failed.connect(lambda msg: got.setdefault("error", msg))
+        w.finished.connect(lambda _c: self._interp_done(key, got))
+        w.finished.connect(w.deleteLater)
+        self._interp_worker = w
+        w.start()
+
+    def _interp_done(self, key, got: dict) -> None:
+        self._interp_worker = None
+        if not self._connected:
+            return
+        if "error" in got:
+            self._label_lines.append(f"no interpolated image: {got['error']}")
+            self.viewport().update()
+            return
+        synth = got.get("synth")
+        self._interp[key] = synth        # None: no image can be made there (aimt.ends = 'single'): not asked again
+        self.interp_count += synth is not None
+        while len(self._interp) > 6:
+            self._interp.popitem(last=False)
+        self.schedule()                  # show it (or the instant shown now)
 
     def _want_inset(self) -> None:
         """Start computing the scored image of the frame shown (a worker) when the inset is on and stale."""
@@ -414,6 +559,22 @@ class RadiographView(QGraphicsView):
             warn = self._label_warn and k > 0
             painter.setPen(QColor(255, 110, 110) if warn else QColor(255, 255, 150))
             painter.drawText(8, 6 + fm.ascent() + k * h, t)
+        # interleaved: a badge saying the image is synthesised (top right; below the legend when the view
+        # is too narrow for it beside the header)
+        if self.badge:
+            fb = QFont(f)
+            fb.setPointSize(12)
+            painter.setFont(fb)
+            fmb = painter.fontMetrics()
+            text = self.badge
+            bw, bh = fmb.horizontalAdvance(text) + 16, fmb.height() + 8
+            x0, y0 = self.viewport().width() - bw - 6, 6
+            if x0 < wmax + 20:
+                x0, y0 = 4, 14 + h * (len(self._label_lines) + 1)
+            painter.fillRect(x0, y0, bw, bh, QColor(200, 40, 160, 230))
+            painter.setPen(QColor(255, 255, 255))
+            painter.drawText(x0 + 8, y0 + 4 + fmb.ascent(), text)
+            painter.setFont(f)
         # the scored image, beside the radiograph (bottom right), when asked for
         st = self.state
         f_now = int(st.camera_frames[self.camera_name][st.current_index])

@@ -13,7 +13,24 @@ from app.state import InstantStatus, RunStatus, SessionState
 from core.geometry.transforms import params_from_pose
 from core.runs.config import PRESETS
 
-__all__ = ["PosePanel", "DisplayPanel", "RegistrationPanel"]
+__all__ = ["PosePanel", "DisplayPanel", "RegistrationPanel", "aimt_reason"]
+
+
+def aimt_reason(state: SessionState | None) -> str | None:
+    """Why AIMT (interleaved biplane tracking) cannot run on this trial (None: it can): the one-line
+    reason of :func:`core.registration.aimt.check_interleaved`, which the run itself checks."""
+    from core.errors import InputError
+    from core.registration.aimt import check_interleaved
+    trial = getattr(state, "trial", None)
+    if trial is None:
+        return "AIMT needs an interleaved biplane trial (no trial files)"
+    try:
+        check_interleaved(trial)
+    except InputError as exc:
+        return str(exc).splitlines()[0]
+    except Exception as exc:  # noqa: BLE001 - a panel never fails on a trial it cannot judge
+        return f"AIMT needs an interleaved biplane trial ({type(exc).__name__})"
+    return None
 
 
 def _disable(w, reason: str | None) -> None:
@@ -371,6 +388,19 @@ class RegistrationPanel(QWidget):
             item = self.method.model().item(1)
             item.setEnabled(False)
             item.setToolTip(mbmbt_reason or run_reason)
+        self.method.addItem("aimt (interleaved biplane: interpolated second view)", "aimt")
+        self.aimt_reason = run_reason or aimt_reason(state)
+        item = self.method.model().item(2)
+        if self.aimt_reason:
+            item.setEnabled(False)
+            item.setToolTip(self.aimt_reason)
+        else:
+            item.setToolTip("Alternating interpolation-based model tracking (Lin et al. 2020): each instant is "
+                            "registered on its radiograph and the other camera's image interpolated at that "
+                            "instant, which the other view shows (labelled INTERPOLATED)")
+            if state.view.interpolated_views:
+                self.method.setCurrentIndex(2)
+        self.method.currentIndexChanged.connect(self._method_changed)
         self.optimizer = QComboBox()
         self.optimizer.addItems(["cmaes", "ga"])
         self.optimizer.setToolTip("Global optimiser of the coarse levels")
@@ -422,6 +452,12 @@ class RegistrationPanel(QWidget):
 
     def detach(self):
         self.state.run_status_changed.disconnect(self.sync)
+
+    def _method_changed(self, *_):
+        """Method 'aimt' turns on the views' interpolated images (off for the other methods)."""
+        on = self.method.currentData() == "aimt"
+        if bool(self.state.view.interpolated_views) != on:
+            self.state.update_view(interpolated_views=on)
 
     def sync(self, status: RunStatus, message: str = ""):
         running = status != RunStatus.IDLE

@@ -1,4 +1,4 @@
-"""The tracking dialog (Register > Track…): instant range, direction, repeat passes, suspects only.
+"""The tracking dialog (Register > Track…): method, instant range, direction, repeat passes, suspects only.
 
 Its :meth:`TrackDialog.options` go to :meth:`app.workers.RegistrationRunner.track_range`.
 """
@@ -13,14 +13,27 @@ __all__ = ["TrackDialog"]
 
 
 class TrackDialog(QDialog):
-    """Ask how to track; pre-filled: from the current instant to the last, forward, one pass."""
+    """Ask how to track; pre-filled: from the current instant to the last, forward, one pass.
 
-    def __init__(self, state: SessionState, parent=None):
+    ``method``: the Registration panel's method ('single' | 'aimt'; 'mbmbt', a whole-trial run, becomes
+    'single' here); ``aimt_reason``: why AIMT cannot run on this trial (its entry is then disabled).
+    """
+
+    def __init__(self, state: SessionState, parent=None, *, method: str = "single", aimt_reason: str | None = None):
         super().__init__(parent)
         self.setWindowTitle("Track")
         n = max(state.n_instants - 1, 0)
         lay = QVBoxLayout(self)
         form = QFormLayout()
+        self.method = QComboBox()
+        self.method.addItem("single (each bone on its own)", "single")
+        self.method.addItem("aimt (interleaved biplane)", "aimt")
+        if aimt_reason:
+            item = self.method.model().item(1)
+            item.setEnabled(False)
+            item.setToolTip(aimt_reason)
+        elif method == "aimt":
+            self.method.setCurrentIndex(1)
         self.first, self.last = QSpinBox(), QSpinBox()
         for sp, v in ((self.first, state.current_index), (self.last, n)):
             sp.setRange(0, n)
@@ -38,6 +51,7 @@ class TrackDialog(QDialog):
         self.suspects.setToolTip(f"{n_sus} suspect instant(s) now; each is registered again from its pose")
         self.follow = QCheckBox("show each instant as it is tracked")
         self.follow.setChecked(bool(state.view.follow_tracker))
+        form.addRow("Method", self.method)
         form.addRow("First instant", self.first)
         form.addRow("Last instant", self.last)
         form.addRow("Direction", self.direction)
@@ -54,9 +68,9 @@ class TrackDialog(QDialog):
         lay.addWidget(self.buttons)
 
     def options(self) -> dict:
-        """``start``, ``stop``, ``direction``, ``passes``, ``suspects_only``, ``follow``."""
+        """``method``, ``start``, ``stop``, ``direction``, ``passes``, ``suspects_only``, ``follow``."""
         d = self.direction.currentData()
         a, b = sorted((self.first.value(), self.last.value()))
         start, stop = (a, b) if d == "forward" else (b, a)
-        return {"start": start, "stop": stop, "direction": d, "passes": int(self.passes.value()),
+        return {"method": self.method.currentData(), "start": start, "stop": stop, "direction": d, "passes": int(self.passes.value()),
                 "suspects_only": bool(self.suspects.isChecked()), "follow": bool(self.follow.isChecked())}

@@ -31,7 +31,11 @@ whose instants show both cameras once a synthesised image is set for the
 missing one; :class:`AimtTracker` is a :class:`Tracker` on it. The run is a
 generator (:func:`track_aimt`, :func:`track_aimt_bones` with a helper process
 for half of the bones) yielding one :class:`AimtInstantResult` per instant and
-stopping cleanly on a :class:`core.cancel.CancelToken`.
+stopping cleanly on a :class:`core.cancel.CancelToken`; a token with an ``on_stage``
+attribute (a callable taking an :class:`AimtStage`) is also told each stage as it
+starts (the GUI's progress, through the one run path :func:`core.runs.pipeline.run_trial`).
+:func:`synthesise_view` is stage 2 for one camera and instant, as the tracker runs it
+(the GUI shows the same image in the view of the camera that did not image the instant).
 """
 from __future__ import annotations
 
@@ -58,11 +62,40 @@ from core.registration.template_motion import fit_similarity_2d, pose_from_view_
 from core.registration.tracking import InstantResult, Tracker, common_keyframes, plan_run, predict_initial_pose
 from core.render.drr import projected_bbox, render_drr
 
-__all__ = ["INTERP_MODES", "AimtInstantResult", "PseudoSyncImages", "AimtTracker", "check_interleaved",
-           "camera_times_s", "track_aimt", "track_aimt_bones"]
+__all__ = ["INTERP_MODES", "STAGES", "AimtStage", "AimtInstantResult", "PseudoSyncImages", "AimtTracker", "check_interleaved",
+           "camera_times_s", "synthesise_view", "track_aimt", "track_aimt_bones"]
 
 #: ``interp_mode`` codes of ``timeline.csv``: how the other camera's view of an instant was made.
 INTERP_MODES = {"single": 0, "interpolated": 1, "extrapolated": 2, "frame": 3}
+
+#: The stages of an AIMT instant, in the order they run (:class:`AimtStage` ``stage``).
+STAGES = ("interpolation", "template motion", "registration")
+
+
+@dataclass(frozen=True)
+class AimtStage:
+    """A stage of an AIMT instant starting (reported to ``cancel.on_stage`` when the token has one).
+
+    ``index``: the instant; ``stage``: one of :data:`STAGES`; ``bone``: the bone ('' for the
+    interpolation, which serves every bone); ``done`` / ``total``: instants finished so far / asked for
+    (in this process).
+    """
+
+    index: int
+    stage: str
+    bone: str = ""
+    done: int = 0
+    total: int = 0
+
+    def message(self) -> str:
+        who = f" ({self.bone})" if self.bone else ""
+        return f"AIMT instant {self.index}: {self.stage}{who}"
+
+
+def _report(cancel, index: int, stage: str, bone: str = "", done: int = 0, total: int = 0) -> None:
+    fn = getattr(cancel, "on_stage", None)
+    if fn is not None:
+        fn(AimtStage(int(index), stage, bone, int(done), int(total)))
 
 
 @dataclass
@@ -124,6 +157,34 @@ def check_interleaved(trial, *, max_gap_frames: float = 2.5) -> None:
             raise InputError(f"{path}: camera {spec.name} has no frame between {t[k]:.4f} s and {t[k + 1]:.4f} s "
                              f"({gap[k] / period:.1f} frame periods: missing frames); method aimt interpolates "
                              f"between neighbouring frames")
+
+
+def synthesise_view(trial, camera: str, index: int, aimt: AimtConfig | None = None, *, timeline=None,
+                    frame_times_s: np.ndarray | None = None) -> Synthesised | None:
+    """Stage 2 for one view: ``camera``'s image at timeline instant ``index`` of ``trial``, as AIMT makes it.
+
+    Interpolated between the camera's frames before and after the instant (dense flow both ways),
+    extrapolated at the ends when ``aimt.ends == 'extrapolate'`` (None with 'single'); the camera's
+    own frame (mode 'frame', reliability 1) when it imaged the instant.
+
+    Parameters
+    ----------
+    trial : :class:`core.io.trial.Trial` (interleaved biplane; not checked here).
+    camera : camera name.
+    index : 0-based timeline instant.
+    aimt : :class:`AimtConfig` (flow method, DIS preset, forward-backward sigma, ends); default the defaults.
+    timeline, frame_times_s : the trial's timeline and ``camera``'s frame times (s), when known (speed).
+
+    Returns
+    -------
+    :class:`core.registration.frame_interpolation.Synthesised` ((H, W) float32 image in the frames' range,
+    (H, W) reliability in [0, 1], mode, frames used) or None.
+    """
+    a = aimt or AimtConfig()
+    tl = timeline if timeline is not None else trial.timeline()
+    t = camera_times_s(tl, camera) if frame_times_s is None else frame_times_s
+    return synthesise_at(trial.frames(camera), t, float(tl.times_s[int(index)]), method=a.flow_method,
+                         preset=a.dis_preset, sigma_px=a.fb_sigma_px, extrapolate=a.ends == "extrapolate")
 
 
 class PseudoSyncImages(ImagePyramid):
@@ -218,10 +279,8 @@ class AimtTracker(Tracker):
             if (c, index) in self.images.synthetic:
                 mode = self.images.synthetic[(c, index)].mode
                 continue
-            a = self.aimt
-            s = synthesise_at(self.trial.frames(c), self._times[c], float(self.timeline.times_s[index]),
-                              method=a.flow_method, preset=a.dis_preset, sigma_px=a.fb_sigma_px,
-                              extrapolate=a.ends == "extrapolate")
+            s = synthesise_view(self.trial, c, index, self.aimt, timeline=self.timeline,
+                                frame_times_s=self._times[c])
             self.images.set_synthetic(c, index, s)
             mode = "single" if s is None else s.mode
         return mode
@@ -316,6 +375,7 @@ def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants
             return
         first = k == 0 or order[k - 1][1] != step
         t0 = time.perf_counter()
+        _report(cancel, index, "interpolation", "", k, len(order))
         mode = tracker.synthesise(index)
         prev = index - step
         if 0 <= prev < n:
@@ -343,6 +403,7 @@ def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants
                         raise InputError(f"no initial pose for {b} at instant {index}: add a keyframe")
                     preds[b] = None
                 else:
+                    _report(cancel, index, "template motion", b, k, len(order))
                     T_vel = predict_initial_pose(est[b], index, step, mode="velocity")
                     T_guess, pfs[b] = tracker.predict(b, index, prev, T_prev, T_vel,
                                                       seed=seed0 + 7919 * index + 31 * names.index(b))
@@ -350,6 +411,9 @@ def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants
             t_r = time.perf_counter()
             t_pred += t_r - t_b
             wide = index in keyset or first
+            _report(cancel, index, "registration", b, k, len(order))
+            if _cancelled(cancel):
+                return
             got = tracker._register(b, index, T_guess, wide=wide, cancel=cancel)
             if got is None:
                 return
