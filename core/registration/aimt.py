@@ -54,12 +54,13 @@ from core.geometry import transforms as tf
 from core.io.atomic import atomic_path
 from core.io.trial import load_trial
 from core.registration.frame_interpolation import Synthesised, synthesise_at
-from core.registration.helper_process import HelperProcess, numba_threads
+from core.registration.helper_process import HelperProcess
 from core.registration.images import ImagePyramid
 from core.registration.settings import AimtConfig, TrackingConfig
 from core.registration.similarity import FixedImage, detect_fov_mask, footprint_mask, prepare_fixed
 from core.registration.template_motion import fit_similarity_2d, pose_from_view_increments, register_template
-from core.registration.tracking import InstantResult, Tracker, common_keyframes, plan_run, predict_initial_pose
+from core.registration.tracking import (InstantResult, Tracker, common_keyframes, plan_run, predict_initial_pose,
+                                        split_with_helper)
 from core.render.drr import projected_bbox, render_drr
 
 __all__ = ["INTERP_MODES", "STAGES", "AimtStage", "AimtInstantResult", "PseudoSyncImages", "AimtTracker", "check_interleaved",
@@ -483,45 +484,18 @@ def track_aimt_bones(tracker: AimtTracker, init_poses: dict[str, np.ndarray], in
     def merge(r):
         _merge_into(got, r)
 
-    def complete(i: int) -> bool:
-        return i in got and all(b in got[i].poses for b in bones)
-
-    order: list[int] = []
-    finished = False
     try:
         h = HelperProcess()
     except OSError:
         yield from track_aimt(tracker, init_poses, instants, direction=direction, cancel=cancel)
         return
     helper_aimt = replace(tracker.aimt, save_interpolated_dir="")      # this process writes them
-    try:
-        with numba_threads(1):
-            h.submit("core.registration.aimt:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),
-                     cfg=tracker.config, aimt=helper_aimt, bones=theirs)
-            task = h.submit("core.registration.aimt:helper_track", init={b: init_poses[b] for b in theirs},
-                            instants=instants, bones=theirs, keyframes=keyframes, direction=direction)
-            gen = track_aimt(tracker, init_poses, instants, bones=mine, keyframes=keyframes, direction=direction,
-                             cancel=cancel)
-            try:
-                for r in gen:
-                    merge(r)
-                    order.append(r.index)
-                    h.pump(merge)
-                    while order and complete(order[0]):
-                        yield got.pop(order.pop(0))
-            finally:
-                gen.close()
-            if _cancelled(cancel):
-                return
-            while not h.done(task):
-                if _cancelled(cancel):
-                    return
-                h.pump(merge, timeout_s=0.2)
-                while order and complete(order[0]):
-                    yield got.pop(order.pop(0))
-            h.wait(task)
-            for i in order:
-                yield got.pop(i)
-        finished = True
-    finally:
-        h.close(kill=not finished)
+    setup = ("core.registration.aimt:helper_setup",
+             {"trial_path": str(Path(tracker.trial.path).resolve()), "cfg": tracker.config, "aimt": helper_aimt,
+              "bones": theirs})
+    task = ("core.registration.aimt:helper_track",
+            {"init": {b: init_poses[b] for b in theirs}, "instants": instants, "bones": theirs,
+             "keyframes": keyframes, "direction": direction})
+    local = track_aimt(tracker, init_poses, instants, bones=mine, keyframes=keyframes, direction=direction,
+                       cancel=cancel)
+    yield from split_with_helper(h, setup, task, local, got, merge, bones, cancel)

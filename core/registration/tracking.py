@@ -24,7 +24,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -563,43 +563,68 @@ def track_bones(tracker: Tracker, init_poses: dict[str, np.ndarray], instants: S
         g.seconds.update(r.seconds)
         g.lost.update(r.lost)
 
+    try:
+        h = HelperProcess()
+    except OSError:              # no second interpreter to start here: one process
+        yield from tracker.track(init_poses, instants, direction=direction, cancel=cancel, resume_from=resume_from)
+        return
+    setup = ("core.registration.tracking:helper_setup",
+             {"trial_path": str(Path(tracker.trial.path).resolve()), "cfg": tracker.config, "bones": theirs})
+    task = ("core.registration.tracking:helper_track",
+            {"init": {b: init_poses[b] for b in theirs}, "instants": instants, "bones": theirs,
+             "keyframes": keyframes, "direction": direction, "resume_from": resume_from})
+    local = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes, direction=direction,
+                          cancel=cancel, resume_from=resume_from)
+    yield from split_with_helper(h, setup, task, local, got, merge, bones, cancel)
+
+
+def split_with_helper(h: HelperProcess, setup: tuple[str, dict], task: tuple[str, dict], local: Iterator,
+                      got: dict, merge: Callable, bones: Sequence[str], cancel: CancelToken | None) -> Iterator:
+    """This process's bones (``local``) and the helper's (``task``) at once; yield each instant once it has every bone.
+
+    Used by :func:`track_bones` and :func:`core.registration.aimt.track_aimt_bones`.
+
+    Parameters
+    ----------
+    h : a started :class:`HelperProcess` (closed here; killed unless the run finished).
+    setup, task : ``(function path, keyword arguments)`` submitted to the helper: its set-up,
+        then its tracking, which emits per-instant results of its bones.
+    local : generator of this process's per-instant results (attribute ``index``, ``poses``).
+    got : instant -> merged result so far, filled by ``merge(result)`` (both processes' results).
+    bones : every bone an instant must have to be yielded.
+    cancel : once set, no further instant is yielded and the helper is killed.
+
+    Yields
+    ------
+    The merged results in this process's tracking order, then the helper's remaining ones.
+    """
     def complete(i: int) -> bool:
         return i in got and all(b in got[i].poses for b in bones)
 
     order: list[int] = []
     finished = False
     try:
-        h = HelperProcess()
-    except OSError:              # no second interpreter to start here: one process
-        yield from tracker.track(init_poses, instants, direction=direction, cancel=cancel, resume_from=resume_from)
-        return
-    try:
         with numba_threads(1):
-            h.submit("core.registration.tracking:helper_setup", trial_path=str(Path(tracker.trial.path).resolve()),
-                     cfg=tracker.config, bones=theirs)
-            task = h.submit("core.registration.tracking:helper_track", init={b: init_poses[b] for b in theirs},
-                            instants=instants, bones=theirs, keyframes=keyframes, direction=direction,
-                            resume_from=resume_from)
-            gen = tracker.track(init_poses, instants, bones=mine, keyframes=keyframes, direction=direction,
-                                cancel=cancel, resume_from=resume_from)
+            h.submit(setup[0], **setup[1])
+            helper_task = h.submit(task[0], **task[1])
             try:
-                for r in gen:
+                for r in local:
                     merge(r)
                     order.append(r.index)
                     h.pump(merge)
                     while order and complete(order[0]):
                         yield got.pop(order.pop(0))
             finally:
-                gen.close()
+                local.close()
             if _cancelled(cancel):               # this process stopped: so does the helper (below)
                 return
-            while not h.done(task):              # the helper's bones: yield each instant as it completes,
+            while not h.done(helper_task):       # the helper's bones: yield each instant as it completes,
                 if _cancelled(cancel):           # so that a consumer can cancel between them
                     return
                 h.pump(merge, timeout_s=0.2)
                 while order and complete(order[0]):
                     yield got.pop(order.pop(0))
-            h.wait(task)
+            h.wait(helper_task)
             for i in order:
                 yield got.pop(i)
         finished = True
