@@ -15,42 +15,8 @@ import pytest
 from app.cli import main
 from core.io.tra import read_tra
 from core.runs.outputs import partial_dir, read_manifest, verify_folder
+from tiny_schedules import TINY_MBMBT
 
-TINY_MBMBT = """
-[tracking]
-processes = 1
-confidence = false
-single_view_levels = []
-multi_view_levels = []
-keyframe_final_levels = []
-
-[[tracking.keyframe_levels]]
-scale = 0.5
-optimizer = "lm"
-max_evals = 3
-box_frac = 0.5
-drr_method = "splat"
-
-[[tracking.levels]]
-scale = 0.5
-optimizer = "lm"
-max_evals = 3
-box_frac = 0.2
-drr_method = "splat"
-
-[mbmbt]
-processes = 1
-step2_max_evals = 2
-step3_max_evals = 2
-depth_scan_mm = 0.0
-
-[[mbmbt.step1_levels]]
-scale = 0.5
-optimizer = "lm"
-max_evals = 3
-box_frac = 0.2
-drr_method = "splat"
-"""
 
 N_FRAMES = 4
 

@@ -14,29 +14,7 @@ from core.errors import InputError, RunInterrupted
 from core.io.timeline import read_timeline_csv
 from core.io.tra import read_tra
 from core.runs.outputs import partial_dir, read_manifest, verify_folder
-
-TINY = """
-[tracking]
-processes = 1
-confidence = false
-single_view_levels = []
-multi_view_levels = []
-keyframe_final_levels = []
-
-[[tracking.keyframe_levels]]
-scale = 0.5
-optimizer = "lm"
-max_evals = 3
-box_frac = 0.5
-drr_method = "splat"
-
-[[tracking.levels]]
-scale = 0.5
-optimizer = "lm"
-max_evals = 3
-box_frac = 0.2
-drr_method = "splat"
-"""
+from tiny_schedules import TINY
 
 
 @pytest.fixture(scope="module")
