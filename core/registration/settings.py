@@ -81,6 +81,12 @@ class LevelConfig:
         view's coarse levels read depth from a magnification of a fraction of
         a pixel, so a wide depth box there lets the depth wander instant by
         instant.
+    starts : the stochastic optimisers 'cmaes' and 'ga' (deterministic ones would repeat one search):
+        independent searches from the same pose with different seeds (``max_evals``
+        each); the best similarity is kept. A keyframe's coarse search from a 3 mm /
+        3 deg guess of a real knee lands in a wrong basin in about one of three runs
+        (the femur of a real-knee phantom: 9.7 mm, 7.9 deg off at GC 0.34 against the
+        truth's 0.57), and another seed finds the right one.
     """
 
     scale: float = field(metadata=dict(gt=0.0, max=1.0))
@@ -95,6 +101,7 @@ class LevelConfig:
     scan_step_deg: float = _f(1.0, gt=0.0)
     max_pixel_mm: float = _f(0.8, gt=0.0)
     depth_frac: float = _f(1.0, gt=0.0, max=1.0)
+    starts: int = _f(1, min=1)
 
 
 @dataclass(frozen=True)
@@ -178,7 +185,8 @@ class TrackingConfig:
     search_translation_mm: float = _f(6.0, gt=0.0)
     search_rotation_deg: float = _f(6.0, gt=0.0)
     out_of_plane_factor: float = _f(2.0, gt=0.0)
-    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat", depth_frac=0.25),)
+    keyframe_levels: tuple[LevelConfig, ...] = (LevelConfig(0.25, "cmaes", 300, 1.0, "splat", depth_frac=0.25,
+                                                              starts=3),)
     keyframe_final_levels: tuple[LevelConfig, ...] = (
         LevelConfig(1.0, "roll", 22, 0.1, "splat", scan_deg=8.0, scan_step_deg=1.0),
         LevelConfig(1.0, "cmaes", 300, 0.15, "splat"),
@@ -342,7 +350,9 @@ class AimtConfig:
     constant-velocity 2D motion), ``pf_scale`` (estimate the 2D scale), ``pf_patch_px`` (template
     resampled to at most this many px), ``pf_min_score`` (a view whose template NCC is below this is
     left out of the back-projection), ``prior_weight`` (px of residual per mm / deg of departure
-    from the constant-velocity pose, for what the two views' similarities do not fix).
+    from the constant-velocity pose, for what the two views' similarities do not fix), ``pf_rotation``
+    (the prediction takes its rotation from the views' increments; false: only the bone centre's
+    position, the rotation is constant velocity's).
 
     Stage 2 (:mod:`core.registration.frame_interpolation`): ``flow_method`` ('dis' | 'farneback'),
     ``dis_preset``, ``fb_sigma_px`` (forward-backward error at which a warp's visibility is 1/e),
@@ -351,10 +361,18 @@ class AimtConfig:
     from its two nearest frames; 'single': such instants are registered on the real view alone).
 
     Stage 3: ``levels``, the stages of the biplane registration on the pseudo-synchronous pair at
-    every instant between keyframes (empty = ``tracking.multi_view_levels``). Default: local
+    every instant between keyframes (empty = ``tracking.multi_view_levels``). Default: CMA-ES at 1/4
+    resolution (100 evaluations, box 0.5: on real-knee phantoms the local stages alone did not come back
+    from a 3 mm / 1.5 deg offset, scoring far below the truth, and the chain drifted), local
     Gauss-Newton at 1/2 resolution, a 'roll' profile about the bone's long axis (+/- 4 deg, its two
     best peaks refined by Gauss-Newton; without it the tibia drifted about its axis by up to 1 deg
     over 10 instants on the phantom), then ray-marched Gauss-Newton at full resolution.
+
+    ``reacquire_window``: between keyframes a bone is searched again (the tracking's re-acquisition,
+    ``tracking.reacquire_drop`` / ``reacquire_box_factor``) when its score falls below ``(1 -
+    reacquire_drop)`` times the best score of its last ``reacquire_window`` instants since its last
+    re-acquisition, so a score that sinks a little at every instant (a drift) is caught too; 1 = the
+    preceding instant's score only (the tracking's rule).
 
     ``processes``: 2 tracks half of the bones in a helper process (same poses as 1).
     ``save_interpolated_dir``: a folder to write each synthesised image into (PNG, ``--save-interpolated``;
@@ -369,6 +387,7 @@ class AimtConfig:
     pf_scale: bool = _f(True)
     pf_patch_px: int = _f(40, min=8)
     pf_min_score: float = _f(0.5, min=-1.0, max=1.0)
+    pf_rotation: bool = _f(False)
     prior_weight: float = _f(0.05, gt=0.0)
     flow_method: str = _f("dis", choices=("dis", "farneback"))
     dis_preset: str = _f("medium", choices=("ultrafast", "fast", "medium"))
@@ -376,10 +395,12 @@ class AimtConfig:
     reliability_min: float = _f(0.5, min=0.0, max=1.0)
     ends: str = _f("extrapolate", choices=("extrapolate", "single"))
     levels: tuple[LevelConfig, ...] = (
+        LevelConfig(0.25, "cmaes", 100, 0.5, "splat"),
         LevelConfig(0.5, "lm", 22, 0.25, "splat"),
         LevelConfig(1.0, "roll", 16, 0.1, "splat", scan_deg=4.0, scan_step_deg=1.0),
         LevelConfig(1.0, "lm", 8, 0.03, "raymarch"),
     )
+    reacquire_window: int = _f(4, min=1)
     processes: int = _f(2, min=1, max=2)
     save_interpolated_dir: str = _f("")
 

@@ -166,14 +166,19 @@ def _ray_offsets_mm(level: LevelConfig) -> tuple[np.ndarray, float]:
 def optimiser_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:
     """A derivative-free search of the increment ('cmaes', 'ga', 'powell', 'nelder-mead', 'bobyqa').
 
-    :func:`core.registration.optimize.minimize` in the job's box; its result is
-    kept only if it scores at least as well as the start.
+    :func:`core.registration.optimize.minimize` in the job's box, ``level.starts``
+    times with different seeds; the best result is kept only if it scores at
+    least as well as the start.
     """
     lv = job.level
     cost, inc = ctx.cost(job, T_world_from_model)
-    res = minimize(cost, np.zeros(6), job.lower, job.upper, method=lv.optimizer, seed=job.seed,
-                   max_evals=lv.max_evals)
-    return inc.pose(res.x) if res.fun <= cost(np.zeros(6)) else T_world_from_model
+    best = None
+    for s in range(lv.starts):           # independent seeds from the same pose: the best is kept
+        res = minimize(cost, np.zeros(6), job.lower, job.upper, method=lv.optimizer, seed=job.seed + 104729 * s,
+                       max_evals=lv.max_evals)
+        if best is None or res.fun < best.fun:
+            best = res
+    return inc.pose(best.x) if best.fun <= cost(np.zeros(6)) else T_world_from_model
 
 
 def lm_stage(ctx: StageContext, job: StageJob, T_world_from_model: np.ndarray) -> np.ndarray:

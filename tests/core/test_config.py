@@ -192,6 +192,7 @@ LEVEL_VARIANTS = {
     "scan_step_deg": _sv(s1={"scan_step_deg": 0.5}),
     "max_pixel_mm": _sv(s2={"max_pixel_mm": 0.01}),   # the ray stage is skipped: the instant runs `levels`
     "depth_frac": _sv(s0={"depth_frac": 0.1}),
+    "starts": _sv(s0={"starts": 2}),
 }
 MBMBT_VARIANTS = {
     "delta_mm": {"delta_mm": 0.05},
@@ -300,8 +301,13 @@ def test_stage_setting_changes_the_run(trials, name):
 
 
 @pytest.fixture(scope="module")
-def mbmbt_probe(trials):
-    trial, init = trials["ml"]
+def mbmbt_probe(tmp_path_factory):
+    """The MbMBT probe on its own 128 px, 6-frame single-plane phantom (each variant below is one
+    whole MbMBT run over 6 instants: at 128 px a quarter of the 256 px trial's pixels)."""
+    d = tmp_path_factory.mktemp("cfg_mbmbt") / "ml"
+    write_phantom(d, views="ml", n_frames=6, seed=4, image_size_px=128)
+    trial = load_trial(d / "trial")
+    init = read_init_poses(d / "init", ["femur", "tibia"], trial.timeline().n_instants)
     model = knee_model_for_trial(trial)
     return trial, init, model, _mbmbt(trial, init, model, PROBE_MBMBT)
 
