@@ -1,6 +1,6 @@
 """SSM benchmark: model statistics and leave-one-subject-out reconstruction from 1-3 static pairs.
 
-Data: ``../shared/data/staple_knees`` (9 knees of 7 subjects, msk-STAPLE, CC BY-NC 4.0; read
+Data: ``../shared/data/staple_knees`` (9 knees of 4 persons, msk-STAPLE, CC BY-NC 4.0; read
 here, never copied). For every held-out knee (``--knees``) and bone:
 
 1. the shape model is built without the knee's subject (left knees mirrored; TLEM2's CT and MRI
@@ -22,13 +22,19 @@ specificity, per bone, for rigid and for similarity GPA; and per reconstruction 
 best fit" of the true bone (its projection on the held-out model: the floor any reconstruction
 with that model meets).
 
-``--track-cli`` (right knees): a 4-frame biplane phantom trial of the held-out knee's real bones
-(``core.phantom.write_phantom``) tracked by ``kneetrack track --method single`` twice, with the
-true bones and with the 2-pair SSM bones (pseudo-CT + mesh written by ``write_reconstruction``);
-prints the mTRE between the two trackings per bone and the tibiofemoral MAD between them.
+``--track-cli`` (right knees): a biplane phantom trial of the held-out knee's real bones
+(``core.phantom.write_phantom``; 6 frames over the first 12 % of the flexion profile: 0-9.5 deg,
+steps <= 3.3 deg, so the true bone tracks every instant) tracked by ``kneetrack track --method
+single`` twice, with the true bones and with the 2-pair SSM bones (pseudo-CT + mesh written by
+``write_reconstruction``). Printed per bone: (i) the mTRE of each tracking against the truth (the
+SSM pose carried to the true bone by its best rigid fit, surface ICP), the shape floor (the SSM
+mesh at that best fit: RMS point-to-surface distance to the true mesh) and the SSM ACS (from its
+carried landmarks, and the automatic ACS of its mesh) against the true bone's ACS; (ii) the
+tibiofemoral MAD between the two runs, each in its own bones' ACS, in one shared ACS (the pose
+error alone) and the ACS difference alone (the true-bone poses in the two ACS).
 
-    python benchmarks/bench_ssm.py --knees ICL_MRI_r,MC22_r,JIA_MRI_r,TLEM2_CT_r --pairs 1,2,3
-    python benchmarks/bench_ssm.py --knees MC22_r --pairs 2 --track-cli
+    python benchmarks/bench_ssm.py --knees all --pairs 1,2,3
+    python benchmarks/bench_ssm.py --knees MC22_r,TLEM2_CT_r,JIA_MRI_r,ICL_MRI_r --pairs 2 --no-stats --track-cli
 
 Correspondences (~1 min per mesh on a loaded 2-core machine) are cached in ``--cache``.
 """
@@ -53,10 +59,9 @@ from core.phantom.mesh_knee import ct_volume_from_mesh  # noqa: E402
 from core.phantom.setups import look_at_camera  # noqa: E402
 from core.render.drr import DrrBone, render_drr  # noqa: E402
 from core.ssm.beads import co_register, detect_beads, pair_beads  # noqa: E402
-from core.ssm.build import corresponded_shape, subject_of, training_meshes  # noqa: E402
+from core.ssm.build import corresponded_shape, model_from_shapes, subject_of, training_meshes  # noqa: E402
 from core.ssm.correspondence import _kabsch, rigid_icp  # noqa: E402
-from core.ssm.model import (build_model, compactness, generalisation_loso,  # noqa: E402
-                            specificity, template_bone)
+from core.ssm.model import compactness, generalisation_loso, specificity, template_bone  # noqa: E402
 from core.ssm.reconstruct import ReconOptions, StaticPair, reconstruct  # noqa: E402
 
 CORR_VERSION = "cpd3"   # bump when the correspondence (template, CPD settings) changes
@@ -85,11 +90,10 @@ def corresponded(bone: str, cache: Path, data_dir: Path, tb):
 def loso_surface(bone, shapes, subjects, names, corr, tb, scale):
     """LOSO: RMS point-to-surface distance (mm) of each held-out shape's best model fit to its true (cut) surface."""
     from core.ssm.model import fit_shape
-    V0 = np.asarray(tb.mesh.vertices)
     out = []
     for s in sorted(set(subjects)):
         keep = [i for i, t in enumerate(subjects) if t != s]
-        m = build_model(bone, [shapes[i] for i in keep], tb.mesh.faces, [], np.zeros((0, len(V0))), V0, scale=scale)
+        m = model_from_shapes(bone, [shapes[i] for i in keep], tb, landmarks=False, scale=scale)
         for i in (i for i, t in enumerate(subjects) if t == s):
             approx, _ = fit_shape(m, shapes[i])
             out.append(surface_rms_after_icp(approx, m.faces, corr[names[i]][1], np.eye(4), icp=False))
@@ -210,37 +214,50 @@ def track_compare(res, model_faces, cut, bone, T_world_from_subject, rng, *, n_f
     return out
 
 
-def track_cli_compare(knee: str, recons: dict, work: Path, data_dir: Path, *, n_frames: int = 4, size_px: int = 256,
-                      preset: str | None = None, motion_fraction: float = 0.2) -> dict:
+def track_cli_compare(knee: str, recons: dict, work: Path, data_dir: Path, *, n_frames: int = 6, size_px: int = 256,
+                      preset: str | None = None, motion_fraction: float = 0.12, reuse_tracking: bool = False) -> dict:
     """Track a phantom trial of ``knee``'s real bones through ``kneetrack track``: once with the true
     bones (the phantom's CT-like volumes and meshes), once with the SSM bones (their pseudo-CT and
     mesh written by :func:`core.ssm.static_trial.write_reconstruction`, ``[[bones]]`` pointing at
     them); same images, same initial guesses (the SSM bone's guess = the true guess composed with
     the SSM bone's surface-ICP placement on the true bone).
 
+    The motion: the first ``motion_fraction`` of the phantom's flexion profile over ``n_frames``
+    instants (defaults 6 / 0.12: 0-9.5 deg of flexion, at most 3.3 deg between instants, so the
+    true bone tracks every instant; 4 frames over 0.2 had a 12.6 deg last step that both runs lost).
+
     ``recons``: bone -> (ShapeModel, ReconResult, pairs, T_subject_from_model (4, 4) the SSM
     bone's placement on the true bone (surface ICP), cut true mesh (subject frame)). Right knees
     only (the phantom's model frame is then the staple mesh frame = the subject frame).
-    Returns per-bone mTRE (SSM vs true tracking, and each vs the truth) and the tibiofemoral
-    agreement tables (MAD ...) of the SSM tracking vs the true-bone tracking, in one pair of
-    anatomical frames (the true bones', truth/shape.toml), and as each run's kinematics.csv gives
-    them (each bone's own automatic frames).
+
+    Returns a dict with, per bone: the mTRE (mm, over the true bone's vertices the SSM covers) of
+    SSM vs true tracking and of each vs the truth (the SSM pose carried to the true bone through
+    its ICP placement), the shape floor (RMS / mean point-to-surface distance of the SSM mesh at
+    its best rigid fit to the true mesh: the part of the shape error no pose removes), the
+    placement ambiguity (mTRE between the ICP placement and the vertex-correspondence placement),
+    and the SSM ACS (from its carried landmarks) against the true ACS (``acs_difference``); and
+    the tibiofemoral agreement tables (MAD ...): ``kin_same_frames`` (both runs in the true ACS:
+    the pose error alone), ``kin_own_frames`` (each run in its own bone's ACS: the SSM run in the
+    SSM landmarks' ACS, the true run in the true ACS: what a user sees), ``kin_acs_only`` (the
+    true-bone run's poses in the SSM ACS vs in the true ACS: the ACS difference alone),
+    ``kin_true_vs_truth``, ``kin_ssm_own_vs_truth`` and ``kin_auto_frames`` (each run's
+    kinematics.csv, kneetrack's automatic frames of each mesh).
     """
     import shutil
     import subprocess
+    import trimesh
     from benchmarks.realknees import anatomical_frames
-    from core.analysis.evaluation import agreement_table, kinematics_same_frames
+    from core.analysis.evaluation import acs_difference, agreement_table, kinematics_same_frames
     from core.io.kinematics_csv import read_kinematics_csv
     from core.io.tra import read_tra, write_tra
-    from core.knee.kinematics import JC_NAMES
+    from core.knee.anatomy import femur_acs, frames_from_landmarks, tibia_acs
+    from core.knee.kinematics import JC_NAMES, grood_suntay
     from core.ssm.static_trial import write_reconstruction
 
     if KNEES[knee][1] != "right":
         raise SystemExit(f"--track-cli: right knees only ({knee})")
     from benchmarks.realknees import _generator_digest
     from core.phantom import write_phantom
-    # a short stretch of the flexion profile, so consecutive instants are a few degrees apart
-    # (the whole profile over 4 frames is ~30 deg per instant: tracking then loses even the true bone)
     label = f"{knee}_biplane_flexion_f{n_frames}_{size_px}px_frac{motion_fraction:g}_{_generator_digest()}"
     d = work / "phantoms" / label
     if not (d / "complete").is_file():
@@ -259,7 +276,7 @@ def track_cli_compare(knee: str, recons: dict, work: Path, data_dir: Path, *, n_
     T_true_from_ssm = {}
     entries = []
     for b in BONES_TF:
-        model, res, pairs, T_sub_from_model, _cut = recons[b]
+        model, res, pairs, T_sub_from_model = recons[b][:4]
         P = write_reconstruction(ssm_trial / "ssm", b, model, res, pairs, n_instants=len(pairs), overwrite=True)
         entries.append(f'[[bones]]\nname = "{b}"\nvolume = "ssm/{P["volume"].name}"\nmesh = "ssm/{P["mesh"].name}"\n')
         T_true_from_ssm[b] = T_sub_from_model
@@ -271,6 +288,9 @@ def track_cli_compare(knee: str, recons: dict, work: Path, data_dir: Path, *, n_
     runs = {}
     for kind, trial, init in (("true", trial_dir, init_true), ("ssm", ssm_trial, init_ssm)):
         out = work / f"{label}_track_{kind}"
+        if reuse_tracking and (out / "run.json").is_file() and all((out / f"{b}.tra").is_file() for b in BONES_TF):
+            runs[kind] = (out, float("nan"))        # an earlier run of the same trial (--reuse-tracking)
+            continue
         cmd = [sys.executable, "-m", "app.cli", "track", str(trial / "trial.toml"), "--method", "single",
                "--init", str(init), "--out", str(out), "--force", "--quiet"] + (["--preset", preset] if preset else [])
         t0 = time.perf_counter()
@@ -280,26 +300,68 @@ def track_cli_compare(knee: str, recons: dict, work: Path, data_dir: Path, *, n_
         runs[kind] = (out, time.perf_counter() - t0)
     truth = {b: read_tra(d / "truth" / f"{b}.tra", n_instants=n) for b in BONES_TF}
     est_true = {b: read_tra(runs["true"][0] / f"{b}.tra", n_instants=n) for b in BONES_TF}
+    est_ssm_raw = {b: read_tra(runs["ssm"][0] / f"{b}.tra", n_instants=n) for b in BONES_TF}   # world <- SSM model
     # the SSM-tracked poses expressed for the true bone's frame (through the SSM bone's placement on it)
-    est_ssm = {b: read_tra(runs["ssm"][0] / f"{b}.tra", n_instants=n) @ np.linalg.inv(T_true_from_ssm[b])
-               for b in BONES_TF}
-    out = {"phantom": str(d), "instants": n, "track_s": {k: v[1] for k, v in runs.items()}}
+    est_ssm = {b: est_ssm_raw[b] @ np.linalg.inv(T_true_from_ssm[b]) for b in BONES_TF}
+    acs = anatomical_frames(d)                      # true ACS, subject (= phantom model) frame
+    acs_ssm = {}                                    # SSM ACS from its carried landmarks, SSM model frame
+    acs_auto = {}                                   # automatic ACS of the SSM mesh, SSM model frame
+    out = {"phantom": str(d), "instants": n, "track_s": {k: v[1] for k, v in runs.items()},
+           "max_flexion_step_deg": float(np.max(np.abs(np.diff(grood_suntay(truth["femur"], truth["tibia"],
+                                                                             acs["femur"], acs["tibia"],
+                                                                             "right").as_array()[:, 0]))))}
     for b in BONES_TF:
-        pts = np.asarray(recons[b][4].vertices)        # the true bone's region the SSM covers (subject frame)
+        model, res, _pairs, T_sub_from_model, cut = recons[b][:5]
+        pts = np.asarray(cut.vertices)        # the true bone's region the SSM covers (subject frame)
 
-        def mtre(Ta, Tb):
+        def mtre(Ta, Tb, pts=pts):
             return np.array([np.linalg.norm((pts @ A[:3, :3].T + A[:3, 3]) - (pts @ B[:3, :3].T + B[:3, 3]),
                                             axis=1).mean() for A, B in zip(Ta, Tb)])
+        # shape floor: the SSM mesh at its best rigid fit (ICP) on the true mesh, point-to-surface both ways
+        V = res.vertices_model_mm @ T_sub_from_model[:3, :3].T + T_sub_from_model[:3, 3]
+        _, d1, _ = trimesh.proximity.closest_point(cut, V)
+        _, d2, _ = trimesh.proximity.closest_point(trimesh.Trimesh(V, res.faces, process=False),
+                                                   cut.sample(4000, seed=0))
+        dd = np.r_[d1, d2]
+        # placement ambiguity: ICP placement vs the rigid fit of corresponded vertices (SSM vertex i on the
+        # true bone's corresponded vertex i, from the correspondence cache) -- two "true poses" of the SSM bone
+        T_corr = _kabsch(res.vertices_model_mm, recons[b][5]) if len(recons[b]) > 5 else None
+        lm = model.landmarks_mm(res.vertices_model_mm)
+        acs_ssm[b] = frames_from_landmarks(b, lm, "right")
+        # the automatic ACS of the SSM mesh (what kneetrack computes for any mesh without --landmarks)
+        acs_auto[b] = (femur_acs if b == "femur" else tibia_acs)(
+            trimesh.Trimesh(res.vertices_model_mm, res.faces, process=False), "right")
+        # the carried landmarks on the true bone's own correspondence: the carriage error without the shape error
+        acs_carried_true = (frames_from_landmarks(b, model.landmarks_mm(recons[b][5]), "right")
+                            if len(recons[b]) > 5 else None)
         out[b] = {"mtre_ssm_vs_true_mm": mtre(est_ssm[b], est_true[b]),
                   "mtre_true_vs_truth_mm": mtre(est_true[b], truth[b]),
-                  "mtre_ssm_vs_truth_mm": mtre(est_ssm[b], truth[b])}
-    acs = anatomical_frames(d)
+                  "mtre_ssm_vs_truth_mm": mtre(est_ssm[b], truth[b]),
+                  "floor_rms_mm": float(np.sqrt(np.mean(dd ** 2))), "floor_mean_mm": float(dd.mean()),
+                  "placement_mtre_mm": (float(mtre([T_sub_from_model], [T_corr], pts=res.vertices_model_mm)[0])
+                                        if T_corr is not None else float("nan")),    # over the SSM's own vertices
+                  "acs_diff": acs_difference(T_sub_from_model @ acs_ssm[b], acs[b]),
+                  "acs_diff_auto": acs_difference(T_sub_from_model @ acs_auto[b], acs[b]),
+                  "acs_diff_carried_on_true": (acs_difference(acs_carried_true, acs[b]) if acs_carried_true is not None
+                                               else None)}
+    acs_ssm_in_true = {b: T_true_from_ssm[b] @ acs_ssm[b] for b in BONES_TF}
+
+    def gs(poses, frames):
+        j = np.atleast_2d(grood_suntay(poses["femur"], poses["tibia"], frames["femur"], frames["tibia"],
+                                       "right").as_array())
+        return {k: j[:, i] for i, k in enumerate(JC_NAMES)}
     out["kin_same_frames"] = kinematics_same_frames(est_ssm, est_true, acs["femur"], acs["tibia"], "right")
+    out["kin_own_frames"] = agreement_table(gs(est_ssm_raw, acs_ssm), gs(est_true, acs))
+    out["kin_acs_only"] = agreement_table(gs(est_true, acs_ssm_in_true), gs(est_true, acs))
+    out["kin_own_auto"] = agreement_table(gs(est_ssm_raw, acs_auto), gs(est_true, acs))
+    out["kin_acs_only_auto"] = agreement_table(gs(est_true, {b: T_true_from_ssm[b] @ acs_auto[b] for b in BONES_TF}),
+                                               gs(est_true, acs))
     out["kin_true_vs_truth"] = kinematics_same_frames(est_true, truth, acs["femur"], acs["tibia"], "right")
+    out["kin_ssm_own_vs_truth"] = agreement_table(gs(est_ssm_raw, acs_ssm), gs(truth, acs))
     ka = read_kinematics_csv(runs["ssm"][0] / "kinematics.csv").values
     kb = read_kinematics_csv(runs["true"][0] / "kinematics.csv").values
-    out["kin_own_frames"] = agreement_table({k: ka[:, i] for i, k in enumerate(JC_NAMES)},
-                                            {k: kb[:, i] for i, k in enumerate(JC_NAMES)})
+    out["kin_auto_frames"] = agreement_table({k: ka[:, i] for i, k in enumerate(JC_NAMES)},
+                                             {k: kb[:, i] for i, k in enumerate(JC_NAMES)})
     return out
 
 
@@ -337,8 +399,13 @@ def main(argv=None) -> int:
     ap.add_argument("--track-cli", action="store_true",
                     help="after the 2-pair reconstructions of both bones of a (right) knee, track a 4-frame biplane "
                          "phantom trial of its real bones with `kneetrack track` twice: SSM bones vs true bones")
-    ap.add_argument("--track-frames", type=int, default=4)
+    ap.add_argument("--track-frames", type=int, default=6)
+    ap.add_argument("--track-fraction", type=float, default=0.12,
+                    help="fraction of the phantom's flexion profile the tracked trial spans (0.12 over 6 frames: "
+                         "0-9.5 deg, steps <= 3.3 deg)")
     ap.add_argument("--track-preset", default=None, choices=[None, "quick", "normal", "thorough"])
+    ap.add_argument("--reuse-tracking", action="store_true",
+                    help="--track-cli: reuse the tracking outputs already in --work (same phantom label)")
     ap.add_argument("--work", default="/tmp/ssm_bench_work", help="phantom / tracking work folder")
     a = ap.parse_args(argv)
     data = Path(a.data)
@@ -351,7 +418,7 @@ def main(argv=None) -> int:
     bones = [b for b in a.bones.split(",") if b]
     npairs = [int(x) for x in a.pairs.split(",")]
     print("# SSM benchmark (bench_ssm.py)")
-    print(f"data: {data} (msk-STAPLE staple_knees, 9 knees / 7 subjects, left knees mirrored)")
+    print(f"data: {data} (msk-STAPLE staple_knees, 9 knees of 4 persons, left knees mirrored)")
     for ln in machine_lines():
         print(ln)
     rows, tracks = [], []
@@ -367,7 +434,7 @@ def main(argv=None) -> int:
               f"CPD residual median {np.median([corr[n][2] for n in names]):.2f} mm")
         for gpa_kind in (() if a.no_stats else ("rigid", "similarity")):
             sc = gpa_kind == "similarity"
-            full = build_model(bone, shapes, tb.mesh.faces, [], np.zeros((0, len(V0))), V0, scale=sc)
+            full = model_from_shapes(bone, shapes, tb, landmarks=False, scale=sc)
             c = compactness(full)
             gen = generalisation_loso(bone, shapes, subjects, tb.mesh.faces, V0, scale=sc)
             g = [e for v in gen.values() for e in v]
@@ -379,6 +446,9 @@ def main(argv=None) -> int:
             print(f"generalisation (LOSO, all modes of the reduced model): RMS vertex error median {np.median(g):.2f} mm, "
                   f"range {min(g):.2f}-{max(g):.2f} mm; RMS point-to-surface median {np.median(gs):.2f} mm, "
                   f"range {min(gs):.2f}-{max(gs):.2f} mm over {len(g)} held-out shapes")
+            held = [n for sj in sorted(set(subjects)) for n, t in zip(names, subjects) if t == sj]
+            print("  per held-out shape (vertex / point-to-surface RMS, mm): "
+                  + ", ".join(f"{n} {e:.2f} / {es:.2f}" for n, e, es in zip(held, g, gs)))
             print(f"specificity (200 random instances): {specificity(full, shapes):.2f} mm")
         if a.stats_only:
             continue
@@ -387,8 +457,9 @@ def main(argv=None) -> int:
             name = f"{prefix}{bone}_{side[0]}"
             subj = subject_of(name)
             keep = [i for i, s in enumerate(subjects) if s != subj]
-            model = build_model(bone, [shapes[i] for i in keep], tb.mesh.faces, [], np.zeros((0, len(V0))), V0,
-                                names=[names[i] for i in keep], scale=a.gpa == "similarity")
+            # the held-out model carries the template's landmarks (the SSM bone's ACS, --track-cli)
+            model = model_from_shapes(bone, [shapes[i] for i in keep], tb, names=[names[i] for i in keep],
+                                      scale=a.gpa == "similarity")
             v_true, cut, _ = corr[name]
             from core.ssm.model import fit_shape
             approx, _ = fit_shape(model, v_true)        # the model's best approximation of the true bone
@@ -414,7 +485,7 @@ def main(argv=None) -> int:
                 if a.track_cli and n == 2:
                     T_sub_from_model, _ = rigid_icp(res.vertices_model_mm, cut,
                                                     T_subject_from_world @ res.T_world_from_model, max_iterations=30)
-                    recons[(knee, bone)] = (model, res, pairs, T_sub_from_model, cut)
+                    recons[(knee, bone)] = (model, res, pairs, T_sub_from_model, cut, v_true)
                 print(f"{bone} {knee} pairs={n}: RMS after ICP {rms:.2f} mm (mean shape {rms_mean:.2f} mm, "
                       f"model's best fit of the true bone {floor:.2f} mm); "
                       f"{res.time_s:.1f} s, {res.n_evals} evals; beads: triangulation {tri:.3f} mm, "
@@ -436,26 +507,86 @@ def main(argv=None) -> int:
                 if r:
                     print(f"| {bone} | {n} | {np.median([x[3] for x in r]):.2f} | {np.median([x[4] for x in r]):.2f} | {np.median([x[9] for x in r]):.2f} | "
                           f"{np.median([x[5] for x in r]):.1f} | {', '.join(x[1] for x in r)} |")
+    if rows:
+        print("\nper knee, RMS after ICP (mm) for " + " / ".join(map(str, npairs)) + " pairs (model floor):")
+        for knee in knees:
+            parts = []
+            for bone in bones:
+                r = sorted((x for x in rows if x[0] == bone and x[1] == knee), key=lambda x: x[2])
+                if r:
+                    parts.append(f"{bone} " + " / ".join(f"{x[3]:.2f}" for x in r) + f" ({r[0][9]:.2f})")
+            print(f"  {knee}: " + "; ".join(parts))
     if a.track_cli:
         print("\n## tracking through `kneetrack track` (method single, biplane phantom of the held-out knee's "
-              f"real bones, {a.track_frames} frames over 20 % of the flexion profile, 256 px, realism 1): "
-              "SSM bones (2 pairs) vs true bones")
+              f"real bones, {a.track_frames} frames over {100 * a.track_fraction:g} % of the flexion profile, 256 px, "
+              "realism 1): SSM bones (2 pairs) vs true bones")
+        summary = []
         for knee in knees:
             if not all((knee, b) in recons for b in BONES_TF):
                 continue
             r = track_cli_compare(knee, {b: recons[(knee, b)] for b in BONES_TF}, Path(a.work), data,
-                                  n_frames=a.track_frames, preset=a.track_preset)
+                                  n_frames=a.track_frames, preset=a.track_preset, motion_fraction=a.track_fraction,
+                                  reuse_tracking=a.reuse_tracking)
+            summary.append((knee, r))
+            print(f"{knee}: {r['instants']} instants, largest flexion step {r['max_flexion_step_deg']:.1f} deg")
             for b in BONES_TF:
                 x = r[b]
-                print(f"{knee} {b}: mTRE SSM-bone vs true-bone tracking median {np.median(x['mtre_ssm_vs_true_mm']):.2f} mm "
-                      f"(max {np.max(x['mtre_ssm_vs_true_mm']):.2f}); vs the truth: true bone "
-                      f"{np.median(x['mtre_true_vs_truth_mm']):.2f} mm, SSM bone {np.median(x['mtre_ssm_vs_truth_mm']):.2f} mm")
-            print(f"{knee} tibiofemoral, SSM vs true-bone tracking, same (true) anatomical frames: {_kin_line(r['kin_same_frames'])}")
-            print(f"{knee} tibiofemoral, SSM vs true-bone tracking, each run's kinematics.csv (own automatic frames): "
-                  f"{_kin_line(r['kin_own_frames'])}")
-            print(f"{knee} tibiofemoral, true-bone tracking vs the truth: {_kin_line(r['kin_true_vs_truth'])}")
-            print(f"{knee}: {r['instants']} instants; tracking took {r['track_s']['true']:.0f} s (true) / "
-                  f"{r['track_s']['ssm']:.0f} s (SSM); phantom {r['phantom']}", flush=True)
+                ad = x["acs_diff"]
+                print(f"{knee} {b}: (i) mTRE vs the truth per instant: true bone "
+                      + " ".join(f"{v:.2f}" for v in x['mtre_true_vs_truth_mm'])
+                      + " mm; SSM bone " + " ".join(f"{v:.2f}" for v in x['mtre_ssm_vs_truth_mm'])
+                      + f" mm (median {np.median(x['mtre_ssm_vs_truth_mm']):.2f}); SSM vs true-bone tracking median "
+                      f"{np.median(x['mtre_ssm_vs_true_mm']):.2f} mm (max {np.max(x['mtre_ssm_vs_true_mm']):.2f}); "
+                      f"shape floor (SSM mesh at its best rigid fit on the true mesh) RMS {x['floor_rms_mm']:.2f} / "
+                      f"mean {x['floor_mean_mm']:.2f} mm; placement ambiguity (surface ICP vs vertex correspondence) "
+                      f"{x['placement_mtre_mm']:.2f} mm")
+                au, ct = x["acs_diff_auto"], x["acs_diff_carried_on_true"]
+                print(f"{knee} {b}: SSM ACS (carried landmarks) vs true ACS: {ad['angle_deg']:.2f} deg "
+                      f"(x {ad['x_axis_deg']:.2f}, y {ad['y_axis_deg']:.2f}, z {ad['z_axis_deg']:.2f}), origin "
+                      f"{ad['origin_mm']:.2f} mm (" + ", ".join(f"{v:.2f}" for v in ad['origin_ref_mm']) + "); "
+                      f"automatic ACS of the SSM mesh vs true ACS: {au['angle_deg']:.2f} deg, {au['origin_mm']:.2f} mm"
+                      + (f"; the landmarks carried on the true bone's own correspondence: {ct['angle_deg']:.2f} deg, "
+                         f"{ct['origin_mm']:.2f} mm" if ct else ""))
+            print(f"{knee} (ii) tibiofemoral SSM vs true-bone tracking, each bone's own ACS: {_kin_line(r['kin_own_frames'])}")
+            print(f"{knee}      same (true) ACS for both = pose error only: {_kin_line(r['kin_same_frames'])}")
+            print(f"{knee}      ACS difference only (true-bone poses, SSM ACS vs true ACS): {_kin_line(r['kin_acs_only'])}")
+            print(f"{knee}      SSM run in the automatic ACS of the SSM mesh vs true run in the true ACS: {_kin_line(r['kin_own_auto'])}")
+            print(f"{knee}      ACS difference only, automatic ACS of the SSM mesh: {_kin_line(r['kin_acs_only_auto'])}")
+            print(f"{knee}      kneetrack's automatic frames of each mesh (kinematics.csv): {_kin_line(r['kin_auto_frames'])}")
+            print(f"{knee}      true-bone tracking vs the truth: {_kin_line(r['kin_true_vs_truth'])}")
+            print(f"{knee}      SSM tracking (own ACS) vs the truth: {_kin_line(r['kin_ssm_own_vs_truth'])}")
+            print(f"{knee}: tracking took {r['track_s']['true']:.0f} s (true) / {r['track_s']['ssm']:.0f} s (SSM); "
+                  f"phantom {r['phantom']}", flush=True)
+        if summary:
+            def mx(tab, unit):
+                return max(v["MAD"] for k, v in tab.items() if k.endswith(unit))
+            def acs_s(d):
+                return f"{d['angle_deg']:.1f} / {d['origin_mm']:.1f}" if d else "-"
+            print("\n| knee | bone | mTRE true vs truth (mm) | mTRE SSM vs truth (mm) | SSM vs true tracking (mm) | "
+                  "shape floor RMS (mm) | ACS diff, carried landmarks (deg / mm) | same, on the true bone's "
+                  "correspondence | automatic ACS of the SSM mesh |")
+            print("|---|---|---|---|---|---|---|---|---|")
+            for knee, r in summary:
+                for b in BONES_TF:
+                    x = r[b]
+                    print(f"| {knee} | {b} | {np.median(x['mtre_true_vs_truth_mm']):.2f} | "
+                          f"{np.median(x['mtre_ssm_vs_truth_mm']):.2f} | {np.median(x['mtre_ssm_vs_true_mm']):.2f} | "
+                          f"{x['floor_rms_mm']:.2f} | {acs_s(x['acs_diff'])} | {acs_s(x['acs_diff_carried_on_true'])} | "
+                          f"{acs_s(x['acs_diff_auto'])} |")
+            cols = ("kin_same_frames", "kin_own_frames", "kin_acs_only", "kin_own_auto", "kin_acs_only_auto",
+                    "kin_true_vs_truth")
+            print("\nmax MAD over the 3 rotations (deg) / 3 translations (mm), SSM vs true-bone tracking:")
+            print("| knee | same (true) ACS: pose only | own ACS, carried landmarks | ACS only (carried) | "
+                  "own ACS, automatic | ACS only (automatic) | true bone vs truth |")
+            print("|---|---|---|---|---|---|---|")
+            for knee, r in summary:
+                print(f"| {knee} | " + " | ".join(f"{mx(r[k], '_deg'):.2f} / {mx(r[k], '_mm'):.2f}" for k in cols) + " |")
+            for k, what in (("kin_same_frames", "same ACS (pose only)"), ("kin_own_frames", "own ACS, carried"),
+                            ("kin_acs_only", "ACS only, carried"), ("kin_own_auto", "own ACS, automatic"),
+                            ("kin_acs_only_auto", "ACS only, automatic")):
+                print(f"median over {len(summary)} knees of the max MAD, {what}: "
+                      f"{np.median([mx(r[k], '_deg') for _, r in summary]):.2f} deg / "
+                      f"{np.median([mx(r[k], '_mm') for _, r in summary]):.2f} mm")
     la = __import__("os").getloadavg()
     print(f"\nload average at the end: {la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f}")
     return 0

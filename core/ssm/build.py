@@ -21,7 +21,7 @@ from core.ssm.model import (BONES, ShapeModel, build_model, landmark_weights, mi
                             side_from_name, template_bone)
 
 __all__ = ["TrainingMesh", "training_meshes", "corresponded_shape", "build_from_meshes", "run_build",
-           "subject_of"]
+           "subject_of", "model_from_shapes"]
 
 
 @dataclass
@@ -114,14 +114,31 @@ def build_from_meshes(meshes: list, bone: str, *, max_modes: int = 20, template=
         shapes.append(v)
         rms.append(r)
         yield i + 1, len(meshes), tm.name, r
-    names = list(tb.landmarks_mm)
-    W = landmark_weights(tb.mesh.vertices, np.array([tb.landmarks_mm[n] for n in names]))
     info = {"template": "resources/knee_template (isotropic remesh)", "fibula": "excluded (largest component only)",
             "correspondence": "isotropic template (gpytoolbox remesh_botsch), ACS init, rigid ICP, "
                               "non-rigid CPD (hand-written, sigma0 from the ICP residual)"}
-    return build_model(bone, shapes, tb.mesh.faces, names, W, np.asarray(tb.mesh.vertices), max_modes=max_modes,
-                       names=[t.name for t in meshes], subjects=[t.subject for t in meshes],
-                       correspondence_rms_mm=rms, info=info, scale=scale)
+    return model_from_shapes(bone, shapes, tb, max_modes=max_modes, names=[t.name for t in meshes],
+                             subjects=[t.subject for t in meshes], correspondence_rms_mm=rms, info=info, scale=scale)
+
+
+def model_from_shapes(bone: str, shapes_mm: list, template=None, *, landmarks: bool = True, **kw) -> ShapeModel:
+    """GPA + PCA of shapes corresponded to the template, with the template's landmarks carried.
+
+    Parameters
+    ----------
+    bone : 'femur' | 'tibia'.
+    shapes_mm : list of (V, 3) template vertices on each training bone (any frames, mm).
+    template : :func:`core.ssm.model.template_bone` result (default: the packaged one of ``bone``).
+    landmarks : carry the template's anatomical-frame landmarks and ligament endpoints
+        (affine vertex weights); False builds a model without landmarks.
+    kw : passed to :func:`core.ssm.model.build_model` (``scale``, ``max_modes``, ``names``, ...).
+    """
+    tb = template or template_bone(bone)
+    V0 = np.asarray(tb.mesh.vertices, float)
+    names = list(tb.landmarks_mm) if landmarks else []
+    W = (landmark_weights(V0, np.array([tb.landmarks_mm[n] for n in names])) if names
+         else np.zeros((0, len(V0))))
+    return build_model(bone, shapes_mm, tb.mesh.faces, names, W, V0, **kw)
 
 
 def run_build(meshes: list, bone: str, **kw) -> ShapeModel:

@@ -15,7 +15,8 @@ from core.io.calibration import write_mayacam2
 from core.io.tra import read_tra, write_tra
 from core.phantom.setups import look_at_camera
 from core.render.drr import DrrBone, render_drr
-from core.ssm.model import build_model, save_model, template_bone
+from core.ssm.build import model_from_shapes
+from core.ssm.model import save_model, template_bone
 from core.ssm.pseudo_ct import pseudo_ct_from_mesh
 
 BEADS = np.array([[40.0, 60.0, 35.0], [-38.0, 50.0, 30.0], [35.0, 5.0, -32.0], [-30.0, 0.0, -34.0],
@@ -29,10 +30,7 @@ def _model(tmp_path):
     q = (V - V.mean(0)) / 40.0
     shapes = [V + 3.0 * rng.standard_normal() * q * [1, 0, 0] + 2.0 * rng.standard_normal() * q * [0, 0, 1]
               for _ in range(6)]
-    names = list(tb.landmarks_mm)
-    from core.ssm.model import landmark_weights
-    W = landmark_weights(V, np.array([tb.landmarks_mm[n] for n in names]))
-    m = build_model("femur", shapes, tb.mesh.faces, names, W, V)
+    m = model_from_shapes("femur", shapes, tb)
     p = tmp_path / "femur_ssm.npz"
     save_model(p, m)
     return m, p

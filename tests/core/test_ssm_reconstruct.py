@@ -83,7 +83,8 @@ def test_pseudo_ct_drr_matches_surface_drr():
 def test_planted_coefficients_and_size_recovered_from_two_pairs():
     """A model with a separate size (similarity GPA); the truth is an instance with planted
     coefficients, 5 % larger than the model's mean size."""
-    model, _ = _synthetic_model(scale=True, face_count=1600)
+    # the default template resolution (1,200 faces), shared with the other tests here: one remesh per session
+    model, _ = _synthetic_model(scale=True)
     assert 0.01 < model.size_sd < 0.06
     rng = np.random.default_rng(3)
     b_true = np.zeros(model.n_modes)
