@@ -5,8 +5,10 @@ alternately, 1/60 s apart at 30 Hz each), in one run:
 
 (a) ``single``: every instant registered on its one real image (``--method single``: today's behaviour);
 (b) ``nearest``: every instant paired with the other camera's nearest frame as if it were simultaneous
-    (the lag ignored), registered as synchronous biplane (the tracking's multi-view schedule, as
-    ``--method single`` on a synchronous trial);
+    (the lag ignored). ``--nearest-schedule aimt`` (default): AIMT itself with the interpolated image
+    replaced by that frame (reliability 1), so (b) and (d) differ in stage 2 only; ``tracking``:
+    registered as synchronous biplane with the tracking's multi-view schedule (as ``--method single``
+    on a synchronous trial; CMA-ES, 5-20x slower);
 (c) ``poseinterp``: pose interpolation between single-plane registrations (Lin et al. 2018's first
     AIMT): at an instant seen by camera A, the poses of (a) at the two neighbouring instants of camera B
     are interpolated to its time; the result takes its position along A's optical axis (which B sees
@@ -21,7 +23,7 @@ velocity (mean error of the bone centre, mm, and rotation, deg, over instants be
 
     python benchmarks/bench_aimt.py [--shapes 0,1,2] [--knees TLEM2_CT_r] [--motions flexion,hop]
         [--frames 12] [--size 256] [--fraction 0.4] [--methods single,nearest,poseinterp,aimt]
-        [--keep DIR] [--config FILE] [--seed 0]
+        [--keep DIR] [--config FILE] [--seed 0] [--ct same|air|soft]
 
 ``--fraction``: the trial spans this fraction of the motion profile, so that few frames still move at a
 realistic speed (0.4 with 12 frames per camera = the flexion profile's speed over 30 frames per camera,
@@ -56,7 +58,8 @@ from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
 from core.phantom.shapes import KneeShape  # noqa: E402
-from core.registration.aimt import AimtInstantResult, camera_times_s  # noqa: E402
+from core.registration.aimt import AimtInstantResult, AimtTracker, camera_times_s, track_aimt  # noqa: E402
+from core.registration.frame_interpolation import Synthesised  # noqa: E402
 from core.registration.images import ImagePyramid  # noqa: E402
 from core.registration.tracking import Tracker  # noqa: E402
 from core.runs.config import load_run_config  # noqa: E402
@@ -71,8 +74,9 @@ DOFS = ("flexion_deg", "adduction_deg", "internal_rotation_deg", "anterior_mm", 
 
 # ----------------------------------------------------------------------------- phantoms
 def make_case(root: Path, knee: str, motion: str, frames: int, size: int, fraction: float, seed: int,
-              data: Path) -> Path:
-    d = root / f"{knee}_{motion}_f{frames}_{size}px_x{fraction:g}_s{seed}"
+              data: Path, ct: str = "same") -> Path:
+    d = root / (f"{knee}_{motion}_f{frames}_{size}px_x{fraction:g}_s{seed}"
+                + ("" if ct == "same" or knee.startswith("shape") else f"_ct-{ct}"))
     if (d / "done").is_file():
         return d
     kw = dict(views="interleaved", n_frames=frames, seed=seed, image_size_px=size, motion=motion,
@@ -82,7 +86,7 @@ def make_case(root: Path, knee: str, motion: str, frames: int, size: int, fracti
         write_phantom(d, shape=KneeShape() if k == 0 else KneeShape.random(k), **kw)
     else:
         prefix, side = rk.KNEES[knee]
-        write_phantom(d, bones_dir=data / prefix, side=side, realism=1.0, **kw)
+        write_phantom(d, bones_dir=data / prefix, side=side, realism=1.0, ct_options=rk.CT_MODES[ct], **kw)
     (d / "done").write_text("ok\n")
     return d
 
@@ -113,6 +117,33 @@ class NearestFrameImages(ImagePyramid):
                 self._cache.clear()
             self._cache[key] = prepare_fixed(img, polarity=self.polarity(view).polarity, level_factor=scale)
         return self._cache[key]
+
+
+class NearestFrameAimt(AimtTracker):
+    """AIMT whose 'synthesised' view is the other camera's nearest frame in time (the lag ignored)."""
+
+    def synthesise(self, index):
+        for c in self.timeline.camera_names:
+            if self.images.is_real(c, index) or (c, index) in self.images.synthetic:
+                continue
+            k = int(np.argmin(np.abs(self._times[c] - self.timeline.times_s[index])))
+            img = np.asarray(self.trial.frames(c)[k], np.float32)
+            self.images.set_synthetic(c, index, Synthesised(img, np.ones(img.shape, np.float32), "interpolated",
+                                                            0.0, (k, k)))
+        return "interpolated"
+
+
+def run_nearest_aimt(trial, init, cfg):
+    tr = NearestFrameAimt(trial, list(BONES), cfg.tracking, replace(cfg.aimt, processes=1))
+    n = trial.timeline().n_instants
+    poses = {b: np.full((n, 4, 4), np.nan) for b in BONES}
+    secs = np.full(n, np.nan)
+    t0 = time.perf_counter()
+    for r in track_aimt(tr, init, range(n)):
+        for b in BONES:
+            poses[b][r.index] = r.poses[b]
+        secs[r.index] = sum(r.seconds.values())
+    return poses, secs, time.perf_counter() - t0
 
 
 def run_nearest(trial, init, cfg):
@@ -196,6 +227,42 @@ def prediction_gain(d: Path, trial, items: list) -> dict:
     return out
 
 
+def print_per_instant(d: Path, trial, items: list) -> None:
+    """AIMT per instant (timeline order): real camera, interpolation mode, and per bone the mTRE (mm), the final
+    score, the interpolated view's reliability in the bone's box and the stage-1 prediction's centre error (mm)."""
+    truth = {b: read_tra(d / "truth" / f"{b}.tra") for b in BONES}
+    pts = {b: surface_points_model_mm(trial.load_mesh(b), 500) for b in BONES}
+    cen = {b: trial.load_volume(b).centre_model_mm() for b in BONES}
+    from core.knee.kinematics import grood_suntay
+    A = rk.anatomical_frames(d)
+    n = len(truth["femur"])
+    est = {b: np.full((n, 4, 4), np.nan) for b in BONES}
+    for it in items:
+        for b in BONES:
+            if it.poses.get(b) is not None:
+                est[b][it.index] = it.poses[b]
+    dflex = (np.atleast_2d(grood_suntay(est["femur"], est["tibia"], A["femur"], A["tibia"], trial.side).as_array())
+             - np.atleast_2d(grood_suntay(truth["femur"], truth["tibia"], A["femur"], A["tibia"],
+                                          trial.side).as_array()))[:, 0]
+    print("             per instant: index cam mode flexion error deg | bone mTRE mm, score, reliability, "
+          "prediction centre error mm")
+    for it in sorted(items, key=lambda r: r.index):
+        parts = []
+        for b in BONES:
+            T = it.poses.get(b)
+            if T is None:
+                continue
+            e = float(mtre_mm(T[None], truth[b][it.index][None], pts[b])[0])
+            p = (it.predictions.get(b) or {}).get("aimt")
+            pe = np.nan if p is None else float(np.linalg.norm(tf.apply(p, cen[b][None]) - tf.apply(
+                truth[b][it.index], cen[b][None])))
+            parts.append(f"{b} {e:.2f}, {it.scores.get(b, np.nan):.3f}, {it.reliability.get(b, np.nan):.2f}, "
+                         f"{fmt(pe)}")
+        print(f"             {it.index:3d} {it.real_camera} {it.interp_mode[:6]:<6} {dflex[it.index]:+.2f} | "
+              + " | ".join(parts),
+              flush=True)
+
+
 def fmt(v, digits=2):
     return "nan" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
 
@@ -212,7 +279,14 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", default=None)
     ap.add_argument("--config", default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--nearest-schedule", default="aimt", choices=("aimt", "tracking"),
+                    help="(b): AIMT with the nearest frame for the interpolated image (default), or the "
+                         "tracking's synchronous multi-view schedule")
+    ap.add_argument("--per-instant", action="store_true", help="print AIMT's figures per instant (diagnosis)")
     ap.add_argument("--data", default=str(rk.STAPLE_DIR))
+    ap.add_argument("--ct", default="same", choices=tuple(rk.CT_MODES),
+                    help="real knees: CT of the DRR vs the radiographs' anatomy (as bench_tracking.py --ct; "
+                         "'soft': finer anatomy with soft tissue around the bones; default %(default)s)")
     a = ap.parse_args(argv)
     cfg = load_run_config(a.config)
     methods = [m for m in a.methods.split(",") if m]
@@ -225,13 +299,13 @@ def main(argv=None) -> int:
     for line in rk.machine_lines():
         print("  " + line)
     print(f"  data: interleaved phantoms ({', '.join(knees)}; shapeK = procedural knee, others = staple_knees "
-          f"meshes, realism 1), {a.frames} frames per camera at 30 Hz (cam2 1/60 s after cam1), {a.size} px, "
+          f"meshes, realism 1, CT {a.ct}), {a.frames} frames per camera at 30 Hz (cam2 1/60 s after cam1), {a.size} px, "
           f"{a.fraction:g} of each motion profile; initial guess at instant 0 only (3 mm / 3 deg off); "
           f"config {' + '.join(Path(x).name for x in cfg.sources)}; phantoms in {root}", flush=True)
     rows = []
     for motion in a.motions.split(","):
         for knee in knees:
-            d = make_case(root, knee, motion, a.frames, a.size, a.fraction, a.seed, Path(a.data))
+            d = make_case(root, knee, motion, a.frames, a.size, a.fraction, a.seed, Path(a.data), a.ct)
             trial = load_trial(d / "trial" / "trial.toml")
             n = trial.timeline().n_instants
             init = read_init_poses(d / "init", BONES, n, trial=trial)
@@ -251,7 +325,8 @@ def main(argv=None) -> int:
                     poses = res.poses if m == "single" else pose_interpolation(trial, res.poses)
                     secs = res.seconds["femur"] + res.seconds["tibia"]
                 elif m == "nearest":
-                    poses, secs, _ = run_nearest(trial, init, cfg)
+                    poses, secs, _ = (run_nearest_aimt if a.nearest_schedule == "aimt" else run_nearest)(
+                        trial, init, cfg)
                 elif m == "aimt":
                     items = []
                     for it in run_trial(trial, init, cfg, method="aimt", bones=BONES):
@@ -265,6 +340,8 @@ def main(argv=None) -> int:
                     extra = "; stage-1 prediction vs constant velocity (centre mm / rotation deg): " + ", ".join(
                         f"{b} {g[b]['aimt'][0]:.2f}/{g[b]['aimt'][1]:.2f} vs {g[b]['velocity'][0]:.2f}/"
                         f"{g[b]['velocity'][1]:.2f}" for b in BONES)
+                    if a.per_instant:
+                        print_per_instant(d, trial, items)
                     st = {k: np.median([it.stage_seconds[k] for it in items]) for k in items[0].stage_seconds}
                     extra += "; median s per instant by stage: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
                 else:

@@ -12,7 +12,10 @@ forward from the first keyframe, then backward):
    bone's patch of the preceding instant's image (real or synthesised) is
    registered into the current one by a particle filter (2D shift, rotation,
    scale), the two 2D increments back-projected into one 3D increment of the
-   preceding pose;
+   preceding pose (with ``aimt.pf_rotation = false``, the default, only the bone
+   centre's position is taken from it, the rotation from constant velocity: the
+   filter's in-plane rotations lag the bone's, and over an instant-by-instant
+   chain that lag became a steady flexion bias);
 2. **pseudo-synchronous pair** (:mod:`core.registration.frame_interpolation`):
    the other camera's image at this instant, interpolated from its preceding
    and following frames (dense flow both ways, warped, blended by visibility),
@@ -24,7 +27,10 @@ forward from the first keyframe, then backward):
    over both views) with ``aimt.levels`` between keyframes, the synthesised
    view masked where its reliability is below ``aimt.reliability_min``
    (forward-backward inconsistent flow: where femur and tibia overlap and
-   move differently, at occlusions, at the image border).
+   move differently, at occlusions, at the image border). A bone whose score
+   falls below ``(1 - tracking.reacquire_drop)`` times its best of the last
+   ``aimt.reacquire_window`` instants is searched again (the tracking's
+   re-acquisition): a score that sinks a little at every instant is caught too.
 
 :class:`PseudoSyncImages` is an :class:`core.registration.images.ImagePyramid`
 whose instants show both cameras once a synthesised image is set for the
@@ -59,12 +65,12 @@ from core.registration.images import ImagePyramid
 from core.registration.settings import AimtConfig, TrackingConfig
 from core.registration.similarity import FixedImage, detect_fov_mask, footprint_mask, prepare_fixed
 from core.registration.template_motion import fit_similarity_2d, pose_from_view_increments, register_template
-from core.registration.tracking import (InstantResult, Tracker, common_keyframes, plan_run, predict_initial_pose,
-                                        split_with_helper)
+from core.registration.tracking import (InstantResult, Tracker, _cancelled, common_keyframes, plan_run,
+                                        predict_initial_pose, split_with_helper)
 from core.render.drr import projected_bbox, render_drr
 
 __all__ = ["INTERP_MODES", "STAGES", "AimtStage", "AimtInstantResult", "PseudoSyncImages", "AimtTracker", "check_interleaved",
-           "camera_times_s", "synthesise_view", "track_aimt", "track_aimt_bones"]
+           "camera_times_s", "reference_score", "synthesise_view", "track_aimt", "track_aimt_bones"]
 
 #: ``interp_mode`` codes of ``timeline.csv``: how the other camera's view of an instant was made.
 INTERP_MODES = {"single": 0, "interpolated": 1, "extrapolated": 2, "frame": 3}
@@ -186,6 +192,16 @@ def synthesise_view(trial, camera: str, index: int, aimt: AimtConfig | None = No
     t = camera_times_s(tl, camera) if frame_times_s is None else frame_times_s
     return synthesise_at(trial.frames(camera), t, float(tl.times_s[int(index)]), method=a.flow_method,
                          preset=a.dis_preset, sigma_px=a.fb_sigma_px, extrapolate=a.ends == "extrapolate")
+
+
+def with_rotation_of(T_world_from_model: np.ndarray, T_rotation: np.ndarray, centre_model_mm) -> np.ndarray:
+    """(4, 4) the pose with ``T_rotation``'s rotation and ``T_world_from_model``'s position of the model point
+    ``centre_model_mm`` (3,) (stage 1 with ``aimt.pf_rotation = false``: the particle filter's centre,
+    constant velocity's rotation)."""
+    c = np.asarray(centre_model_mm, float).reshape(3)
+    R = np.asarray(T_rotation, float)[:3, :3]
+    c_w = tf.apply(np.asarray(T_world_from_model, float), c[None])[0]
+    return tf.make_pose(R, c_w - R @ c)
 
 
 class PseudoSyncImages(ImagePyramid):
@@ -333,6 +349,8 @@ class AimtTracker(Tracker):
             return T_prior.copy(), scores
         T = pose_from_view_increments(T_prev, self._pts_model[bone], db.centre_model_mm, cams, sims, weights=wts,
                                       T_world_from_model_prior=T_prior, prior_weight=a.prior_weight)
+        if not a.pf_rotation:
+            T = with_rotation_of(T, T_prior, db.centre_model_mm)
         return T, scores
 
     def save_synthetic(self, index: int, folder: Path) -> list[Path]:
@@ -351,8 +369,14 @@ class AimtTracker(Tracker):
         return out
 
 
-def _cancelled(cancel: CancelToken | None) -> bool:
-    return cancel is not None and cancel.is_set()
+def reference_score(recent: Sequence[float], window: int) -> float | None:
+    """The score re-acquisition compares an instant's with: the best of the last ``window`` of ``recent``.
+
+    ``recent``: the bone's final scores in tracking order since its last keyframe or re-acquisition
+    (a re-acquired instant starts the list again). None when empty.
+    """
+    vals = [float(v) for v in list(recent)[-max(int(window), 1):] if np.isfinite(v)]
+    return max(vals) if vals else None
 
 
 def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants: Sequence[int] | None = None, *,
@@ -368,7 +392,7 @@ def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants
                                                         keyframes=keyframes, direction=direction)
     keyset = set(keyframes)
     est = {b: np.full((n, 4, 4), np.nan) for b in names}
-    last_score: dict[str, float] = {}
+    recent_scores: dict[str, list[float]] = {}    # bone -> scores since its last keyframe / re-acquisition
     save_dir = Path(tracker.aimt.save_interpolated_dir) if tracker.aimt.save_interpolated_dir else None
     seed0 = int(tracker.config.seed)
     for k, (index, step) in enumerate(order):
@@ -418,13 +442,17 @@ def track_aimt(tracker: AimtTracker, init_poses: dict[str, np.ndarray], instants
             got = tracker._register(b, index, T_guess, wide=wide, cancel=cancel)
             if got is None:
                 return
-            if not wide and tracker._score_dropped(got[1], last_score.get(b)):
+            recent = recent_scores.setdefault(b, [])
+            if wide:
+                recent.clear()
+            elif tracker._score_dropped(got[1], reference_score(recent, tracker.aimt.reacquire_window)):
                 got = tracker._reacquire(b, index, got, [T_guess, predict_initial_pose(est[b], index, step,
                                                                                        mode="previous")], cancel)
                 if got is None:
                     return
+                recent.clear()                 # the re-acquired score is the new reference
             t_reg += time.perf_counter() - t_r
-            last_score[b] = got[1]
+            recent.append(float(got[1]))
             est[b][index] = got[0]
             poses[b], scores[b] = got
             rel[b] = tracker.reliability(b, index, got[0])
