@@ -137,7 +137,7 @@ def evaluate_case(d: Path, cfg, reuse_sbmbt: bool = False) -> dict:
     bias = {name: {b: depth_bias_mm(P[b], Ttrue[b], A[b], cam) for b in ("femur", "tibia")} for name, P in methods}
     return {"sb": agreement_table(sb, ref), "step1": agreement_table(s1, ref), "mb": agreement_table(mb, ref),
             "floor": flexion_floor(ref), "depth": depth, "depth_bias": bias,
-            "model_floor": knee_model_floor_mm(trial, Ttrue, cam),
+            "model_floor": knee_model_floor_mm(trial, Ttrue, cam, cfg.mbmbt.contact_weight),
             "s_per_instant": float(np.nanmedian(per_instant)), "wall_per_instant": wall / n}
 
 
@@ -169,27 +169,27 @@ def depth_bias_mm(T_est: np.ndarray, T_true: np.ndarray, A: np.ndarray, cam) -> 
     return float(np.nanmean(rk.knee_point_errors_camera(T_est, T_true, A, cam)["z_mm"]))
 
 
-def knee_model_floor_mm(trial, Ttrue: dict, cam, half_range_mm: float = 10.0, step_mm: float = 0.1) -> dict:
+def knee_model_floor_mm(trial, Ttrue: dict, cam, contact_weight: float, half_range_mm: float = 10.0,
+                        step_mm: float = 0.1) -> dict:
     """Where the knee model alone puts the tibia's depth, given perfect images: MbMBT's floor.
 
     At every true pose, the tibia is moved relative to the femur along the camera's
     optical axis (the one translation step 2 leaves to the model) to the minimum of
-    Eq. 1 (sum of squared ligament-length errors and contact shifts S), within
-    +/- ``half_range_mm``. Targets: 'contact' = the true lengths (only the contact
-    term can move it), 'model' = MbMBT's own targets (ratio model, L2D) from
-    perfect step-1 poses. Returns per variant the mean signed and the median / max
-    absolute shift (mm): what step 2 adds to the L/M error even when step 1 and
+    Eq. 1 (squared ligament-length errors against MbMBT's own targets, from perfect
+    step-1 poses, plus the contact shifts S times a weight), within +/-
+    ``half_range_mm``: 'paper' with weight 1, 'configured' with ``contact_weight``
+    (``mbmbt.contact_weight``). Returns per variant the mean signed and the median /
+    max absolute shift (mm): what step 2 adds to the L/M error even when step 1 and
     the images are exact.
     """
     terms = KneeTerms(knee_model_for_trial(trial))
     Tf, Tt = Ttrue["femur"], Ttrue["tibia"]
     T_ft = np.array([np.linalg.inv(f) @ t for f, t in zip(Tf, Tt)])
-    targets = {"contact": np.array([terms.lengths(T) for T in T_ft]),
-               "model": predict_target_lengths(terms, default_ratio_model(), T_ft)}
+    L_target = predict_target_lengths(terms, default_ratio_model(), T_ft)
     axis_world = cam.optical_axis_world
     z_mm = np.arange(-half_range_mm, half_range_mm + 0.5 * step_mm, step_mm)
     out = {}
-    for name, L_target in targets.items():
+    for name, w in (("paper", 1.0), ("configured", float(contact_weight))):
         shifts = []
         for f, T, L_t in zip(Tf, T_ft, L_target):
             axis_femur = f[:3, :3].T @ axis_world
@@ -198,7 +198,7 @@ def knee_model_floor_mm(trial, Ttrue: dict, cam, half_range_mm: float = 10.0, st
                 Tz = T.copy()
                 Tz[:3, 3] += z * axis_femur
                 L, S, _ = terms.terms(Tz)
-                cost.append(float(np.sum((L - L_t) ** 2) + np.sum(S ** 2)))
+                cost.append(float(np.sum((L - L_t) ** 2) + w * np.sum(S ** 2)))
             shifts.append(z_mm[int(np.argmin(cost))])
         shifts = np.array(shifts)
         out[name] = {"mean": float(np.mean(shifts)), "median_abs": float(np.median(np.abs(shifts))),
@@ -273,8 +273,8 @@ def real_main(a, cfg) -> int:
         "anatomical origin (+ = away from the source); s per instant = median over instants (three steps), "
         "wall = run wall / instants",
         "model floor: at the true poses, the tibia's shift along the optical axis relative to the femur that "
-        "minimises Eq. 1 (knee_model_floor_mm): with the true ligament lengths as targets (contact) and with "
-        "MbMBT's own targets from perfect step-1 poses (model); mean signed / max |z|, mm",
+        "minimises Eq. 1 (knee_model_floor_mm) with MbMBT's own targets from perfect step-1 poses: with the "
+        "contact shifts (paper) and with mbmbt.contact_weight (configured); mean signed / max |z|, mm",
         *train, f"phantoms cached in {root}"]
     print(rk.header("bench_mbmbt: SbMBT vs MbMBT on real knees (single plane)", data, knees, extra), flush=True)
     all_sb, all_mb, walls, per_inst = [], [], [], []
@@ -297,7 +297,7 @@ def real_main(a, cfg) -> int:
                 print()
                 print(side_by_side({"SbMBT": r["sb"], "MbMBT": r["mb"]}, f"{k} ({group})"))
             rows = [["knee", "L/M prec SbMBT", "L/M prec MbMBT", "L/M improv %", "L/M MAD MbMBT",
-                     "model floor mean/max |z| (contact; model)",
+                     "model floor mean/max |z| (paper Eq. 1; configured)",
                      "depth bias femur Sb/step1/Mb", "depth bias tibia Sb/step1/Mb", "per_instant_s",
                      "wall_per_instant_s"]]
             for k, r in res.items():
@@ -307,7 +307,7 @@ def real_main(a, cfg) -> int:
                              rk.fmt_num(lm_improvement_pct(r["sb"], r["mb"]), 0),
                              rk.fmt_num(r["mb"]["medial_mm"]["MAD"]),
                              "; ".join(f"{rk.fmt_num(r['model_floor'][v]['mean'])}/{rk.fmt_num(r['model_floor'][v]['max_abs'])}"
-                                       for v in ("contact", "model")),
+                                       for v in ("paper", "configured")),
                              *["/".join(rk.fmt_num(db[m][b]) for m in ("SbMBT", "step 1", "MbMBT"))
                                for b in ("femur", "tibia")],
                              rk.fmt_num(r["s_per_instant"], 3), rk.fmt_num(r["wall_per_instant"], 3)])
@@ -326,7 +326,7 @@ def real_main(a, cfg) -> int:
                          rk.fmt_num(np.mean([t["medial_mm"]["MAD"] for t in mb])),
                          "; ".join(f"{rk.fmt_num(np.mean([r['model_floor'][v]['mean'] for r in res.values()]))}/"
                                    f"{rk.fmt_num(max(r['model_floor'][v]['max_abs'] for r in res.values()))}"
-                                   for v in ("contact", "model")),
+                                   for v in ("paper", "configured")),
                          *["/".join(rk.fmt_num(db_mean[m][b]) for m in db_mean) for b in ("femur", "tibia")],
                          rk.fmt_num(np.median(si), 3), rk.fmt_num(np.median(wi), 3)])
             rows.append(["worst", rk.fmt_num(max(t["medial_mm"]["precision"] for t in sb)),

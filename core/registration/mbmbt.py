@@ -213,7 +213,7 @@ class MultibodyRegistrar:
     # --- step 2 ------------------------------------------------------------------
     def inner_tibial_z(self, T_world_from_femur: np.ndarray, T_world_from_tibia_z0: np.ndarray, axis_world: np.ndarray,
                        L_target: np.ndarray) -> tuple[float, float]:
-        """Eq. (1): Brent search of the tibial translation along ``axis_world``.
+        """Eq. (1): Brent search of the tibial translation along ``axis_world`` (contact term times ``contact_weight``).
 
         ``T_world_from_tibia(z) = translate(z * axis_world) @ T_world_from_tibia_z0``.
         Returns (z_mm, cost_mm2).
@@ -223,11 +223,12 @@ class MultibodyRegistrar:
         axis_femur = T_femur_from_world[:3, :3] @ axis_world
         T_femur_from_tibia = T_femur_from_tibia_z0.copy()
         terms = self.terms
+        w_contact = float(self.params.contact_weight)
 
         def eq1(z_mm: float) -> float:
             T_femur_from_tibia[:3, 3] = T_femur_from_tibia_z0[:3, 3] + z_mm * axis_femur
             L, S, _ = terms.terms(T_femur_from_tibia)
-            return float(np.sum((L - L_target) ** 2) + np.sum(S ** 2))
+            return float(np.sum((L - L_target) ** 2) + w_contact * np.sum(S ** 2))
 
         r = self.params.brent_range_mm
         z, f, _ = brent_scalar(eq1, -r, r, xtol=self.params.brent_xtol_mm)

@@ -303,6 +303,14 @@ class MbmbtConfig:
     for it, when empty, or with the papers' GA (tracking optimizer 'ga'),
     the tracking config's ``levels`` (the papers' single-body registration).
 
+    ``contact_weight``: weight of the contact shifts S in step 2's inner search (Eq. 1:
+    ``sum_l (L*_l - L_l)^2 + contact_weight * sum_c S_c^2``; 1 = the paper). Default 0: on
+    real knees the torus-on-tube contact is 3-5 mm off at the true pose in flexion (condyles
+    are not tori), and Eq. 1 then trades tibial depth for it: at the true poses of 8 real-knee
+    phantoms its minimum sits the tibia +0.6...+3.0 mm (mean; max 6.1) off along the optical
+    axis with the contact term, -1.1...+1.8 mm (max 4.1) without (``bench_mbmbt.py``'s model
+    floor). Step 3 still uses the vertical shifts S_V.
+
     ``processes``: 2 (default) lets a helper process take half of the work
     (:func:`run_mbmbt`); 1 runs everything in this process.
     """
@@ -316,6 +324,7 @@ class MbmbtConfig:
     lm_solver: str = _f("trf", choices=("trf", "normal"))
     search_translation_mm: float = _f(3.0, gt=0.0)
     search_rotation_deg: float = _f(3.0, gt=0.0)
+    contact_weight: float = _f(0.0, min=0.0)
     brent_range_mm: float = _f(15.0, gt=0.0)
     brent_xtol_mm: float = _f(0.05, gt=0.0)
     scale: float = _f(0.5, gt=0.0, max=1.0)

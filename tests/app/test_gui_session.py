@@ -124,8 +124,6 @@ def test_export_overlay_png_and_mp4(make_window, small_trial, tmp_path):
 
 def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, qtbot):
     """The GUI's kinematics.csv equals `kneetrack kinematics` on the same poses."""
-    import subprocess
-    import sys
     from core.io.tra import read_tra
     w = make_window(small_trial)
     st = w.state
@@ -139,10 +137,11 @@ def test_export_kinematics_csv_matches_cli(make_window, small_trial, tmp_path, q
     files, err = blocker.args
     assert err == "" and {Path(f).name for f in files} == {"kinematics.csv", "kinematics.mot"}
     cli = tmp_path / "cli" / "kinematics.csv"
-    r = subprocess.run([sys.executable, "-m", "app.cli", "kinematics", str(small_trial / "trial" / "trial.toml"),
-                        "--poses", str(small_trial / "truth"), "--out", str(cli)],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    # `kneetrack kinematics` in this process (its exit code and messages as a subprocess would give them;
+    # the real-subprocess runs of the CLI are in tests/app/test_gui_views.py and tests/core)
+    from app.cli import main
+    assert main(["kinematics", str(small_trial / "trial" / "trial.toml"),
+                 "--poses", str(small_trial / "truth"), "--out", str(cli)]) == 0
     assert (gui_dir / "kinematics.csv").read_text() == cli.read_text()
     assert "knee_flexion_r" in (gui_dir / "kinematics.mot").read_text()
     # asking before replacing: "no" keeps the files

@@ -203,6 +203,7 @@ MBMBT_VARIANTS = {
     "lm_solver": {"lm_solver": "normal"},
     "search_translation_mm": {"search_translation_mm": 1.0},
     "search_rotation_deg": {"search_rotation_deg": 1.0},
+    "contact_weight": {"contact_weight": 1.0},
     "brent_range_mm": {"brent_range_mm": 1.0},
     "brent_xtol_mm": {"brent_xtol_mm": 1.0},
     "scale": {"scale": 0.25},
@@ -301,13 +302,8 @@ def test_stage_setting_changes_the_run(trials, name):
 
 
 @pytest.fixture(scope="module")
-def mbmbt_probe(tmp_path_factory):
-    """The MbMBT probe on its own 128 px, 6-frame single-plane phantom (each variant below is one
-    whole MbMBT run over 6 instants: at 128 px a quarter of the 256 px trial's pixels)."""
-    d = tmp_path_factory.mktemp("cfg_mbmbt") / "ml"
-    write_phantom(d, views="ml", n_frames=6, seed=4, image_size_px=128)
-    trial = load_trial(d / "trial")
-    init = read_init_poses(d / "init", ["femur", "tibia"], trial.timeline().n_instants)
+def mbmbt_probe(trials):
+    trial, init = trials["ml"]
     model = knee_model_for_trial(trial)
     return trial, init, model, _mbmbt(trial, init, model, PROBE_MBMBT)
 

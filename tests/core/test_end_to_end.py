@@ -207,9 +207,16 @@ MBMBT_INSTANTS = slice(0, 2)
 
 @pytest.fixture(scope="module")
 def left_mbmbt(left_knee, tmp_path_factory):
+    """MbMBT with the paper's Eq. 1 (``contact_weight = 1``): this procedural phantom's condyles are
+    exact tori on its plateau tubes, so the contact term holds the pair. With the default 0 (chosen on
+    real knees, whose condyles are not tori: README, MbMBT) the same two instants' depth errors
+    differ by up to 4.1 mm (ligaments alone)."""
     ph, init_dir, _ = left_knee
-    return track(ph, init_dir, tmp_path_factory.mktemp("e2e_left_mbmbt") / "out", "--method", "mbmbt",
-                 "--preset", "quick", "--instants", "0:2")
+    root = tmp_path_factory.mktemp("e2e_left_mbmbt")
+    cfg = root / "paper_eq1.toml"
+    cfg.write_text("[mbmbt]\ncontact_weight = 1.0\n")
+    return track(ph, init_dir, root / "out", "--method", "mbmbt", "--preset", "quick", "--instants", "0:2",
+                 "--config", str(cfg))
 
 
 def test_mbmbt_recovers_the_pair(left_knee, left_mbmbt):

@@ -101,17 +101,24 @@ def test_a_helper_that_dies_is_reported_not_waited_for_forever():
             h.wait(t)
 
 
+@pytest.fixture(scope="module")
+def helper_phantom(tmp_path_factory):
+    """A 4-frame 128 px single-plane phantom both tracking tests below read (never modify)."""
+    from core.phantom import write_phantom
+    d = tmp_path_factory.mktemp("helper") / "ph"
+    write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
+    return d
+
+
 @pytest.mark.slow
-def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, monkeypatch):
+def test_without_a_second_interpreter_tracking_stays_in_one_process(helper_phantom, monkeypatch):
     # HelperProcess cannot start (OSError): track_bones falls back to this process, same poses
     import core.registration.helper_process as hp
     from core.runs.config import load_run_config
     from core.io.trial import load_trial
-    from core.phantom import write_phantom
     from core.runs.pipeline import read_init_poses
     from core.registration.tracking import Tracker, track_bones
-    d = tmp_path / "ph"
-    write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
+    d = helper_phantom                      # read only
     trial = load_trial(d / "trial")
     init = read_init_poses(d / "init", ["femur", "tibia"], 4)
     ref = {r.index: r.poses for r in Tracker(trial, ["femur", "tibia"], load_run_config().tracking).track(init)}
@@ -127,17 +134,15 @@ def test_without_a_second_interpreter_tracking_stays_in_one_process(tmp_path, mo
             np.testing.assert_array_equal(got[i][b], ref[i][b])
 
 
-def test_cancelled_two_process_tracking_stops_the_helper(tmp_path, monkeypatch):
+def test_cancelled_two_process_tracking_stops_the_helper(helper_phantom, monkeypatch):
     # a cancel after the first instant: that instant comes back (as in one process), the helper is stopped
     import core.registration.helper_process as hp
     from core.cancel import CancelToken
     from core.runs.config import load_run_config
     from core.io.trial import load_trial
-    from core.phantom import write_phantom
     from core.runs.pipeline import read_init_poses
     from core.registration.tracking import Tracker, track_bones
-    d = tmp_path / "ph"
-    write_phantom(d, views="ml", n_frames=4, seed=2, image_size_px=128)
+    d = helper_phantom                      # read only
     trial = load_trial(d / "trial")
     init = read_init_poses(d / "init", ["femur", "tibia"], 4)
     cfg = load_run_config(preset="quick").tracking

@@ -134,8 +134,11 @@ def test_gauss_newton_steps_2_and_3_recover_planted_pose(phantom, terms):
 
     trial = load_trial(phantom / "trial")
     tracker = Tracker(trial, ["femur", "tibia"], load_run_config().tracking)
+    # the paper's Eq. 1 (contact_weight = 1): this phantom's condyles are exact tori on its plateau
+    # tubes, so the contact term and the ligaments together fix the tibia's depth (the default 0 is
+    # for real knees, whose condyles are not tori)
     params = replace(MbmbtConfig(), step2_optimizer="lm", step2_max_evals=60,
-                     step3_optimizer="lm", step3_max_evals=60)
+                     step3_optimizer="lm", step3_max_evals=60, contact_weight=1.0)
     reg = MultibodyRegistrar(tracker, terms, params)
     cam = trial.camera("cam1")
     i = 3
