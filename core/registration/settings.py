@@ -84,9 +84,9 @@ class LevelConfig:
     starts : the stochastic optimisers 'cmaes' and 'ga' (deterministic ones would repeat one search):
         independent searches from the same pose with different seeds (``max_evals``
         each); the best similarity is kept. A keyframe's coarse search from a 3 mm /
-        3 deg guess of a real knee lands in a wrong basin in about one of three runs
-        (the femur of a real-knee phantom: 9.7 mm, 7.9 deg off at GC 0.34 against the
-        truth's 0.57), and another seed finds the right one.
+        3 deg guess of a real knee can land in a wrong basin (the femur of a real-knee
+        phantom: 7 mm in-plane and 6 deg off at GC 0.38 against the truth's 0.57), and
+        other seeds find the right one.
     """
 
     scale: float = field(metadata=dict(gt=0.0, max=1.0))
