@@ -75,7 +75,7 @@ from core.io.tra import read_tra  # noqa: E402
 from core.io.trial import load_trial  # noqa: E402
 from core.knee.kinematics import JC_NAMES, grood_suntay  # noqa: E402
 from core.knee.model import default_ratio_model, knee_model_for_trial  # noqa: E402
-from core.registration.mbmbt import KneeTerms, predict_target_lengths  # noqa: E402
+from core.registration.mbmbt import KneeTerms, eq1_mm2, predict_target_lengths  # noqa: E402
 from core.phantom import write_phantom  # noqa: E402
 from core.phantom.shapes import KneeShape  # noqa: E402
 from core.runs.pipeline import RunResult, read_init_poses, run_trial  # noqa: E402
@@ -197,8 +197,7 @@ def knee_model_floor_mm(trial, Ttrue: dict, cam, contact_weight: float, half_ran
             for z in z_mm:
                 Tz = T.copy()
                 Tz[:3, 3] += z * axis_femur
-                L, S, _ = terms.terms(Tz)
-                cost.append(float(np.sum((L - L_t) ** 2) + w * np.sum(S ** 2)))
+                cost.append(eq1_mm2(terms, Tz, L_t, w))
             shifts.append(z_mm[int(np.argmin(cost))])
         shifts = np.array(shifts)
         out[name] = {"mean": float(np.mean(shifts)), "median_abs": float(np.median(np.abs(shifts))),

@@ -67,7 +67,7 @@ from core.registration.stages import profile_peak
 from core.registration.tracking import Tracker, common_keyframes
 from core.render.drr import combined_bbox, render_drr
 
-__all__ = ["hybrid_objective", "KneeTerms", "MultibodyRegistrar", "run_mbmbt", "MbmbtProgress", "MbmbtResult",
+__all__ = ["hybrid_objective", "eq1_mm2", "KneeTerms", "MultibodyRegistrar", "run_mbmbt", "MbmbtProgress", "MbmbtResult",
            "step1_tracking_config"]
 
 
@@ -121,6 +121,12 @@ class KneeTerms:
                                              self.model.T_tibia_from_acs)
         J = joint_from_relative_pose(T_facs_from_tacs, self.model.side)
         return float(np.asarray(J.flexion_deg).reshape(-1)[0])
+
+
+def eq1_mm2(terms: KneeTerms, T_femur_from_tibia: np.ndarray, L_target: np.ndarray, contact_weight: float) -> float:
+    """Eq. (1), mm^2: ``sum_l (L*_l - L_l)^2 + contact_weight * sum_c S_c^2`` at a (4, 4) relative pose."""
+    L, S, _ = terms.terms(T_femur_from_tibia)
+    return float(np.sum((L - L_target) ** 2) + contact_weight * np.sum(S ** 2))
 
 
 class MultibodyRegistrar:
@@ -227,8 +233,7 @@ class MultibodyRegistrar:
 
         def eq1(z_mm: float) -> float:
             T_femur_from_tibia[:3, 3] = T_femur_from_tibia_z0[:3, 3] + z_mm * axis_femur
-            L, S, _ = terms.terms(T_femur_from_tibia)
-            return float(np.sum((L - L_target) ** 2) + w_contact * np.sum(S ** 2))
+            return eq1_mm2(terms, T_femur_from_tibia, L_target, w_contact)
 
         r = self.params.brent_range_mm
         z, f, _ = brent_scalar(eq1, -r, r, xtol=self.params.brent_xtol_mm)
